@@ -1,0 +1,174 @@
+//! End-to-end tests of the `pthink` binary.
+
+use std::process::Command;
+
+fn pthink(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pthink"))
+        .args(args)
+        .output()
+        .expect("run pthink")
+}
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "pthink failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object on stdout")
+}
+
+#[test]
+fn eval_json_has_the_documented_keys() {
+    let v = json(&pthink(&[
+        "eval",
+        "--agent",
+        "expert",
+        "--split",
+        "val_unseen",
+        "--episodes",
+        "20",
+        "--json",
+    ]));
+    for key in ["episodes", "NE", "OSR", "SR", "SPL"] {
+        assert!(v.get(key).is_some(), "missing {key} in {v}");
+    }
+    assert_eq!(v["episodes"], 20);
+    assert!(v["SR"].as_f64().unwrap() >= 95.0);
+    let r = json(&pthink(&[
+        "eval",
+        "--agent",
+        "random",
+        "--split",
+        "val_unseen",
+        "--episodes",
+        "20",
+        "--json",
+    ]));
+    assert!(r["SR"].as_f64().unwrap() < v["SR"].as_f64().unwrap());
+}
+
+#[test]
+fn generated_files_evaluate_like_in_memory_splits() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let out = pthink(&[
+        "sim",
+        "generate",
+        "--split",
+        "rxr_val_unseen",
+        "--out",
+        d,
+        "--episodes",
+        "8",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(dir
+        .path()
+        .join("rxr_val_unseen/rxr_val_unseen.json.gz")
+        .exists());
+    assert!(dir
+        .path()
+        .join("rxr_val_unseen/rxr_val_unseen_gt.json.gz")
+        .exists());
+    let from_files = json(&pthink(&[
+        "eval",
+        "--agent",
+        "expert",
+        "--split",
+        "rxr_val_unseen",
+        "--data",
+        d,
+        "--json",
+    ]));
+    let in_memory = json(&pthink(&[
+        "eval",
+        "--agent",
+        "expert",
+        "--split",
+        "rxr_val_unseen",
+        "--episodes",
+        "8",
+        "--json",
+    ]));
+    for key in ["episodes", "NE", "OSR", "SR", "SPL", "nDTW", "steps"] {
+        assert_eq!(from_files[key], in_memory[key], "{key}");
+    }
+}
+
+#[test]
+fn render_writes_the_strip_and_the_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let out = pthink(&[
+        "sim",
+        "render",
+        "--split",
+        "val_unseen",
+        "--episode",
+        "3",
+        "--out",
+        d,
+        "--resolution",
+        "64",
+        "--frames",
+        "4",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for name in ["val_unseen_3_frames.png", "val_unseen_3_map.png"] {
+        let bytes = std::fs::read(dir.path().join(name)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{name}");
+    }
+    let strip = pthink_sim::map::decode_png(
+        &std::fs::read(dir.path().join("val_unseen_3_frames.png")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(strip.height, 64);
+    assert_eq!(strip.width, 4 * 64 + 3 * 4);
+}
+
+#[test]
+fn bad_arguments_give_clear_errors() {
+    let out = pthink(&["eval", "--agent", "expert", "--split", "val_unknown"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("val_unknown") && err.contains("val_unseen"),
+        "{err}"
+    );
+    let out = pthink(&[
+        "sim",
+        "render",
+        "--split",
+        "val_unseen",
+        "--episode",
+        "99999",
+        "--out",
+        "/tmp/pthink-none",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("99999"), "{err}");
+    let out = pthink(&[
+        "eval",
+        "--agent",
+        "expert",
+        "--split",
+        "train",
+        "--data",
+        "/nonexistent/dir",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("/nonexistent/dir/train/train.json.gz"),
+        "{err}"
+    );
+}
