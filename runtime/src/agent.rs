@@ -1,0 +1,422 @@
+//! The agent loop: frame -> each model's ViT once (frame cache) -> PRM: extend the KV cache
+//! with the new frame, decode the progress (speculative) -> PG-VLA: extend its cache, append
+//! progress + actions marker, decode exactly K actions under the grammar -> roll both caches
+//! back to the frame checkpoint -> StepOutput.
+
+use crate::cache::{FrameCache, KvCache};
+use crate::config::{HistoryMode, ModelConfig};
+use crate::decode::{decode_actions, greedy_progress, speculative_progress, DecodedAction};
+use crate::error::{Result, RuntimeError};
+use crate::history::history_frames;
+use crate::model::{Mode, Piece, Vlm};
+use crate::tokenizer::{Tokenizer, ACTION_NAMES};
+use crate::weights::{io, Loader, Precision};
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use web_time::Instant;
+
+/// Per-step settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentOptions {
+    /// Actions executed per call (E, 1..=K).
+    pub executed: usize,
+    /// Verify the instruction as a draft for the progress text (same output as greedy).
+    pub speculative: bool,
+    /// Encode each frame once and extend the KV caches (false: recompute everything per call).
+    pub cache: bool,
+}
+
+impl Default for AgentOptions {
+    fn default() -> Self {
+        AgentOptions {
+            executed: 3,
+            speculative: true,
+            cache: true,
+        }
+    }
+}
+
+/// An action chosen by the agent.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChosenAction {
+    /// Index among the 10 actions (the simulator's order).
+    pub index: usize,
+    pub name: String,
+    /// Probability among the 10 actions.
+    pub prob: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub text: String,
+    /// Progress length in tokens.
+    pub tokens: usize,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timings {
+    pub vision_ms: f64,
+    pub prm_ms: f64,
+    pub pgvla_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepOutput {
+    /// The actions to execute now (the first E of the chunk).
+    pub actions: Vec<ChosenAction>,
+    /// The whole predicted chunk (K actions).
+    pub chunk: Vec<ChosenAction>,
+    pub progress: Progress,
+    pub timings: Timings,
+}
+
+/// Both modules and their tokenizer.
+#[derive(Debug)]
+pub struct Agent {
+    pub config: ModelConfig,
+    pub tokenizer: Tokenizer,
+    pub prm: Vlm,
+    pub pgvla: Vlm,
+    pub precision: Precision,
+    pub options: AgentOptions,
+}
+
+/// File name of a module's weights in a model directory.
+pub fn weights_file(module: &str, precision: Precision) -> String {
+    format!("{module}.{}.safetensors", precision.name())
+}
+
+impl Agent {
+    /// Loads `config.json`, `tokenizer.json`, `prm.<p>.safetensors` and
+    /// `pgvla.<p>.safetensors` from a model directory.
+    pub fn load(dir: &Path, precision: Precision) -> Result<Agent> {
+        let read = |name: &str| {
+            let p = dir.join(name);
+            std::fs::read(&p).map_err(|e| RuntimeError::File {
+                path: p.display().to_string(),
+                message: e.to_string(),
+            })
+        };
+        let cfg = read("config.json")?;
+        let tok = read("tokenizer.json")?;
+        let prm_name = weights_file("prm", precision);
+        let pg_name = weights_file("pgvla", precision);
+        let prm = read(&prm_name)?;
+        let pg = read(&pg_name)?;
+        let path = |n: &str| dir.join(n).display().to_string();
+        Agent::from_bytes(
+            (&path("config.json"), &cfg),
+            (&path("tokenizer.json"), &tok),
+            (&path(&prm_name), &prm),
+            (&path(&pg_name), &pg),
+            precision,
+        )
+    }
+
+    /// Builds an agent from file contents (the browser fetches them); each pair is
+    /// (name for errors, bytes).
+    pub fn from_bytes(
+        config: (&str, &[u8]),
+        tokenizer: (&str, &[u8]),
+        prm: (&str, &[u8]),
+        pgvla: (&str, &[u8]),
+        precision: Precision,
+    ) -> Result<Agent> {
+        let cfg: ModelConfig = serde_json::from_slice(config.1).map_err(|e| RuntimeError::File {
+            path: config.0.to_string(),
+            message: format!("invalid model config: {e}"),
+        })?;
+        cfg.validate()?;
+        let tok = Tokenizer::from_bytes(tokenizer.0, tokenizer.1)?;
+        let upcast = precision == Precision::Int8;
+        let prm_store = io::deserialize(prm.0, prm.1, upcast)?;
+        let pg_store = io::deserialize(pgvla.0, pgvla.1, upcast)?;
+        let prm = Vlm::load(&cfg.prm, &Loader::new(&prm_store), cfg.max_sequence(&cfg.prm))?;
+        let pgvla = Vlm::load(&cfg.pgvla, &Loader::new(&pg_store), cfg.max_sequence(&cfg.pgvla))?;
+        Agent::new(cfg, tok, prm, pgvla, precision)
+    }
+
+    /// An agent from models already built (the trainer's).
+    pub fn new(config: ModelConfig, tokenizer: Tokenizer, prm: Vlm, pgvla: Vlm, precision: Precision) -> Result<Agent> {
+        let (a, b) = (config.prm.llm.vocab_size, config.pgvla.llm.vocab_size);
+        let t = tokenizer.vocab_size();
+        if a != b {
+            return Err(RuntimeError::TokenizerMismatch(format!(
+                "the PRM has a vocabulary of {a} tokens, the PG-VLA of {b}"
+            )));
+        }
+        if t > a {
+            return Err(RuntimeError::TokenizerMismatch(format!(
+                "tokenizer.json has {t} tokens but the models' vocabulary is {a}"
+            )));
+        }
+        Ok(Agent {
+            config,
+            tokenizer,
+            prm,
+            pgvla,
+            precision,
+            options: AgentOptions::default(),
+        })
+    }
+
+    /// Starts an episode. Errors on an empty or over-long instruction.
+    pub fn start(&self, instruction: &str) -> Result<Episode<'_>> {
+        if instruction.trim().is_empty() {
+            return Err(RuntimeError::Instruction("empty instruction".into()));
+        }
+        let ids = self.tokenizer.encode(instruction)?;
+        if ids.len() > self.config.max_instruction_tokens {
+            return Err(RuntimeError::Instruction(format!(
+                "{} tokens is longer than the {} this model accepts",
+                ids.len(),
+                self.config.max_instruction_tokens
+            )));
+        }
+        if !(1..=self.config.chunk).contains(&self.options.executed) {
+            return Err(RuntimeError::Invalid(format!(
+                "executed actions per call must be 1..={}, got {}",
+                self.config.chunk, self.options.executed
+            )));
+        }
+        let mut prefix = vec![self.tokenizer.special.bos];
+        prefix.extend_from_slice(&ids);
+        Ok(Episode {
+            agent: self,
+            prm: ModuleState::new(&self.prm, &prefix, self.config.max_sequence(&self.config.prm))?,
+            pgvla: ModuleState::new(&self.pgvla, &prefix, self.config.max_sequence(&self.config.pgvla))?,
+            instruction: ids,
+            pixels: Vec::new(),
+            steps: 0,
+        })
+    }
+
+    /// Frame size the models expect (square).
+    pub fn image_size(&self) -> usize {
+        self.config.prm.vision.image_size
+    }
+}
+
+/// One model's per-episode state: its KV cache (prefix, then the frames of the window) and
+/// its frame-embedding cache.
+#[derive(Debug)]
+struct ModuleState {
+    cache: KvCache,
+    frames: FrameCache,
+    prefix: Vec<u32>,
+    /// Cache length after the prefix.
+    prefix_len: usize,
+    /// Frames now in the cache, in order.
+    in_cache: Vec<Option<usize>>,
+}
+
+impl ModuleState {
+    fn new(vlm: &Vlm, prefix: &[u32], capacity: usize) -> Result<ModuleState> {
+        Ok(ModuleState {
+            cache: KvCache::new(&vlm.config().llm, capacity)?,
+            frames: FrameCache::default(),
+            prefix: prefix.to_vec(),
+            prefix_len: 0,
+            in_cache: Vec::new(),
+        })
+    }
+
+    /// Brings the cache to prefix + `history` frames; returns the frame checkpoint. Only what
+    /// is new is prefilled: the prefix once, then appended frames; a window shift re-prefills
+    /// the kept frames from the frame cache.
+    fn sync(&mut self, vlm: &Vlm, history: &[Option<usize>], image: u32, black: &Tensor, reuse: bool) -> Result<usize> {
+        if !reuse || self.prefix_len == 0 {
+            self.cache.truncate(0);
+            vlm.forward(&[Piece::Tokens(&self.prefix)], Some(&mut self.cache), Mode::Infer)?;
+            self.prefix_len = self.cache.len();
+            self.in_cache.clear();
+        }
+        let keep = if reuse && history.starts_with(&self.in_cache) {
+            self.in_cache.len()
+        } else if reuse && self.in_cache.len() <= history.len() && history[..self.in_cache.len()] == self.in_cache[..] {
+            self.in_cache.len()
+        } else {
+            0
+        };
+        if keep == 0 {
+            self.cache.truncate(self.prefix_len);
+            self.in_cache.clear();
+        }
+        let new = &history[keep..];
+        if !new.is_empty() {
+            let marker = [image];
+            let mut pieces = Vec::with_capacity(new.len() * 2);
+            for f in new {
+                let t = match f {
+                    Some(i) => self.frames.get(*i).ok_or_else(|| RuntimeError::Invalid(format!("frame {i} not encoded")))?,
+                    None => black,
+                };
+                pieces.push(Piece::Tokens(&marker));
+                pieces.push(Piece::Frame(t));
+            }
+            vlm.forward(&pieces, Some(&mut self.cache), Mode::Infer)?;
+            self.in_cache.extend_from_slice(new);
+        }
+        Ok(self.cache.len())
+    }
+}
+
+/// One episode in progress.
+#[derive(Debug)]
+pub struct Episode<'a> {
+    agent: &'a Agent,
+    prm: ModuleState,
+    pgvla: ModuleState,
+    instruction: Vec<u32>,
+    /// Preprocessed frames, kept for the sampled mode (which re-encodes every call).
+    pixels: Vec<Tensor>,
+    steps: usize,
+}
+
+/// `[1, 3, size, size]` in [-1, 1] from RGB bytes (bilinear resize when sizes differ).
+pub fn preprocess(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Tensor> {
+    if width == 0 || height == 0 || width > 8192 || height > 8192 {
+        return Err(RuntimeError::Frame(format!("{width}x{height} is not a usable frame size")));
+    }
+    if rgb.len() != width * height * 3 {
+        return Err(RuntimeError::Frame(format!(
+            "{width}x{height} RGB needs {} bytes, got {}",
+            width * height * 3,
+            rgb.len()
+        )));
+    }
+    let mut out = vec![0f32; 3 * size * size];
+    for y in 0..size {
+        let fy = ((y as f32 + 0.5) * height as f32 / size as f32 - 0.5).clamp(0.0, (height - 1) as f32);
+        let (y0, ty) = (fy.floor() as usize, fy.fract());
+        let y1 = (y0 + 1).min(height - 1);
+        for x in 0..size {
+            let fx = ((x as f32 + 0.5) * width as f32 / size as f32 - 0.5).clamp(0.0, (width - 1) as f32);
+            let (x0, tx) = (fx.floor() as usize, fx.fract());
+            let x1 = (x0 + 1).min(width - 1);
+            for c in 0..3 {
+                let p = |xx: usize, yy: usize| rgb[(yy * width + xx) * 3 + c] as f32;
+                let v = p(x0, y0) * (1.0 - tx) * (1.0 - ty)
+                    + p(x1, y0) * tx * (1.0 - ty)
+                    + p(x0, y1) * (1.0 - tx) * ty
+                    + p(x1, y1) * tx * ty;
+                out[c * size * size + y * size + x] = v / 127.5 - 1.0;
+            }
+        }
+    }
+    Ok(Tensor::from_vec(out, (1, 3, size, size), &Device::Cpu)?)
+}
+
+impl Episode<'_> {
+    /// Decision points so far.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// KV-cache bytes held by this episode (both models).
+    pub fn cache_bytes(&self) -> usize {
+        self.prm.cache.bytes() + self.pgvla.cache.bytes()
+    }
+
+    /// One decision: the next actions for this frame (RGB, `height x width x 3`).
+    pub fn step(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<StepOutput> {
+        let agent = self.agent;
+        let cfg = &agent.config;
+        let opts = &agent.options;
+        let sp = &agent.tokenizer.special;
+        let t0 = Instant::now();
+        let size = agent.image_size();
+        let pixels = preprocess(rgb, width, height, size)?;
+        let n = self.steps + 1;
+        let history = history_frames(cfg.history, n, cfg.window);
+        // Vision: each frame through each ViT once, unless caching is off or the mode
+        // recomputes everything (NaVILA-style sampling).
+        let reuse = opts.cache && cfg.history == HistoryMode::Streaming;
+        let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
+        let (black_prm, black_pg);
+        if reuse {
+            self.prm.frames.push(agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
+            self.pgvla.frames.push(agent.pgvla.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
+            black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
+            black_pg = black_prm.clone();
+        } else {
+            self.pixels.push(pixels);
+            // Re-encode the frames this call sees.
+            self.prm.frames = FrameCache::default();
+            self.pgvla.frames = FrameCache::default();
+            let mut needed = vec![false; n];
+            for i in history.iter().flatten() {
+                needed[*i] = true;
+            }
+            for (i, px) in self.pixels.iter().enumerate() {
+                let (a, b) = if needed[i] {
+                    (agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?, agent.pgvla.encode_frames(px, Mode::Infer)?.squeeze(0)?)
+                } else {
+                    let z = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
+                    (z.clone(), z)
+                };
+                self.prm.frames.push(a);
+                self.pgvla.frames.push(b);
+            }
+            black_prm = agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+            black_pg = agent.pgvla.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+        }
+        let t_vision = t0.elapsed();
+
+        // PRM: progress text.
+        let ck = self.prm.sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
+        let max = cfg.max_progress_tokens;
+        let progress = if opts.speculative {
+            speculative_progress(&agent.prm, &mut self.prm.cache, sp.progress, &self.instruction, sp.eos, max)?
+        } else {
+            greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
+        };
+        self.prm.cache.truncate(ck);
+        let t_prm = t0.elapsed();
+
+        // PG-VLA: K actions conditioned on the progress.
+        let ck = self.pgvla.sync(&agent.pgvla, &history, sp.image, &black_pg, reuse)?;
+        let mut prompt = Vec::with_capacity(progress.len() + 2);
+        if cfg.use_progress {
+            prompt.push(sp.progress);
+            prompt.extend_from_slice(&progress);
+        }
+        prompt.push(sp.actions);
+        let chunk = decode_actions(&agent.pgvla, &mut self.pgvla.cache, &prompt, &sp.action, cfg.chunk, None)?;
+        self.pgvla.cache.truncate(ck);
+        let t_all = t0.elapsed();
+
+        self.steps += 1;
+        let chosen: Vec<ChosenAction> = chunk.iter().map(named).collect();
+        let mut actions: Vec<ChosenAction> = chosen.iter().take(opts.executed).cloned().collect();
+        // Nothing after a stop is executed.
+        if let Some(p) = actions.iter().position(|a| a.name == "stop") {
+            actions.truncate(p + 1);
+        }
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        Ok(StepOutput {
+            actions,
+            chunk: chosen,
+            progress: Progress {
+                text: agent.tokenizer.decode(&progress)?,
+                tokens: progress.len(),
+            },
+            timings: Timings {
+                vision_ms: ms(t_vision),
+                prm_ms: ms(t_prm - t_vision),
+                pgvla_ms: ms(t_all - t_prm),
+                total_ms: ms(t_all),
+            },
+        })
+    }
+}
+
+fn named(a: &DecodedAction) -> ChosenAction {
+    ChosenAction {
+        index: a.index,
+        name: ACTION_NAMES[a.index].to_string(),
+        prob: a.prob,
+    }
+}

@@ -1,0 +1,121 @@
+//! Per-episode caches: a KV cache per model with checkpoint and truncate (K/V live in
+//! preallocated buffers; truncating only moves the length, appending writes in place), and
+//! the frame-embedding cache (each frame goes through each model's ViT once).
+
+use crate::config::DecoderConfig;
+use candle_core::{DType, Device, Result, Tensor};
+
+#[derive(Debug)]
+pub struct KvCache {
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    len: usize,
+    cap: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl KvCache {
+    pub fn new(cfg: &DecoderConfig, capacity: usize) -> Result<KvCache> {
+        let kv_heads = cfg.num_key_value_heads;
+        let head_dim = cfg.hidden_size / cfg.num_attention_heads;
+        let cap = capacity.max(1);
+        let alloc = || Tensor::zeros((1, kv_heads, cap, head_dim), DType::F32, &Device::Cpu);
+        let mut k = Vec::with_capacity(cfg.num_hidden_layers);
+        let mut v = Vec::with_capacity(cfg.num_hidden_layers);
+        for _ in 0..cfg.num_hidden_layers {
+            k.push(alloc()?);
+            v.push(alloc()?);
+        }
+        Ok(KvCache {
+            k,
+            v,
+            len: 0,
+            cap,
+            kv_heads,
+            head_dim,
+        })
+    }
+
+    /// Tokens cached.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// A point to come back to with [`KvCache::truncate`].
+    pub fn checkpoint(&self) -> usize {
+        self.len
+    }
+
+    /// Forgets everything after `len` tokens.
+    pub fn truncate(&mut self, len: usize) {
+        self.len = self.len.min(len);
+    }
+
+    /// Bytes held by the buffers.
+    pub fn bytes(&self) -> usize {
+        2 * self.k.len() * self.kv_heads * self.cap * self.head_dim * 4
+    }
+
+    /// Writes layer `layer`'s new K/V (`[1, kv_heads, t, head_dim]`) after the cached tokens
+    /// and returns views of everything cached for that layer, new tokens included.
+    pub(crate) fn append(&mut self, layer: usize, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor)> {
+        let t = k.dim(2)?;
+        if self.len + t > self.cap {
+            self.grow((self.len + t).max(self.cap * 2))?;
+        }
+        self.k[layer].slice_set(&k.contiguous()?, 2, self.len)?;
+        self.v[layer].slice_set(&v.contiguous()?, 2, self.len)?;
+        Ok((
+            self.k[layer].narrow(2, 0, self.len + t)?,
+            self.v[layer].narrow(2, 0, self.len + t)?,
+        ))
+    }
+
+    /// Commits `t` appended tokens (after every layer has appended them).
+    pub(crate) fn advance(&mut self, t: usize) {
+        self.len += t;
+    }
+
+    fn grow(&mut self, cap: usize) -> Result<()> {
+        for bufs in [&mut self.k, &mut self.v] {
+            for b in bufs.iter_mut() {
+                let nb = Tensor::zeros((1, self.kv_heads, cap, self.head_dim), DType::F32, &Device::Cpu)?;
+                if self.len > 0 {
+                    nb.slice_set(&b.narrow(2, 0, self.len)?.contiguous()?, 2, 0)?;
+                }
+                *b = nb;
+            }
+        }
+        self.cap = cap;
+        Ok(())
+    }
+}
+
+/// Image tokens of the frames of one episode, for one model, by frame number.
+#[derive(Debug, Default)]
+pub struct FrameCache {
+    frames: Vec<Tensor>,
+}
+
+impl FrameCache {
+    pub fn push(&mut self, tokens: Tensor) {
+        self.frames.push(tokens);
+    }
+
+    pub fn get(&self, i: usize) -> Option<&Tensor> {
+        self.frames.get(i)
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+}

@@ -1,0 +1,322 @@
+//! Model configurations (serde) and the presets. The LLM part reads an HF Qwen2/Llama
+//! `config.json`; the vision part an HF SigLIP vision `config.json`.
+
+use crate::error::{Result, RuntimeError};
+use serde::{Deserialize, Serialize};
+
+/// SigLIP-style vision transformer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VitConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub patch_size: usize,
+    pub image_size: usize,
+    #[serde(default = "default_ln_eps")]
+    pub layer_norm_eps: f64,
+    /// Which layer's output feeds the projector, counted like HF `hidden_states`
+    /// (-1: the last layer, -2: the one before it, as NVILA). Layers after it are not run.
+    #[serde(default = "default_select_layer")]
+    pub select_layer: i32,
+}
+
+fn default_ln_eps() -> f64 {
+    1e-6
+}
+fn default_select_layer() -> i32 {
+    -2
+}
+fn default_rms_eps() -> f64 {
+    1e-6
+}
+fn default_rope_theta() -> f64 {
+    10_000.0
+}
+fn default_true() -> bool {
+    true
+}
+fn default_max_pos() -> usize {
+    4096
+}
+
+/// Qwen2-style decoder (reads HF Qwen2 and Llama `config.json` files).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecoderConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    pub vocab_size: usize,
+    #[serde(default = "default_rms_eps")]
+    pub rms_norm_eps: f64,
+    #[serde(default = "default_rope_theta")]
+    pub rope_theta: f64,
+    #[serde(default = "default_max_pos")]
+    pub max_position_embeddings: usize,
+    #[serde(default = "default_true")]
+    pub tie_word_embeddings: bool,
+    /// q/k/v biases: Qwen2 always has them (its config has no such field); Llama reads
+    /// `attention_bias`.
+    #[serde(default = "default_true", alias = "attention_bias")]
+    pub qkv_bias: bool,
+}
+
+/// One NVILA-style module (the PRM or the PG-VLA): ViT, 2x2 projector, decoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VlmConfig {
+    pub vision: VitConfig,
+    pub llm: DecoderConfig,
+}
+
+impl VlmConfig {
+    /// Image tokens per frame after the 2x2 merge.
+    pub fn tokens_per_frame(&self) -> usize {
+        let g = self.vision.image_size / self.vision.patch_size;
+        g.div_ceil(2) * g.div_ceil(2)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &str, message: String| {
+            Err(RuntimeError::Config {
+                field: field.to_string(),
+                message,
+            })
+        };
+        let v = &self.vision;
+        let l = &self.llm;
+        if v.hidden_size == 0 || v.hidden_size % v.num_attention_heads.max(1) != 0 {
+            return bad(
+                "vision.hidden_size",
+                format!("{} is not divisible by {} heads", v.hidden_size, v.num_attention_heads),
+            );
+        }
+        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+            return bad(
+                "vision.image_size",
+                format!("{} is not a multiple of patch_size {}", v.image_size, v.patch_size),
+            );
+        }
+        let layers = v.num_hidden_layers as i32;
+        if v.select_layer == 0 || v.select_layer < -layers || v.select_layer > layers {
+            return bad(
+                "vision.select_layer",
+                format!("{} is outside -{layers}..={layers} (0 is not allowed)", v.select_layer),
+            );
+        }
+        if l.num_attention_heads == 0 || l.hidden_size % l.num_attention_heads != 0 {
+            return bad(
+                "llm.hidden_size",
+                format!("{} is not divisible by {} heads", l.hidden_size, l.num_attention_heads),
+            );
+        }
+        if l.num_key_value_heads == 0 || l.num_attention_heads % l.num_key_value_heads != 0 {
+            return bad(
+                "llm.num_key_value_heads",
+                format!("{} does not divide {} heads", l.num_key_value_heads, l.num_attention_heads),
+            );
+        }
+        if (l.hidden_size / l.num_attention_heads) % 2 != 0 {
+            return bad("llm.hidden_size", "head dimension must be even for RoPE".into());
+        }
+        if l.vocab_size == 0 {
+            return bad("llm.vocab_size", "must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// Vision layers actually run (those up to `select_layer`).
+    pub fn vision_layers_used(&self) -> usize {
+        let n = self.vision.num_hidden_layers as i32;
+        if self.vision.select_layer < 0 {
+            (n + 1 + self.vision.select_layer) as usize
+        } else {
+            self.vision.select_layer as usize
+        }
+    }
+}
+
+/// How the history of frames is kept (METHOD.md, "History").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HistoryMode {
+    /// pthink's default: the frames of the decision points, appended, at most `window`.
+    Streaming,
+    /// NaVILA's: 7 past frames sampled uniformly plus the current one, recomputed every call.
+    Sampled,
+}
+
+/// Agent-level settings, stored in the model directory's `config.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub preset: String,
+    pub prm: VlmConfig,
+    pub pgvla: VlmConfig,
+    /// Actions predicted per call (K).
+    #[serde(default = "default_k")]
+    pub chunk: usize,
+    /// History window in frames (W).
+    #[serde(default = "default_window")]
+    pub window: usize,
+    #[serde(default = "default_mode")]
+    pub history: HistoryMode,
+    /// Longest progress text the PRM may generate, tokens.
+    #[serde(default = "default_max_progress")]
+    pub max_progress_tokens: usize,
+    /// Longest instruction accepted, tokens.
+    #[serde(default = "default_max_instruction")]
+    pub max_instruction_tokens: usize,
+    /// Whether the PG-VLA prompt carries progress (false for the `no-progress` variant).
+    #[serde(default = "default_true")]
+    pub use_progress: bool,
+}
+
+fn default_k() -> usize {
+    3
+}
+fn default_window() -> usize {
+    8
+}
+fn default_mode() -> HistoryMode {
+    HistoryMode::Streaming
+}
+fn default_max_progress() -> usize {
+    96
+}
+fn default_max_instruction() -> usize {
+    192
+}
+
+impl ModelConfig {
+    pub fn validate(&self) -> Result<()> {
+        self.prm.validate()?;
+        self.pgvla.validate()?;
+        if self.chunk == 0 || self.chunk > 8 {
+            return Err(RuntimeError::Config {
+                field: "chunk".into(),
+                message: format!("{} actions per call is outside 1..=8", self.chunk),
+            });
+        }
+        if self.window < 2 {
+            return Err(RuntimeError::Config {
+                field: "window".into(),
+                message: format!("window {} must be at least 2 frames", self.window),
+            });
+        }
+        if self.prm.vision.image_size != self.pgvla.vision.image_size {
+            return Err(RuntimeError::Config {
+                field: "pgvla.vision.image_size".into(),
+                message: "the PRM and the PG-VLA must see frames of the same size".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// The longest sequence a step can build, tokens.
+    pub fn max_sequence(&self, m: &VlmConfig) -> usize {
+        8 + self.max_instruction_tokens
+            + self.window * (m.tokens_per_frame() + 1)
+            + self.max_progress_tokens
+            + self.chunk
+            + 4
+    }
+}
+
+/// Presets. `vocab_size` is set from the tokenizer at `pthink init`.
+pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
+    let vlm = match name {
+        // Tests: well under 1M parameters per module.
+        "tiny" => VlmConfig {
+            vision: VitConfig {
+                hidden_size: 32,
+                intermediate_size: 64,
+                num_hidden_layers: 2,
+                num_attention_heads: 2,
+                patch_size: 8,
+                image_size: 32,
+                layer_norm_eps: 1e-6,
+                select_layer: -1,
+            },
+            llm: DecoderConfig {
+                hidden_size: 64,
+                intermediate_size: 128,
+                num_hidden_layers: 2,
+                num_attention_heads: 4,
+                num_key_value_heads: 2,
+                vocab_size,
+                rms_norm_eps: 1e-6,
+                rope_theta: 10_000.0,
+                max_position_embeddings: 2048,
+                tie_word_embeddings: true,
+                qkv_bias: true,
+            },
+        },
+        // Our trainable default, sized from the measured 2-core training throughput
+        // (d=128/4 layers: ~3,000 tokens/s forward+backward): 64x64 frames, 16 tokens a frame,
+        // ~200-token samples.
+        "small" => VlmConfig {
+            vision: VitConfig {
+                hidden_size: 96,
+                intermediate_size: 384,
+                num_hidden_layers: 4,
+                num_attention_heads: 4,
+                patch_size: 8,
+                image_size: 64,
+                layer_norm_eps: 1e-6,
+                select_layer: -2,
+            },
+            llm: DecoderConfig {
+                hidden_size: 128,
+                intermediate_size: 384,
+                num_hidden_layers: 4,
+                num_attention_heads: 4,
+                num_key_value_heads: 2,
+                vocab_size,
+                rms_norm_eps: 1e-6,
+                rope_theta: 10_000.0,
+                max_position_embeddings: 2048,
+                tie_word_embeddings: true,
+                qkv_bias: true,
+            },
+        },
+        // NVILA-2B: SigLIP-so400m at 448 px and Qwen2-1.5B.
+        "nvila-2b" => VlmConfig {
+            vision: VitConfig {
+                hidden_size: 1152,
+                intermediate_size: 4304,
+                num_hidden_layers: 27,
+                num_attention_heads: 16,
+                patch_size: 14,
+                image_size: 448,
+                layer_norm_eps: 1e-6,
+                select_layer: -2,
+            },
+            llm: DecoderConfig {
+                hidden_size: 1536,
+                intermediate_size: 8960,
+                num_hidden_layers: 28,
+                num_attention_heads: 12,
+                num_key_value_heads: 2,
+                vocab_size: vocab_size.max(151_936),
+                rms_norm_eps: 1e-6,
+                rope_theta: 1_000_000.0,
+                max_position_embeddings: 32_768,
+                tie_word_embeddings: true,
+                qkv_bias: true,
+            },
+        },
+        other => return Err(RuntimeError::UnknownPreset(other.to_string())),
+    };
+    Ok(ModelConfig {
+        preset: name.to_string(),
+        prm: vlm.clone(),
+        pgvla: vlm,
+        chunk: 3,
+        window: 8,
+        history: HistoryMode::Streaming,
+        max_progress_tokens: 96,
+        max_instruction_tokens: 192,
+        use_progress: true,
+    })
+}

@@ -1,0 +1,210 @@
+//! Decoding: greedy; seeded temperature / top-p sampling that returns log-probs (GRPO needs
+//! sequence log-probs); speculative prefix decoding for the PRM (the instruction is the draft,
+//! verified in one forward pass, output identical to greedy); constrained action decoding for
+//! the PG-VLA (exactly K tokens from the 10 actions).
+
+use crate::cache::KvCache;
+use crate::model::{Mode, Piece, Vlm};
+use candle_core::{Result, Tensor, D};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Seeded temperature / nucleus sampling.
+#[derive(Clone, Debug)]
+pub struct Sampler {
+    pub temperature: f32,
+    pub top_p: f32,
+    rng: ChaCha8Rng,
+}
+
+impl Sampler {
+    pub fn new(seed: u64, temperature: f32, top_p: f32) -> Sampler {
+        Sampler {
+            temperature: temperature.max(1e-4),
+            top_p: top_p.clamp(1e-4, 1.0),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Draws an index from `logits`; returns it with its log-probability under the
+    /// temperature-scaled distribution (before the top-p cut, which only restricts the draw).
+    pub fn sample(&mut self, logits: &[f32]) -> (usize, f32) {
+        let lp = log_softmax(logits, self.temperature);
+        let mut order: Vec<usize> = (0..lp.len()).collect();
+        order.sort_by(|&a, &b| lp[b].total_cmp(&lp[a]).then(a.cmp(&b)));
+        let mut kept = Vec::new();
+        let mut mass = 0.0f32;
+        for &i in &order {
+            kept.push(i);
+            mass += lp[i].exp();
+            if mass >= self.top_p {
+                break;
+            }
+        }
+        let total: f32 = kept.iter().map(|&i| lp[i].exp()).sum();
+        let mut u = self.rng.random_range(0.0..total.max(f32::MIN_POSITIVE));
+        for &i in &kept {
+            u -= lp[i].exp();
+            if u <= 0.0 {
+                return (i, lp[i]);
+            }
+        }
+        let last = *kept.last().unwrap_or(&0);
+        (last, lp[last])
+    }
+}
+
+/// log softmax(logits / t).
+pub fn log_softmax(logits: &[f32], t: f32) -> Vec<f32> {
+    let m = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b / t));
+    let z: f32 = logits.iter().map(|&l| (l / t - m).exp()).sum::<f32>().ln() + m;
+    logits.iter().map(|&l| l / t - z).collect()
+}
+
+/// Index of the largest value (the first on ties).
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn last_logits(vlm: &Vlm, hidden: &Tensor) -> Result<Vec<f32>> {
+    let t = hidden.dim(1)?;
+    vlm.logits(&hidden.narrow(1, t - 1, 1)?)?.flatten_all()?.to_vec1()
+}
+
+/// Progress text from the PRM, greedy: feeds `marker`, then decodes until `eos` or `max`
+/// tokens. The cache is left after the generated tokens (the caller rolls it back).
+pub fn greedy_progress(vlm: &Vlm, cache: &mut KvCache, marker: u32, eos: u32, max: usize) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    let h = vlm.forward(&[Piece::Tokens(&[marker])], Some(cache), Mode::Infer)?;
+    let mut logits = last_logits(vlm, &h)?;
+    loop {
+        let tok = argmax(&logits) as u32;
+        if tok == eos || out.len() >= max {
+            return Ok(out);
+        }
+        out.push(tok);
+        let h = vlm.forward(&[Piece::Tokens(&[tok])], Some(cache), Mode::Infer)?;
+        logits = last_logits(vlm, &h)?;
+    }
+}
+
+/// Speculative prefix decoding: the progress is (almost always) a prefix of the instruction,
+/// so the instruction's tokens are the draft. One forward pass over marker + draft yields the
+/// greedy prediction after every draft prefix; the longest agreeing prefix is accepted, and
+/// decoding continues greedily after the first disagreement. Identical to
+/// [`greedy_progress`] by construction.
+pub fn speculative_progress(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    draft: &[u32],
+    eos: u32,
+    max: usize,
+) -> Result<Vec<u32>> {
+    let base = cache.len();
+    let draft = &draft[..draft.len().min(max)];
+    let mut input = Vec::with_capacity(draft.len() + 1);
+    input.push(marker);
+    input.extend_from_slice(draft);
+    let h = vlm.forward(&[Piece::Tokens(&input)], Some(cache), Mode::Infer)?;
+    let logits = vlm.logits(&h)?.squeeze(0)?; // [1 + L, vocab]
+    let preds: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+    let mut out = Vec::new();
+    for (i, &g) in preds.iter().enumerate() {
+        if g == eos || out.len() >= max {
+            return Ok(out);
+        }
+        out.push(g);
+        if i < draft.len() && g == draft[i] {
+            continue;
+        }
+        // Disagreement (or the draft ran out): keep the cache up to what was verified, then
+        // continue greedily from the accepted token.
+        cache.truncate(base + 1 + i);
+        let mut tok = g;
+        loop {
+            let h = vlm.forward(&[Piece::Tokens(&[tok])], Some(cache), Mode::Infer)?;
+            let next = argmax(&last_logits(vlm, &h)?) as u32;
+            if next == eos || out.len() >= max {
+                return Ok(out);
+            }
+            out.push(next);
+            tok = next;
+        }
+    }
+    Ok(out)
+}
+
+/// Sampled progress text with per-token log-probs (for PPCF's hypotheses).
+pub fn sample_progress(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    eos: u32,
+    max: usize,
+    sampler: &mut Sampler,
+) -> Result<(Vec<u32>, Vec<f32>, bool)> {
+    let (mut out, mut lps) = (Vec::new(), Vec::new());
+    let h = vlm.forward(&[Piece::Tokens(&[marker])], Some(cache), Mode::Infer)?;
+    let mut logits = last_logits(vlm, &h)?;
+    loop {
+        let (tok, lp) = sampler.sample(&logits);
+        lps.push(lp);
+        if tok as u32 == eos {
+            return Ok((out, lps, true));
+        }
+        if out.len() >= max {
+            lps.pop();
+            return Ok((out, lps, false));
+        }
+        out.push(tok as u32);
+        let h = vlm.forward(&[Piece::Tokens(&[tok as u32])], Some(cache), Mode::Infer)?;
+        logits = last_logits(vlm, &h)?;
+    }
+}
+
+/// One decoded action: its index in the 10 actions and its probability among them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DecodedAction {
+    pub index: usize,
+    pub prob: f32,
+}
+
+/// Constrained action decoding: feeds `prompt` (ending with the actions marker), then picks
+/// exactly `k` tokens among `actions`, each fed back through the cache for the next. The
+/// grammar cannot produce anything but a valid chunk.
+pub fn decode_actions(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    prompt: &[u32],
+    actions: &[u32; 10],
+    k: usize,
+    mut sampler: Option<&mut Sampler>,
+) -> Result<Vec<DecodedAction>> {
+    let mut out = Vec::with_capacity(k);
+    let h = vlm.forward(&[Piece::Tokens(prompt)], Some(cache), Mode::Infer)?;
+    let mut logits = last_logits(vlm, &h)?;
+    for j in 0..k {
+        let restricted: Vec<f32> = actions.iter().map(|&a| logits[a as usize]).collect();
+        let lp = log_softmax(&restricted, 1.0);
+        let index = match sampler.as_deref_mut() {
+            Some(s) => s.sample(&restricted).0,
+            None => argmax(&restricted),
+        };
+        out.push(DecodedAction {
+            index,
+            prob: lp[index].exp(),
+        });
+        if j + 1 < k {
+            let h = vlm.forward(&[Piece::Tokens(&[actions[index]])], Some(cache), Mode::Infer)?;
+            logits = last_logits(vlm, &h)?;
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,197 @@
+//! Qwen2-style decoder: RMSNorm, grouped-query attention with RoPE (optional q/k/v bias),
+//! SwiGLU MLP, tied embeddings. It takes input embeddings (text and image tokens interleaved)
+//! and returns hidden states at every position; `logits` maps any of them to the vocabulary.
+
+use super::layers::{softmax, Linear, Mode, RmsNorm, Weight};
+use crate::cache::KvCache;
+use crate::config::DecoderConfig;
+use crate::weights::{Embedding, Loader};
+use candle_core::{DType, Device, Result, Tensor};
+
+#[derive(Clone, Debug)]
+struct Layer {
+    ln1: RmsNorm,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    ln2: RmsNorm,
+    gate: Linear,
+    up: Linear,
+    down: Linear,
+}
+
+#[derive(Clone, Debug)]
+pub struct Decoder {
+    cfg: DecoderConfig,
+    embed: Embedding,
+    layers: Vec<Layer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    cos: Tensor,
+    sin: Tensor,
+}
+
+impl Decoder {
+    pub fn load(cfg: &DecoderConfig, lw: &Loader, max_positions: usize) -> crate::Result<Decoder> {
+        let (h, eps) = (cfg.hidden_size, cfg.rms_norm_eps);
+        let hd = h / cfg.num_attention_heads;
+        let kv = cfg.num_key_value_heads * hd;
+        let m = lw.push("model");
+        let embed = m.embedding("embed_tokens.weight", cfg.vocab_size, h)?;
+        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
+        for i in 0..cfg.num_hidden_layers {
+            let l = m.push(&format!("layers.{i}"));
+            layers.push(Layer {
+                ln1: RmsNorm::load(&l, "input_layernorm", h, eps)?,
+                q: Linear::load(&l, "self_attn.q_proj", h, h, cfg.qkv_bias)?,
+                k: Linear::load(&l, "self_attn.k_proj", kv, h, cfg.qkv_bias)?,
+                v: Linear::load(&l, "self_attn.v_proj", kv, h, cfg.qkv_bias)?,
+                o: Linear::load(&l, "self_attn.o_proj", h, h, false)?,
+                ln2: RmsNorm::load(&l, "post_attention_layernorm", h, eps)?,
+                gate: Linear::load(&l, "mlp.gate_proj", cfg.intermediate_size, h, false)?,
+                up: Linear::load(&l, "mlp.up_proj", cfg.intermediate_size, h, false)?,
+                down: Linear::load(&l, "mlp.down_proj", h, cfg.intermediate_size, false)?,
+            });
+        }
+        let norm = RmsNorm::load(&m, "norm", h, eps)?;
+        let lm_head = if cfg.tie_word_embeddings {
+            Linear::from_weight(embed.as_weight(), None)
+        } else {
+            Linear::load(lw, "lm_head", cfg.vocab_size, h, false)?
+        };
+        let positions = max_positions.min(cfg.max_position_embeddings).max(16);
+        let (cos, sin) = rope_tables(hd, positions, cfg.rope_theta, &Device::Cpu)?;
+        Ok(Decoder {
+            cfg: cfg.clone(),
+            embed,
+            layers,
+            norm,
+            lm_head,
+            cos,
+            sin,
+        })
+    }
+
+    pub fn config(&self) -> &DecoderConfig {
+        &self.cfg
+    }
+
+    /// Token embeddings, `[ids.len(), hidden]` f32.
+    pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        self.embed.lookup(ids)
+    }
+
+    /// Runs `x` (`[1, t, hidden]`) through the layers. With a cache, the new tokens take the
+    /// positions after the cached ones and their K/V are appended; without, positions start
+    /// at 0. Returns the final-norm hidden states `[1, t, hidden]`.
+    pub fn forward(&self, x: &Tensor, mut cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let start = cache.as_ref().map(|c| c.len()).unwrap_or(0);
+        if start + t > self.cos.dim(0)? {
+            candle_core::bail!(
+                "sequence of {} tokens exceeds the {} positions of this model",
+                start + t,
+                self.cos.dim(0)?
+            );
+        }
+        let cos = self.cos.narrow(0, start, t)?;
+        let sin = self.sin.narrow(0, start, t)?;
+        let heads = self.cfg.num_attention_heads;
+        let kvh = self.cfg.num_key_value_heads;
+        let hd = self.cfg.hidden_size / heads;
+        let rep = heads / kvh;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let mask = if t > 1 {
+            Some(causal_mask(t, start, x.device())?)
+        } else {
+            None
+        };
+        let mut x = x.clone();
+        for (li, l) in self.layers.iter().enumerate() {
+            let h = l.ln1.forward(&x, mode)?;
+            let q = l.q.forward(&h)?.reshape((1, t, heads, hd))?.transpose(1, 2)?.contiguous()?;
+            let k = l.k.forward(&h)?.reshape((1, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let v = l.v.forward(&h)?.reshape((1, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let (q, k) = match mode {
+                Mode::Train => (
+                    candle_nn::rotary_emb::rope_slow(&q, &cos, &sin)?,
+                    candle_nn::rotary_emb::rope_slow(&k, &cos, &sin)?,
+                ),
+                Mode::Infer => (
+                    candle_nn::rotary_emb::rope(&q, &cos, &sin)?,
+                    candle_nn::rotary_emb::rope(&k, &cos, &sin)?,
+                ),
+            };
+            let (k, v) = match cache.as_deref_mut() {
+                Some(c) => c.append(li, &k, &v)?,
+                None => (k, v),
+            };
+            let total = k.dim(2)?;
+            // Grouped-query attention without copying K/V: fold the query heads that share a
+            // KV head into the row dimension.
+            let qg = q.reshape((1, kvh, rep * t, hd))?;
+            let scores = (qg.matmul(&k.t()?)? * scale)?;
+            let scores = match &mask {
+                Some(m) => scores
+                    .reshape((1, kvh, rep, t, total))?
+                    .broadcast_add(m)?
+                    .reshape((1, kvh, rep * t, total))?,
+                None => scores,
+            };
+            let att = softmax(&scores, mode)?;
+            let o = att
+                .matmul(&v)?
+                .reshape((1, heads, t, hd))?
+                .transpose(1, 2)?
+                .reshape((1, t, heads * hd))?;
+            x = (x + l.o.forward(&o)?)?;
+            let h = l.ln2.forward(&x, mode)?;
+            let mlp = l
+                .down
+                .forward(&(candle_nn::ops::silu(&l.gate.forward(&h)?)? * l.up.forward(&h)?)?)?;
+            x = (x + mlp)?;
+        }
+        if let Some(c) = cache {
+            c.advance(t);
+        }
+        self.norm.forward(&x, mode)
+    }
+
+    /// Logits over the vocabulary for hidden states `[..., hidden]`.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(hidden)
+    }
+}
+
+/// Additive causal mask `[t, start + t]` for `t` new queries after `start` cached keys.
+fn causal_mask(t: usize, start: usize, dev: &Device) -> Result<Tensor> {
+    let total = start + t;
+    let data: Vec<f32> = (0..t)
+        .flat_map(|i| (0..total).map(move |j| if j <= start + i { 0.0 } else { f32::NEG_INFINITY }))
+        .collect();
+    Tensor::from_vec(data, (t, total), dev)
+}
+
+/// RoPE tables `[positions, head_dim / 2]` (non-interleaved halves, as Qwen2).
+fn rope_tables(hd: usize, positions: usize, theta: f64, dev: &Device) -> Result<(Tensor, Tensor)> {
+    let inv: Vec<f32> = (0..hd / 2)
+        .map(|i| 1.0 / theta.powf(2.0 * i as f64 / hd as f64) as f32)
+        .collect();
+    let inv = Tensor::from_vec(inv, (1, hd / 2), dev)?;
+    let pos = Tensor::arange(0u32, positions as u32, dev)?
+        .to_dtype(DType::F32)?
+        .reshape((positions, 1))?;
+    let freqs = pos.broadcast_mul(&inv)?;
+    Ok((freqs.cos()?, freqs.sin()?))
+}
+
+impl Embedding {
+    fn as_weight(&self) -> Weight {
+        match self {
+            Embedding::Dense(t) => Weight::Dense(t.clone()),
+            Embedding::Q8 { matmul, .. } => Weight::Q8(matmul.clone()),
+        }
+    }
+}
+

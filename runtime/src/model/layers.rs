@@ -1,0 +1,136 @@
+//! Shared layers: a linear layer over f32, f16 or int8 (Q8_0) weights, RMSNorm and LayerNorm
+//! with a differentiable training path and a fused inference path.
+
+use crate::weights::Loader;
+use candle_core::quantized::QMatMul;
+use candle_core::{DType, Module, Result, Tensor, D};
+use std::sync::Arc;
+
+/// Which ops the forward pass uses. Candle's fused ops (softmax_last_dim, rms_norm,
+/// layer_norm, rope) have no backward and silently cut gradients, so training uses the slow,
+/// differentiable ones; tests check that both give the same logits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Train,
+    Infer,
+}
+
+/// A matmul weight, `[out, in]`.
+#[derive(Clone, Debug)]
+pub enum Weight {
+    /// f32 or f16 (f16 multiplies in f16: half the memory, and slower on most CPUs).
+    Dense(Tensor),
+    /// Q8_0 blocks of 32 with f16 scales, multiplied by candle's quantized kernels.
+    Q8(Arc<QMatMul>),
+}
+
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Weight,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn load(lw: &Loader, name: &str, out: usize, inp: usize, bias: bool) -> crate::Result<Linear> {
+        let weight = lw.matmul(&format!("{name}.weight"), out, inp)?;
+        let bias = if bias {
+            Some(lw.dense(&format!("{name}.bias"), &[out])?)
+        } else {
+            None
+        };
+        Ok(Linear { weight, bias })
+    }
+
+    pub fn from_weight(weight: Weight, bias: Option<Tensor>) -> Linear {
+        Linear { weight, bias }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = match &self.weight {
+            Weight::Dense(w) => {
+                let xw = if w.dtype() == x.dtype() {
+                    x.clone()
+                } else {
+                    x.to_dtype(w.dtype())?
+                };
+                let wt = match xw.dims() {
+                    [b1, b2, _, _] => w.broadcast_left((*b1, *b2))?.t()?,
+                    [b, _, _] => w.broadcast_left(*b)?.t()?,
+                    _ => w.t()?,
+                };
+                let y = xw.matmul(&wt)?;
+                if y.dtype() == DType::F32 {
+                    y
+                } else {
+                    y.to_dtype(DType::F32)?
+                }
+            }
+            Weight::Q8(q) => q.forward(x)?,
+        };
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f32,
+}
+
+impl RmsNorm {
+    pub fn load(lw: &Loader, name: &str, dim: usize, eps: f64) -> crate::Result<RmsNorm> {
+        Ok(RmsNorm {
+            weight: lw.dense(&format!("{name}.weight"), &[dim])?,
+            eps: eps as f32,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match mode {
+            Mode::Train => candle_nn::ops::rms_norm_slow(x, &self.weight, self.eps),
+            Mode::Infer => candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub fn load(lw: &Loader, name: &str, dim: usize, eps: f64) -> crate::Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: lw.dense(&format!("{name}.weight"), &[dim])?,
+            bias: lw.dense(&format!("{name}.bias"), &[dim])?,
+            eps: eps as f32,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match mode {
+            Mode::Train => candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps),
+            Mode::Infer => {
+                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
+            }
+        }
+    }
+}
+
+pub fn softmax(x: &Tensor, mode: Mode) -> Result<Tensor> {
+    match mode {
+        Mode::Train => candle_nn::ops::softmax(x, D::Minus1),
+        Mode::Infer => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
+    }
+}
+
+/// GELU with the tanh approximation (SigLIP's `gelu_pytorch_tanh`, NVILA's projector uses
+/// the same approximation here; the difference to erf-GELU is below 1e-3).
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    x.gelu()
+}

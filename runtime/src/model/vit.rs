@@ -1,0 +1,118 @@
+//! SigLIP-style vision transformer: patch embedding (as a matmul over flattened patches, the
+//! same weights as HF's conv), learned position embeddings, pre-LN blocks with a GELU MLP,
+//! and a selectable output layer (NVILA reads hidden_states[-2]; later layers are not run).
+
+use super::layers::{gelu, softmax, LayerNorm, Linear, Mode};
+use crate::config::VitConfig;
+use crate::weights::Loader;
+use candle_core::{Result, Tensor};
+
+#[derive(Clone, Debug)]
+struct Block {
+    ln1: LayerNorm,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+#[derive(Clone, Debug)]
+pub struct Vit {
+    cfg: VitConfig,
+    patch: Linear,
+    pos: Tensor,
+    blocks: Vec<Block>,
+    /// Applied only when the last layer is selected (HF's last_hidden_state).
+    post_ln: Option<LayerNorm>,
+}
+
+impl Vit {
+    pub fn load(cfg: &VitConfig, lw: &Loader) -> crate::Result<Vit> {
+        let (w, eps) = (cfg.hidden_size, cfg.layer_norm_eps);
+        let p = cfg.patch_size;
+        let n_patches = (cfg.image_size / p).pow(2);
+        let emb = lw.push("vision_model.embeddings");
+        let patch = Linear::load(&emb, "patch_embedding", w, 3 * p * p, true)?;
+        let pos = emb.dense("position_embedding.weight", &[n_patches, w])?;
+        let used = used_layers(cfg);
+        let enc = lw.push("vision_model.encoder.layers");
+        let mut blocks = Vec::with_capacity(used);
+        for i in 0..used {
+            let b = enc.push(&i.to_string());
+            blocks.push(Block {
+                ln1: LayerNorm::load(&b, "layer_norm1", w, eps)?,
+                q: Linear::load(&b, "self_attn.q_proj", w, w, true)?,
+                k: Linear::load(&b, "self_attn.k_proj", w, w, true)?,
+                v: Linear::load(&b, "self_attn.v_proj", w, w, true)?,
+                o: Linear::load(&b, "self_attn.out_proj", w, w, true)?,
+                ln2: LayerNorm::load(&b, "layer_norm2", w, eps)?,
+                fc1: Linear::load(&b, "mlp.fc1", cfg.intermediate_size, w, true)?,
+                fc2: Linear::load(&b, "mlp.fc2", w, cfg.intermediate_size, true)?,
+            });
+        }
+        let post_ln = if cfg.select_layer == -1 || cfg.select_layer == cfg.num_hidden_layers as i32 {
+            Some(LayerNorm::load(&lw.push("vision_model"), "post_layernorm", w, eps)?)
+        } else {
+            None
+        };
+        Ok(Vit {
+            cfg: cfg.clone(),
+            patch,
+            pos,
+            blocks,
+            post_ln,
+        })
+    }
+
+    /// `pixels`: `[n, 3, S, S]` normalised to [-1, 1]. Returns `[n, patches, hidden]`.
+    pub fn forward(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
+        let (n, c, s, _) = pixels.dims4()?;
+        let p = self.cfg.patch_size;
+        let g = s / p;
+        // [n, c, g, p, g, p] -> [n, g, g, c, p, p]: the flattening order of a conv weight
+        // [out, c, p, p].
+        let patches = pixels
+            .reshape((n, c, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((n, g * g, c * p * p))?;
+        let mut x = self.patch.forward(&patches)?.broadcast_add(&self.pos)?;
+        let heads = self.cfg.num_attention_heads;
+        let hd = self.cfg.hidden_size / heads;
+        let scale = 1.0 / (hd as f64).sqrt();
+        for b in &self.blocks {
+            let h = b.ln1.forward(&x, mode)?;
+            let t = h.dim(1)?;
+            let split = |y: Tensor| -> Result<Tensor> {
+                y.reshape((n, t, heads, hd))?.transpose(1, 2)?.contiguous()
+            };
+            let q = split(b.q.forward(&h)?)?;
+            let k = split(b.k.forward(&h)?)?;
+            let v = split(b.v.forward(&h)?)?;
+            let att = softmax(&(q.matmul(&k.t()?)? * scale)?, mode)?;
+            let o = att
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((n, t, heads * hd))?;
+            x = (x + b.o.forward(&o)?)?;
+            let h = b.ln2.forward(&x, mode)?;
+            x = (x.clone() + b.fc2.forward(&gelu(&b.fc1.forward(&h)?)?)?)?;
+        }
+        if let Some(ln) = &self.post_ln {
+            x = ln.forward(&x, mode)?;
+        }
+        Ok(x)
+    }
+}
+
+/// Layers run for the configured output layer.
+pub fn used_layers(cfg: &VitConfig) -> usize {
+    let n = cfg.num_hidden_layers as i32;
+    if cfg.select_layer < 0 {
+        (n + 1 + cfg.select_layer) as usize
+    } else {
+        cfg.select_layer as usize
+    }
+}

@@ -1,0 +1,76 @@
+//! One NVILA-style module: frames -> ViT -> projector -> image tokens, interleaved with text
+//! token embeddings, through the decoder.
+
+use super::decoder::Decoder;
+use super::layers::Mode;
+use super::projector::Projector;
+use super::vit::Vit;
+use crate::cache::KvCache;
+use crate::config::VlmConfig;
+use crate::weights::Loader;
+use candle_core::{Result, Tensor};
+
+/// A piece of a prompt: text tokens, or the image tokens of one frame (`[tokens, hidden]`).
+#[derive(Clone, Debug)]
+pub enum Piece<'a> {
+    Tokens(&'a [u32]),
+    Frame(&'a Tensor),
+}
+
+#[derive(Clone, Debug)]
+pub struct Vlm {
+    cfg: VlmConfig,
+    vit: Vit,
+    projector: Projector,
+    llm: Decoder,
+}
+
+impl Vlm {
+    pub fn load(cfg: &VlmConfig, lw: &Loader, max_positions: usize) -> crate::Result<Vlm> {
+        cfg.validate()?;
+        Ok(Vlm {
+            cfg: cfg.clone(),
+            vit: Vit::load(&cfg.vision, &lw.push("vision_tower"))?,
+            projector: Projector::load(&lw.push("mm_projector"), cfg.vision.hidden_size, cfg.llm.hidden_size)?,
+            llm: Decoder::load(&cfg.llm, &lw.push("llm"), max_positions)?,
+        })
+    }
+
+    pub fn config(&self) -> &VlmConfig {
+        &self.cfg
+    }
+
+    pub fn decoder(&self) -> &Decoder {
+        &self.llm
+    }
+
+    /// Image tokens of `n` frames: `pixels` `[n, 3, S, S]` in [-1, 1] -> `[n, tokens, hidden]`.
+    pub fn encode_frames(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
+        let feats = self.vit.forward(pixels, mode)?;
+        self.projector.forward(&feats, mode)
+    }
+
+    /// The embeddings `[1, t, hidden]` of a prompt.
+    pub fn embed(&self, pieces: &[Piece]) -> Result<Tensor> {
+        let mut parts = Vec::with_capacity(pieces.len());
+        for p in pieces {
+            match p {
+                Piece::Tokens(ids) if ids.is_empty() => {}
+                Piece::Tokens(ids) => parts.push(self.llm.embed(ids)?),
+                Piece::Frame(f) => parts.push((*f).clone()),
+            }
+        }
+        Tensor::cat(&parts, 0)?.unsqueeze(0)
+    }
+
+    /// Decoder pass over a prompt; returns hidden states `[1, t, hidden]`.
+    pub fn forward(&self, pieces: &[Piece], cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
+        let x = self.embed(pieces)?;
+        self.llm.forward(&x, cache, mode)
+    }
+
+    /// Logits for hidden states `[..., hidden]`.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.llm.logits(hidden)
+    }
+}

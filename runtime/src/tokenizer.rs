@@ -1,0 +1,206 @@
+//! Tokenizers through the `tokenizers` crate (any `tokenizer.json`: our word-level ones, or
+//! Qwen2's BPE for NVILA checkpoints), with the special tokens pthink needs: images, the 10
+//! actions, the progress and actions markers, and eos.
+
+use crate::error::{Result, RuntimeError};
+use serde_json::json;
+
+/// The 10 actions, in the order of the simulator's action indices.
+pub const ACTION_NAMES: [&str; 10] = [
+    "forward_25",
+    "forward_50",
+    "forward_75",
+    "left_15",
+    "left_30",
+    "left_45",
+    "right_15",
+    "right_30",
+    "right_45",
+    "stop",
+];
+
+/// Special tokens, in id order for the tokenizers pthink builds.
+pub const SPECIAL: [&str; 7] = ["<pad>", "<unk>", "<bos>", "<eos>", "<image>", "<progress>", "<actions>"];
+
+fn action_token(name: &str) -> String {
+    format!("<{name}>")
+}
+
+/// Ids of the special tokens.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Special {
+    pub bos: u32,
+    pub eos: u32,
+    pub image: u32,
+    pub progress: u32,
+    pub actions: u32,
+    /// Action tokens, indexed like [`ACTION_NAMES`].
+    pub action: [u32; 10],
+}
+
+#[derive(Clone)]
+pub struct Tokenizer {
+    inner: tokenizers::Tokenizer,
+    pub special: Special,
+    json: String,
+}
+
+impl std::fmt::Debug for Tokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tokenizer")
+            .field("vocab_size", &self.vocab_size())
+            .field("special", &self.special)
+            .finish()
+    }
+}
+
+/// Splits text the way our word-level tokenizers pre-tokenize it: lower case, whitespace,
+/// each punctuation character on its own.
+pub fn pre_tokenize(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for chunk in text.to_lowercase().split_whitespace() {
+        let mut word = String::new();
+        for c in chunk.chars() {
+            if c.is_ascii_punctuation() || (!c.is_alphanumeric() && !c.is_whitespace()) {
+                if !word.is_empty() {
+                    out.push(std::mem::take(&mut word));
+                }
+                out.push(c.to_string());
+            } else {
+                word.push(c);
+            }
+        }
+        if !word.is_empty() {
+            out.push(word);
+        }
+    }
+    out
+}
+
+impl Tokenizer {
+    /// Parses a `tokenizer.json`; `name` identifies it in errors. The special tokens must be
+    /// present (use [`Tokenizer::with_special_tokens`] to add them to a foreign tokenizer).
+    pub fn from_bytes(name: &str, bytes: &[u8]) -> Result<Tokenizer> {
+        let inner = tokenizers::Tokenizer::from_bytes(bytes)
+            .map_err(|e| RuntimeError::Tokenizer(format!("{name}: {e}")))?;
+        let json = String::from_utf8_lossy(bytes).into_owned();
+        let special = find_special(&inner).map_err(|t| {
+            RuntimeError::Tokenizer(format!("{name}: special token `{t}` is missing"))
+        })?;
+        Ok(Tokenizer {
+            inner,
+            special,
+            json,
+        })
+    }
+
+    /// A foreign tokenizer (e.g. Qwen2's) with pthink's special tokens added where missing.
+    pub fn with_special_tokens(name: &str, bytes: &[u8]) -> Result<Tokenizer> {
+        let mut inner = tokenizers::Tokenizer::from_bytes(bytes)
+            .map_err(|e| RuntimeError::Tokenizer(format!("{name}: {e}")))?;
+        let all: Vec<String> = SPECIAL
+            .iter()
+            .map(|s| s.to_string())
+            .chain(ACTION_NAMES.iter().map(|a| action_token(a)))
+            .collect();
+        let missing: Vec<tokenizers::AddedToken> = all
+            .iter()
+            .filter(|t| inner.token_to_id(t).is_none())
+            .map(|t| tokenizers::AddedToken::from(t.clone(), true))
+            .collect();
+        inner.add_special_tokens(&missing);
+        let json = inner
+            .to_string(false)
+            .map_err(|e| RuntimeError::Tokenizer(format!("{name}: {e}")))?;
+        Tokenizer::from_bytes(name, json.as_bytes())
+    }
+
+    /// A word-level tokenizer whose vocabulary is the special tokens followed by every word of
+    /// `texts` (in first-seen order).
+    pub fn word_level<'a>(texts: impl IntoIterator<Item = &'a str>) -> Result<Tokenizer> {
+        let mut vocab: Vec<String> = SPECIAL.iter().map(|s| s.to_string()).collect();
+        vocab.extend(ACTION_NAMES.iter().map(|a| action_token(a)));
+        let n_special = vocab.len();
+        let mut seen: std::collections::BTreeSet<String> = vocab.iter().cloned().collect();
+        for t in texts {
+            for w in pre_tokenize(t) {
+                if seen.insert(w.clone()) {
+                    vocab.push(w);
+                }
+            }
+        }
+        let map: serde_json::Map<String, serde_json::Value> = vocab
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), json!(i)))
+            .collect();
+        let added: Vec<serde_json::Value> = vocab[..n_special]
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                json!({"id": i, "content": t, "single_word": false, "lstrip": false,
+                       "rstrip": false, "normalized": false, "special": true})
+            })
+            .collect();
+        let doc = json!({
+            "version": "1.0",
+            "truncation": null,
+            "padding": null,
+            "added_tokens": added,
+            "normalizer": {"type": "Lowercase"},
+            "pre_tokenizer": {"type": "Sequence", "pretokenizers": [
+                {"type": "WhitespaceSplit"},
+                {"type": "Punctuation", "behavior": "Isolated"}
+            ]},
+            "post_processor": null,
+            "decoder": null,
+            "model": {"type": "WordLevel", "vocab": map, "unk_token": "<unk>"}
+        });
+        Tokenizer::from_bytes("(word-level)", doc.to_string().as_bytes())
+    }
+
+    pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
+        Ok(self
+            .inner
+            .encode(text, false)
+            .map_err(|e| RuntimeError::Tokenizer(e.to_string()))?
+            .get_ids()
+            .to_vec())
+    }
+
+    pub fn decode(&self, ids: &[u32]) -> Result<String> {
+        self.inner
+            .decode(ids, true)
+            .map_err(|e| RuntimeError::Tokenizer(e.to_string()))
+    }
+
+    /// Vocabulary size including added tokens.
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+
+    pub fn token_to_id(&self, t: &str) -> Option<u32> {
+        self.inner.token_to_id(t)
+    }
+
+    /// The `tokenizer.json` text.
+    pub fn to_json(&self) -> &str {
+        &self.json
+    }
+}
+
+fn find_special(t: &tokenizers::Tokenizer) -> std::result::Result<Special, String> {
+    let id = |s: &str| t.token_to_id(s).ok_or_else(|| s.to_string());
+    let mut action = [0u32; 10];
+    for (i, a) in ACTION_NAMES.iter().enumerate() {
+        action[i] = id(&action_token(a))?;
+    }
+    Ok(Special {
+        bos: id("<bos>")?,
+        eos: id("<eos>")?,
+        image: id("<image>")?,
+        progress: id("<progress>")?,
+        actions: id("<actions>")?,
+        action,
+    })
+}
