@@ -14,6 +14,7 @@ use crate::weights::{io, Loader, Precision};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::Arc;
 use web_time::Instant;
 
 /// Per-step settings.
@@ -163,7 +164,7 @@ impl Agent {
     }
 
     /// Starts an episode. Errors on an empty or over-long instruction.
-    pub fn start(&self, instruction: &str) -> Result<Episode<'_>> {
+    pub fn start(self: &Arc<Self>, instruction: &str) -> Result<Episode> {
         if instruction.trim().is_empty() {
             return Err(RuntimeError::Instruction("empty instruction".into()));
         }
@@ -184,7 +185,7 @@ impl Agent {
         let mut prefix = vec![self.tokenizer.special.bos];
         prefix.extend_from_slice(&ids);
         Ok(Episode {
-            agent: self,
+            agent: self.clone(),
             prm: ModuleState::new(&self.prm, &prefix, self.config.max_sequence(&self.config.prm))?,
             pgvla: ModuleState::new(&self.pgvla, &prefix, self.config.max_sequence(&self.config.pgvla))?,
             instruction: ids,
@@ -263,10 +264,10 @@ impl ModuleState {
     }
 }
 
-/// One episode in progress.
+/// One episode in progress. It owns its caches and shares the agent.
 #[derive(Debug)]
-pub struct Episode<'a> {
-    agent: &'a Agent,
+pub struct Episode {
+    agent: Arc<Agent>,
     prm: ModuleState,
     pgvla: ModuleState,
     instruction: Vec<u32>,
@@ -309,7 +310,7 @@ pub fn preprocess(rgb: &[u8], width: usize, height: usize, size: usize) -> Resul
     Ok(Tensor::from_vec(out, (1, 3, size, size), &Device::Cpu)?)
 }
 
-impl Episode<'_> {
+impl Episode {
     /// Decision points so far.
     pub fn steps(&self) -> usize {
         self.steps
@@ -322,7 +323,7 @@ impl Episode<'_> {
 
     /// One decision: the next actions for this frame (RGB, `height x width x 3`).
     pub fn step(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<StepOutput> {
-        let agent = self.agent;
+        let agent = self.agent.clone();
         let cfg = &agent.config;
         let opts = &agent.options;
         let sp = &agent.tokenizer.special;

@@ -125,13 +125,12 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
 fn agent_with_caches_acts_like_agent_without() {
     // Cross-step reuse (frame cache, KV reuse, window shifts at W = 8) against recomputing
     // every call: identical progress and chunks over 20 steps.
-    let mut a = common::agent(pthink_runtime::Precision::F32, 7);
+    let a = common::agent(pthink_runtime::Precision::F32, 7);
     let b = {
-        let mut b = common::agent(pthink_runtime::Precision::F32, 7);
+        let mut b = std::sync::Arc::try_unwrap(common::agent(pthink_runtime::Precision::F32, 7)).unwrap();
         b.options.cache = false;
-        b
+        std::sync::Arc::new(b)
     };
-    a.options.cache = true;
     let size = a.image_size();
     let mut ea = a.start(common::TEXTS[0]).unwrap();
     let mut eb = b.start(common::TEXTS[0]).unwrap();

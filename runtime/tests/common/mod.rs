@@ -32,14 +32,14 @@ pub fn at_precision(cfg: &ModelConfig, store: &Store, precision: Precision) -> S
 }
 
 /// An agent whose PRM and PG-VLA come from the seeds, at `precision`.
-pub fn agent(precision: Precision, seed: u64) -> Agent {
+pub fn agent(precision: Precision, seed: u64) -> std::sync::Arc<Agent> {
     let tok = tokenizer();
     let cfg = config(&tok);
     let prm = at_precision(&cfg, &vars(&cfg, seed), precision);
     let pg = at_precision(&cfg, &vars(&cfg, seed + 1), precision);
     let prm = vlm(&cfg, &prm);
     let pg = vlm(&cfg, &pg);
-    Agent::new(cfg, tok, prm, pg, precision).unwrap()
+    std::sync::Arc::new(Agent::new(cfg, tok, prm, pg, precision).unwrap())
 }
 
 /// A deterministic pseudo-random RGB frame.

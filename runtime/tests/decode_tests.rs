@@ -1,0 +1,85 @@
+mod common;
+
+use pthink_runtime::cache::KvCache;
+use pthink_runtime::decode::{decode_actions, greedy_progress, speculative_progress, Sampler};
+use pthink_runtime::{Mode, Piece};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[test]
+fn speculative_decoding_equals_greedy_on_100_prompts() {
+    let tok = common::tokenizer();
+    let cfg = common::config(&tok);
+    let sp = tok.special.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut accepted_some = 0;
+    for case in 0..100u64 {
+        let store = common::vars(&cfg, 1000 + case % 5);
+        let vlm = common::vlm(&cfg, &store);
+        let v = tok.vocab_size() as u32;
+        let len = rng.random_range(3..20);
+        let prompt: Vec<u32> = (0..len).map(|_| rng.random_range(0..v)).collect();
+        let run = |spec: Option<&[u32]>| {
+            let mut cache = KvCache::new(&cfg.prm.llm, 64).unwrap();
+            vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer).unwrap();
+            match spec {
+                None => greedy_progress(&vlm, &mut cache, sp.progress, sp.eos, 24).unwrap(),
+                Some(d) => speculative_progress(&vlm, &mut cache, sp.progress, d, sp.eos, 24).unwrap(),
+            }
+        };
+        let greedy = run(None);
+        // Drafts that agree with greedy for a while and then diverge, fully random drafts,
+        // and the empty draft.
+        let keep = rng.random_range(0..=greedy.len());
+        let mut d1: Vec<u32> = greedy[..keep].to_vec();
+        d1.extend((0..rng.random_range(0..10)).map(|_| rng.random_range(0..v)));
+        let d2: Vec<u32> = (0..rng.random_range(1..30)).map(|_| rng.random_range(0..v)).collect();
+        for d in [&d1[..], &d2[..], &[][..]] {
+            assert_eq!(run(Some(d)), greedy, "case {case}, draft {d:?}");
+        }
+        if keep > 0 {
+            accepted_some += 1;
+        }
+    }
+    assert!(accepted_some > 10, "the accept path was exercised {accepted_some} times");
+}
+
+#[test]
+fn the_action_grammar_always_yields_k_valid_actions() {
+    let tok = common::tokenizer();
+    let cfg = common::config(&tok);
+    let sp = tok.special.clone();
+    let vlm = common::vlm(&cfg, &common::vars(&cfg, 4));
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut sampler = Sampler::new(5, 1.5, 1.0);
+    for _ in 0..50 {
+        let prompt: Vec<u32> = (0..rng.random_range(1..12)).map(|_| rng.random_range(0..tok.vocab_size() as u32)).chain([sp.actions]).collect();
+        for k in 1..=3 {
+            let mut cache = KvCache::new(&cfg.prm.llm, 32).unwrap();
+            let out = decode_actions(&vlm, &mut cache, &prompt, &sp.action, k, Some(&mut sampler)).unwrap();
+            assert_eq!(out.len(), k);
+            for a in &out {
+                assert!(a.index < 10);
+                assert!(a.prob > 0.0 && a.prob <= 1.0);
+            }
+        }
+    }
+}
+
+#[test]
+fn sampling_is_seeded_and_returns_log_probs() {
+    let logits = [0.5f32, 2.0, -1.0, 0.0];
+    let draw = |seed| {
+        let mut s = Sampler::new(seed, 1.0, 1.0);
+        (0..50).map(|_| s.sample(&logits).0).collect::<Vec<_>>()
+    };
+    assert_eq!(draw(3), draw(3));
+    assert_ne!(draw(3), draw(4));
+    let mut s = Sampler::new(0, 1.0, 1.0);
+    let (i, lp) = s.sample(&logits);
+    let lse = logits.iter().map(|l| l.exp()).sum::<f32>().ln();
+    assert!((lp - (logits[i] - lse)).abs() < 1e-5);
+    // top_p small: only the argmax can be drawn.
+    let mut s = Sampler::new(0, 1.0, 0.01);
+    assert!((0..20).all(|_| s.sample(&logits).0 == 1));
+}
