@@ -9,8 +9,11 @@ use pthink_sim::{
     Camera, Dataset, DatasetConfig, Episode, Evaluation, ExpertPolicy, ForwardPolicy, Policy,
     RandomPolicy, Runner, Split, Summary,
 };
+use pthink_runtime::weights::{self as weights, io as wio, nvila};
+use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 #[derive(Parser)]
 #[command(
@@ -34,6 +37,41 @@ enum Command {
     Eval(EvalArgs),
     /// The first-minute demo: runs agents on val_unseen and writes an HTML report.
     Demo(DemoArgs),
+    /// Writes a model directory with seeded random weights (for tests and benchmarks).
+    Init {
+        /// tiny, small or nvila-2b.
+        #[arg(long)]
+        preset: String,
+        #[arg(long, default_value = "int8")]
+        precision: Precision,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Re-encodes a model directory's weights at another precision.
+    Quantize {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        precision: Precision,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Imports an HF/NVILA-layout checkpoint (llm/, vision_tower/, mm_projector/) as both modules.
+    ImportNvila {
+        #[arg(long)]
+        from: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "f16")]
+        precision: Precision,
+    },
+    /// Shows a model directory: configuration, parameter counts, bytes per precision.
+    Info {
+        #[arg(long)]
+        model: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -95,10 +133,39 @@ enum AgentKind {
     Forward,
 }
 
+/// `expert`, `random`, `forward` or `model:DIR`.
+#[derive(Clone, Debug)]
+enum AgentSpec {
+    Builtin(&'static str),
+    Model(PathBuf),
+}
+
+impl std::str::FromStr for AgentSpec {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "expert" => Ok(AgentSpec::Builtin("expert")),
+            "random" => Ok(AgentSpec::Builtin("random")),
+            "forward" => Ok(AgentSpec::Builtin("forward")),
+            _ => match s.strip_prefix("model:") {
+                Some(dir) if !dir.is_empty() => Ok(AgentSpec::Model(PathBuf::from(dir))),
+                _ => Err(format!("unknown agent `{s}` (expected expert, random, forward or model:DIR)")),
+            },
+        }
+    }
+}
+
 #[derive(Args)]
 struct EvalArgs {
-    #[arg(long, value_enum)]
-    agent: AgentKind,
+    /// expert, random, forward, or model:DIR (a model directory).
+    #[arg(long)]
+    agent: AgentSpec,
+    /// Weights to load for model:DIR.
+    #[arg(long, default_value = "int8")]
+    precision: Precision,
+    /// Actions executed per model call (E, 1..=3).
+    #[arg(long, default_value_t = 3)]
+    executed: usize,
     #[arg(long, default_value = "val_unseen")]
     split: Split,
     /// Evaluate the first N episodes of the split.
@@ -154,6 +221,23 @@ fn main() -> Result<()> {
         },
         Command::Eval(args) => eval(args),
         Command::Demo(args) => demo(args),
+        Command::Init {
+            preset,
+            precision,
+            out,
+            seed,
+        } => init(&preset, precision, &out, seed),
+        Command::Quantize {
+            model,
+            precision,
+            out,
+        } => quantize(&model, precision, &out),
+        Command::ImportNvila {
+            from,
+            out,
+            precision,
+        } => import_nvila(&from, &out, precision),
+        Command::Info { model } => info(&model),
     }
 }
 
@@ -230,15 +314,20 @@ fn progress(n: usize, msg: &str) -> ProgressBar {
     bar
 }
 
-fn evaluate(
+fn evaluate(ds: &Dataset, policy: &mut dyn Policy, n: Option<usize>, label: &str) -> Result<Evaluation> {
+    evaluate_with(ds, policy, n, label, Camera::default())
+}
+
+fn evaluate_with(
     ds: &Dataset,
     policy: &mut dyn Policy,
     n: Option<usize>,
     label: &str,
+    camera: Camera,
 ) -> Result<Evaluation> {
     let total = n.unwrap_or(ds.episodes.len()).min(ds.episodes.len());
     let bar = progress(total, label);
-    let mut runner = Runner::new(ds, Camera::default());
+    let mut runner = Runner::new(ds, camera);
     let ev = runner.run(policy, Some(total), |_| bar.inc(1))?;
     bar.finish_and_clear();
     Ok(ev)
@@ -254,28 +343,38 @@ fn policy(kind: AgentKind, seed: u64) -> Box<dyn Policy> {
 
 fn eval(args: EvalArgs) -> Result<()> {
     let ds = dataset(args.split, &args.data, args.episodes)?;
-    let mut p = policy(args.agent, args.agent_seed);
-    let name = match args.agent {
-        AgentKind::Expert => "expert",
-        AgentKind::Random => "random",
-        AgentKind::Forward => "forward",
+    let (mut p, name, camera): (Box<dyn Policy>, String, Camera) = match &args.agent {
+        AgentSpec::Builtin(n) => {
+            let kind = match *n {
+                "expert" => AgentKind::Expert,
+                "random" => AgentKind::Random,
+                _ => AgentKind::Forward,
+            };
+            (policy(kind, args.agent_seed), n.to_string(), Camera::default())
+        }
+        AgentSpec::Model(dir) => {
+            let mut agent = Agent::load(dir, args.precision)
+                .with_context(|| format!("loading the model in {}", dir.display()))?;
+            agent.options.executed = args.executed;
+            let size = agent.image_size() as u32;
+            (
+                Box::new(ModelPolicy::new(Arc::new(agent))),
+                format!("model:{}", dir.display()),
+                Camera::square(size),
+            )
+        }
     };
     let t0 = std::time::Instant::now();
-    let ev = evaluate(
-        &ds,
-        p.as_mut(),
-        args.episodes,
-        &format!("eval {name} on {}", args.split),
-    )?;
+    let ev = evaluate_with(&ds, p.as_mut(), args.episodes, &format!("eval {name} on {}", args.split), camera)?;
     let secs = t0.elapsed().as_secs_f64();
     if args.json {
         let mut v = serde_json::to_value(&ev.summary)?;
-        v["agent"] = name.into();
+        v["agent"] = name.clone().into();
         v["split"] = args.split.name().into();
         v["seconds_per_episode"] = (secs / ev.summary.episodes.max(1) as f64).into();
         println!("{v}");
     } else {
-        print_table(&[(name.to_string(), &ev.summary)], args.split);
+        print_table(&[(name, &ev.summary)], args.split);
     }
     Ok(())
 }
@@ -415,4 +514,214 @@ fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
+}
+
+/// Adapts the runtime's agent to the simulator's episode runner.
+struct ModelPolicy {
+    agent: Arc<Agent>,
+    episode: Option<pthink_runtime::Episode>,
+}
+
+impl ModelPolicy {
+    fn new(agent: Arc<Agent>) -> ModelPolicy {
+        ModelPolicy {
+            agent,
+            episode: None,
+        }
+    }
+}
+
+impl Policy for ModelPolicy {
+    fn reset(&mut self, episode: &Episode) -> Result<(), pthink_sim::BoxError> {
+        self.episode = Some(self.agent.start(&episode.instruction_text)?);
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &pthink_sim::Observation<'_>) -> Result<Vec<pthink_sim::Action>, pthink_sim::BoxError> {
+        let ep = self.episode.as_mut().ok_or("act before reset")?;
+        let f = obs.frame();
+        let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
+        out.actions
+            .iter()
+            .map(|a| {
+                pthink_sim::Action::from_name(&a.name)
+                    .ok_or_else(|| format!("the model produced an unknown action `{}`", a.name).into())
+            })
+            .collect()
+    }
+}
+
+/// Words of the simulator's instructions (R2R and RxR styles), for word-level tokenizers.
+fn sim_texts() -> Result<Vec<String>> {
+    let cfg = DatasetConfig {
+        train_episodes: 600,
+        rxr_val_unseen_episodes: 300,
+        ..DatasetConfig::default()
+    };
+    let mut texts = Vec::new();
+    for split in [Split::Train, Split::RxrValUnseen] {
+        texts.extend(Dataset::generate(split, &cfg)?.episodes.into_iter().map(|e| e.instruction_text));
+    }
+    Ok(texts)
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_model_dir(out: &Path, cfg: &ModelConfig, tok: &Tokenizer) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    write_file(&out.join("config.json"), serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    write_file(&out.join("tokenizer.json"), tok.to_json().as_bytes())
+}
+
+fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()> {
+    let bar = spinner("building the tokenizer from the simulator's instructions");
+    let texts = sim_texts()?;
+    let tok = Tokenizer::word_level(texts.iter().map(|s| s.as_str()))?;
+    let cfg = pthink_runtime::preset(preset, tok.vocab_size())?;
+    write_model_dir(out, &cfg, &tok)?;
+    for (k, (module, vcfg)) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)].into_iter().enumerate() {
+        bar.set_message(format!("{module}: random {precision} weights"));
+        let bytes = weights::random_module_bytes(vcfg, seed.wrapping_add(k as u64), precision)?;
+        write_file(&out.join(pthink_runtime::agent::weights_file(module, precision)), &bytes)?;
+    }
+    bar.finish_and_clear();
+    eprintln!("wrote {} ({preset}, {precision}, seed {seed})", out.display());
+    Ok(())
+}
+
+/// The most precise weights file of a module in a model directory.
+fn best_source(dir: &Path, module: &str) -> Result<(PathBuf, Precision)> {
+    for p in [Precision::F32, Precision::F16, Precision::Int8] {
+        let path = dir.join(pthink_runtime::agent::weights_file(module, p));
+        if path.exists() {
+            return Ok((path, p));
+        }
+    }
+    bail!("{}: no {module}.{{f32,f16,int8}}.safetensors", dir.display())
+}
+
+fn read_config(dir: &Path) -> Result<(ModelConfig, Vec<u8>)> {
+    let p = dir.join("config.json");
+    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let cfg: ModelConfig = serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?;
+    cfg.validate().with_context(|| format!("checking {}", p.display()))?;
+    Ok((cfg, bytes))
+}
+
+fn quantize(model: &Path, precision: Precision, out: &Path) -> Result<()> {
+    let (cfg, cfg_bytes) = read_config(model)?;
+    let tok_path = model.join("tokenizer.json");
+    let tok = std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    for (module, vcfg) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
+        let (src, from) = best_source(model, module)?;
+        let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
+        let store = wio::deserialize(&src.display().to_string(), &bytes, false)?;
+        let encoded = weights::module_bytes(vcfg, &store, precision)?;
+        let dst = out.join(pthink_runtime::agent::weights_file(module, precision));
+        write_file(&dst, &encoded)?;
+        eprintln!("{module}: {} ({from}) -> {} ({precision})", src.display(), dst.display());
+    }
+    if out != model {
+        write_file(&out.join("config.json"), &cfg_bytes)?;
+        write_file(&out.join("tokenizer.json"), &tok)?;
+    }
+    Ok(())
+}
+
+fn import_nvila(from: &Path, out: &Path, precision: Precision) -> Result<()> {
+    let bar = spinner("importing");
+    let imported = nvila::import(from).with_context(|| format!("importing {}", from.display()))?;
+    let mut cfg = pthink_runtime::preset("tiny", imported.config.llm.vocab_size)?;
+    cfg.preset = "nvila-import".into();
+    cfg.prm = imported.config.clone();
+    cfg.pgvla = imported.config.clone();
+    cfg.validate()?;
+    write_model_dir(out, &cfg, &imported.tokenizer)?;
+    // Both modules start from the same NVILA checkpoint, as in the paper.
+    let bytes = weights::module_bytes(&imported.config, &imported.store, precision)?;
+    for module in ["prm", "pgvla"] {
+        write_file(&out.join(pthink_runtime::agent::weights_file(module, precision)), &bytes)?;
+    }
+    bar.finish_and_clear();
+    eprintln!("imported {} -> {} ({precision})", from.display(), out.display());
+    Ok(())
+}
+
+fn info(model: &Path) -> Result<()> {
+    let (cfg, _) = read_config(model)?;
+    println!("model: {}  (preset {})", model.display(), cfg.preset);
+    println!(
+        "chunk K = {}, history {:?}, window W = {} frames, progress <= {} tokens, progress in PG-VLA prompt: {}",
+        cfg.chunk, cfg.history, cfg.window, cfg.max_progress_tokens, cfg.use_progress
+    );
+    for (module, v) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
+        let specs = weights::specs(v);
+        let count = |p: &str| specs.iter().filter(|s| s.name.starts_with(p)).map(|s| s.numel()).sum::<usize>();
+        let (vis, proj, llm) = (count("vision_tower."), count("mm_projector."), count("llm."));
+        let total = vis + proj + llm;
+        println!("\n{module}:");
+        println!(
+            "  vision   {} wide, {} layers ({} run, select_layer {}), {} heads, MLP {}, patch {}, {} px -> {} tokens/frame",
+            v.vision.hidden_size,
+            v.vision.num_hidden_layers,
+            v.vision_layers_used(),
+            v.vision.select_layer,
+            v.vision.num_attention_heads,
+            v.vision.intermediate_size,
+            v.vision.patch_size,
+            v.vision.image_size,
+            v.tokens_per_frame()
+        );
+        println!(
+            "  decoder  hidden {}, {} layers, {} heads, {} KV heads, FFN {}, vocab {}, rope_theta {}",
+            v.llm.hidden_size,
+            v.llm.num_hidden_layers,
+            v.llm.num_attention_heads,
+            v.llm.num_key_value_heads,
+            v.llm.intermediate_size,
+            v.llm.vocab_size,
+            v.llm.rope_theta
+        );
+        println!(
+            "  parameters: {} total = vision {} + projector {} + decoder {}",
+            human(total),
+            human(vis),
+            human(proj),
+            human(llm)
+        );
+        let sizes: Vec<String> = Precision::ALL
+            .iter()
+            .map(|&p| format!("{} {}", p, bytes_h(weights::module_size(v, p))))
+            .collect();
+        println!("  bytes: {}", sizes.join(", "));
+        for p in Precision::ALL {
+            let f = model.join(pthink_runtime::agent::weights_file(module, p));
+            if let Ok(m) = std::fs::metadata(&f) {
+                println!("  file: {} ({})", f.display(), bytes_h(m.len() as usize));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn human(n: usize) -> String {
+    match n {
+        n if n >= 1_000_000_000 => format!("{:.2}B", n as f64 / 1e9),
+        n if n >= 1_000_000 => format!("{:.2}M", n as f64 / 1e6),
+        n if n >= 1_000 => format!("{:.1}K", n as f64 / 1e3),
+        n => n.to_string(),
+    }
+}
+
+fn bytes_h(n: usize) -> String {
+    match n {
+        n if n >= 1 << 30 => format!("{:.2} GiB", n as f64 / (1u64 << 30) as f64),
+        n if n >= 1 << 20 => format!("{:.1} MiB", n as f64 / (1u64 << 20) as f64),
+        n => format!("{:.1} KiB", n as f64 / 1024.0),
+    }
 }
