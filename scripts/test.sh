@@ -22,7 +22,7 @@ cargo test --workspace --all-features --release
 step "benches in test mode"
 cargo test --release --benches
 
-step "wasm32 build of pthink-sim"
-cargo build -p pthink-sim --target wasm32-unknown-unknown --release
+step "wasm32 build of pthink-sim and pthink-runtime (simd128; flags in .cargo/config.toml)"
+cargo build -p pthink-sim -p pthink-runtime --target wasm32-unknown-unknown --release
 
 printf '\nall checks passed\n'

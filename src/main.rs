@@ -4,13 +4,13 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use pthink_runtime::weights::{self as weights, io as wio, nvila};
+use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
 use pthink_sim::map::{top_down, Image, MapOverlay};
 use pthink_sim::{
     Camera, Dataset, DatasetConfig, Episode, Evaluation, ExpertPolicy, ForwardPolicy, Policy,
     RandomPolicy, Runner, Split, Summary,
 };
-use pthink_runtime::weights::{self as weights, io as wio, nvila};
-use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -149,7 +149,9 @@ impl std::str::FromStr for AgentSpec {
             "forward" => Ok(AgentSpec::Builtin("forward")),
             _ => match s.strip_prefix("model:") {
                 Some(dir) if !dir.is_empty() => Ok(AgentSpec::Model(PathBuf::from(dir))),
-                _ => Err(format!("unknown agent `{s}` (expected expert, random, forward or model:DIR)")),
+                _ => Err(format!(
+                    "unknown agent `{s}` (expected expert, random, forward or model:DIR)"
+                )),
             },
         }
     }
@@ -314,7 +316,12 @@ fn progress(n: usize, msg: &str) -> ProgressBar {
     bar
 }
 
-fn evaluate(ds: &Dataset, policy: &mut dyn Policy, n: Option<usize>, label: &str) -> Result<Evaluation> {
+fn evaluate(
+    ds: &Dataset,
+    policy: &mut dyn Policy,
+    n: Option<usize>,
+    label: &str,
+) -> Result<Evaluation> {
     evaluate_with(ds, policy, n, label, Camera::default())
 }
 
@@ -350,7 +357,11 @@ fn eval(args: EvalArgs) -> Result<()> {
                 "random" => AgentKind::Random,
                 _ => AgentKind::Forward,
             };
-            (policy(kind, args.agent_seed), n.to_string(), Camera::default())
+            (
+                policy(kind, args.agent_seed),
+                n.to_string(),
+                Camera::default(),
+            )
         }
         AgentSpec::Model(dir) => {
             let mut agent = Agent::load(dir, args.precision)
@@ -365,7 +376,13 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
     };
     let t0 = std::time::Instant::now();
-    let ev = evaluate_with(&ds, p.as_mut(), args.episodes, &format!("eval {name} on {}", args.split), camera)?;
+    let ev = evaluate_with(
+        &ds,
+        p.as_mut(),
+        args.episodes,
+        &format!("eval {name} on {}", args.split),
+        camera,
+    )?;
     let secs = t0.elapsed().as_secs_f64();
     if args.json {
         let mut v = serde_json::to_value(&ev.summary)?;
@@ -537,15 +554,19 @@ impl Policy for ModelPolicy {
         Ok(())
     }
 
-    fn act(&mut self, obs: &pthink_sim::Observation<'_>) -> Result<Vec<pthink_sim::Action>, pthink_sim::BoxError> {
+    fn act(
+        &mut self,
+        obs: &pthink_sim::Observation<'_>,
+    ) -> Result<Vec<pthink_sim::Action>, pthink_sim::BoxError> {
         let ep = self.episode.as_mut().ok_or("act before reset")?;
         let f = obs.frame();
         let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
         out.actions
             .iter()
             .map(|a| {
-                pthink_sim::Action::from_name(&a.name)
-                    .ok_or_else(|| format!("the model produced an unknown action `{}`", a.name).into())
+                pthink_sim::Action::from_name(&a.name).ok_or_else(|| {
+                    format!("the model produced an unknown action `{}`", a.name).into()
+                })
             })
             .collect()
     }
@@ -560,7 +581,12 @@ fn sim_texts() -> Result<Vec<String>> {
     };
     let mut texts = Vec::new();
     for split in [Split::Train, Split::RxrValUnseen] {
-        texts.extend(Dataset::generate(split, &cfg)?.episodes.into_iter().map(|e| e.instruction_text));
+        texts.extend(
+            Dataset::generate(split, &cfg)?
+                .episodes
+                .into_iter()
+                .map(|e| e.instruction_text),
+        );
     }
     Ok(texts)
 }
@@ -573,7 +599,10 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 
 fn write_model_dir(out: &Path, cfg: &ModelConfig, tok: &Tokenizer) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    write_file(&out.join("config.json"), serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    write_file(
+        &out.join("config.json"),
+        serde_json::to_string_pretty(cfg)?.as_bytes(),
+    )?;
     write_file(&out.join("tokenizer.json"), tok.to_json().as_bytes())
 }
 
@@ -583,13 +612,22 @@ fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()>
     let tok = Tokenizer::word_level(texts.iter().map(|s| s.as_str()))?;
     let cfg = pthink_runtime::preset(preset, tok.vocab_size())?;
     write_model_dir(out, &cfg, &tok)?;
-    for (k, (module, vcfg)) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)].into_iter().enumerate() {
+    for (k, (module, vcfg)) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)]
+        .into_iter()
+        .enumerate()
+    {
         bar.set_message(format!("{module}: random {precision} weights"));
         let bytes = weights::random_module_bytes(vcfg, seed.wrapping_add(k as u64), precision)?;
-        write_file(&out.join(pthink_runtime::agent::weights_file(module, precision)), &bytes)?;
+        write_file(
+            &out.join(pthink_runtime::agent::weights_file(module, precision)),
+            &bytes,
+        )?;
     }
     bar.finish_and_clear();
-    eprintln!("wrote {} ({preset}, {precision}, seed {seed})", out.display());
+    eprintln!(
+        "wrote {} ({preset}, {precision}, seed {seed})",
+        out.display()
+    );
     Ok(())
 }
 
@@ -601,21 +639,27 @@ fn best_source(dir: &Path, module: &str) -> Result<(PathBuf, Precision)> {
             return Ok((path, p));
         }
     }
-    bail!("{}: no {module}.{{f32,f16,int8}}.safetensors", dir.display())
+    bail!(
+        "{}: no {module}.{{f32,f16,int8}}.safetensors",
+        dir.display()
+    )
 }
 
 fn read_config(dir: &Path) -> Result<(ModelConfig, Vec<u8>)> {
     let p = dir.join("config.json");
     let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-    let cfg: ModelConfig = serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?;
-    cfg.validate().with_context(|| format!("checking {}", p.display()))?;
+    let cfg: ModelConfig =
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?;
+    cfg.validate()
+        .with_context(|| format!("checking {}", p.display()))?;
     Ok((cfg, bytes))
 }
 
 fn quantize(model: &Path, precision: Precision, out: &Path) -> Result<()> {
     let (cfg, cfg_bytes) = read_config(model)?;
     let tok_path = model.join("tokenizer.json");
-    let tok = std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
+    let tok =
+        std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     for (module, vcfg) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
         let (src, from) = best_source(model, module)?;
@@ -624,7 +668,11 @@ fn quantize(model: &Path, precision: Precision, out: &Path) -> Result<()> {
         let encoded = weights::module_bytes(vcfg, &store, precision)?;
         let dst = out.join(pthink_runtime::agent::weights_file(module, precision));
         write_file(&dst, &encoded)?;
-        eprintln!("{module}: {} ({from}) -> {} ({precision})", src.display(), dst.display());
+        eprintln!(
+            "{module}: {} ({from}) -> {} ({precision})",
+            src.display(),
+            dst.display()
+        );
     }
     if out != model {
         write_file(&out.join("config.json"), &cfg_bytes)?;
@@ -645,10 +693,17 @@ fn import_nvila(from: &Path, out: &Path, precision: Precision) -> Result<()> {
     // Both modules start from the same NVILA checkpoint, as in the paper.
     let bytes = weights::module_bytes(&imported.config, &imported.store, precision)?;
     for module in ["prm", "pgvla"] {
-        write_file(&out.join(pthink_runtime::agent::weights_file(module, precision)), &bytes)?;
+        write_file(
+            &out.join(pthink_runtime::agent::weights_file(module, precision)),
+            &bytes,
+        )?;
     }
     bar.finish_and_clear();
-    eprintln!("imported {} -> {} ({precision})", from.display(), out.display());
+    eprintln!(
+        "imported {} -> {} ({precision})",
+        from.display(),
+        out.display()
+    );
     Ok(())
 }
 
@@ -661,8 +716,18 @@ fn info(model: &Path) -> Result<()> {
     );
     for (module, v) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
         let specs = weights::specs(v);
-        let count = |p: &str| specs.iter().filter(|s| s.name.starts_with(p)).map(|s| s.numel()).sum::<usize>();
-        let (vis, proj, llm) = (count("vision_tower."), count("mm_projector."), count("llm."));
+        let count = |p: &str| {
+            specs
+                .iter()
+                .filter(|s| s.name.starts_with(p))
+                .map(|s| s.numel())
+                .sum::<usize>()
+        };
+        let (vis, proj, llm) = (
+            count("vision_tower."),
+            count("mm_projector."),
+            count("llm."),
+        );
         let total = vis + proj + llm;
         println!("\n{module}:");
         println!(

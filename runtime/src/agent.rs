@@ -125,22 +125,37 @@ impl Agent {
         pgvla: (&str, &[u8]),
         precision: Precision,
     ) -> Result<Agent> {
-        let cfg: ModelConfig = serde_json::from_slice(config.1).map_err(|e| RuntimeError::File {
-            path: config.0.to_string(),
-            message: format!("invalid model config: {e}"),
-        })?;
+        let cfg: ModelConfig =
+            serde_json::from_slice(config.1).map_err(|e| RuntimeError::File {
+                path: config.0.to_string(),
+                message: format!("invalid model config: {e}"),
+            })?;
         cfg.validate()?;
         let tok = Tokenizer::from_bytes(tokenizer.0, tokenizer.1)?;
         let upcast = precision == Precision::Int8;
         let prm_store = io::deserialize(prm.0, prm.1, upcast)?;
         let pg_store = io::deserialize(pgvla.0, pgvla.1, upcast)?;
-        let prm = Vlm::load(&cfg.prm, &Loader::new(&prm_store), cfg.max_sequence(&cfg.prm))?;
-        let pgvla = Vlm::load(&cfg.pgvla, &Loader::new(&pg_store), cfg.max_sequence(&cfg.pgvla))?;
+        let prm = Vlm::load(
+            &cfg.prm,
+            &Loader::new(&prm_store),
+            cfg.max_sequence(&cfg.prm),
+        )?;
+        let pgvla = Vlm::load(
+            &cfg.pgvla,
+            &Loader::new(&pg_store),
+            cfg.max_sequence(&cfg.pgvla),
+        )?;
         Agent::new(cfg, tok, prm, pgvla, precision)
     }
 
     /// An agent from models already built (the trainer's).
-    pub fn new(config: ModelConfig, tokenizer: Tokenizer, prm: Vlm, pgvla: Vlm, precision: Precision) -> Result<Agent> {
+    pub fn new(
+        config: ModelConfig,
+        tokenizer: Tokenizer,
+        prm: Vlm,
+        pgvla: Vlm,
+        precision: Precision,
+    ) -> Result<Agent> {
         let (a, b) = (config.prm.llm.vocab_size, config.pgvla.llm.vocab_size);
         let t = tokenizer.vocab_size();
         if a != b {
@@ -186,8 +201,16 @@ impl Agent {
         prefix.extend_from_slice(&ids);
         Ok(Episode {
             agent: self.clone(),
-            prm: ModuleState::new(&self.prm, &prefix, self.config.max_sequence(&self.config.prm))?,
-            pgvla: ModuleState::new(&self.pgvla, &prefix, self.config.max_sequence(&self.config.pgvla))?,
+            prm: ModuleState::new(
+                &self.prm,
+                &prefix,
+                self.config.max_sequence(&self.config.prm),
+            )?,
+            pgvla: ModuleState::new(
+                &self.pgvla,
+                &prefix,
+                self.config.max_sequence(&self.config.pgvla),
+            )?,
             instruction: ids,
             pixels: Vec::new(),
             steps: 0,
@@ -227,16 +250,26 @@ impl ModuleState {
     /// Brings the cache to prefix + `history` frames; returns the frame checkpoint. Only what
     /// is new is prefilled: the prefix once, then appended frames; a window shift re-prefills
     /// the kept frames from the frame cache.
-    fn sync(&mut self, vlm: &Vlm, history: &[Option<usize>], image: u32, black: &Tensor, reuse: bool) -> Result<usize> {
+    fn sync(
+        &mut self,
+        vlm: &Vlm,
+        history: &[Option<usize>],
+        image: u32,
+        black: &Tensor,
+        reuse: bool,
+    ) -> Result<usize> {
         if !reuse || self.prefix_len == 0 {
             self.cache.truncate(0);
-            vlm.forward(&[Piece::Tokens(&self.prefix)], Some(&mut self.cache), Mode::Infer)?;
+            vlm.forward(
+                &[Piece::Tokens(&self.prefix)],
+                Some(&mut self.cache),
+                Mode::Infer,
+            )?;
             self.prefix_len = self.cache.len();
             self.in_cache.clear();
         }
+        // What the cache already holds is reused when it is a prefix of this call's history.
         let keep = if reuse && history.starts_with(&self.in_cache) {
-            self.in_cache.len()
-        } else if reuse && self.in_cache.len() <= history.len() && history[..self.in_cache.len()] == self.in_cache[..] {
             self.in_cache.len()
         } else {
             0
@@ -251,7 +284,10 @@ impl ModuleState {
             let mut pieces = Vec::with_capacity(new.len() * 2);
             for f in new {
                 let t = match f {
-                    Some(i) => self.frames.get(*i).ok_or_else(|| RuntimeError::Invalid(format!("frame {i} not encoded")))?,
+                    Some(i) => self
+                        .frames
+                        .get(*i)
+                        .ok_or_else(|| RuntimeError::Invalid(format!("frame {i} not encoded")))?,
                     None => black,
                 };
                 pieces.push(Piece::Tokens(&marker));
@@ -279,7 +315,9 @@ pub struct Episode {
 /// `[1, 3, size, size]` in [-1, 1] from RGB bytes (bilinear resize when sizes differ).
 pub fn preprocess(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Tensor> {
     if width == 0 || height == 0 || width > 8192 || height > 8192 {
-        return Err(RuntimeError::Frame(format!("{width}x{height} is not a usable frame size")));
+        return Err(RuntimeError::Frame(format!(
+            "{width}x{height} is not a usable frame size"
+        )));
     }
     if rgb.len() != width * height * 3 {
         return Err(RuntimeError::Frame(format!(
@@ -290,11 +328,13 @@ pub fn preprocess(rgb: &[u8], width: usize, height: usize, size: usize) -> Resul
     }
     let mut out = vec![0f32; 3 * size * size];
     for y in 0..size {
-        let fy = ((y as f32 + 0.5) * height as f32 / size as f32 - 0.5).clamp(0.0, (height - 1) as f32);
+        let fy =
+            ((y as f32 + 0.5) * height as f32 / size as f32 - 0.5).clamp(0.0, (height - 1) as f32);
         let (y0, ty) = (fy.floor() as usize, fy.fract());
         let y1 = (y0 + 1).min(height - 1);
         for x in 0..size {
-            let fx = ((x as f32 + 0.5) * width as f32 / size as f32 - 0.5).clamp(0.0, (width - 1) as f32);
+            let fx = ((x as f32 + 0.5) * width as f32 / size as f32 - 0.5)
+                .clamp(0.0, (width - 1) as f32);
             let (x0, tx) = (fx.floor() as usize, fx.fract());
             let x1 = (x0 + 1).min(width - 1);
             for c in 0..3 {
@@ -338,8 +378,15 @@ impl Episode {
         let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
         let (black_prm, black_pg);
         if reuse {
-            self.prm.frames.push(agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
-            self.pgvla.frames.push(agent.pgvla.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
+            self.prm
+                .frames
+                .push(agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
+            self.pgvla.frames.push(
+                agent
+                    .pgvla
+                    .encode_frames(&pixels, Mode::Infer)?
+                    .squeeze(0)?,
+            );
             black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
             black_pg = black_prm.clone();
         } else {
@@ -353,7 +400,10 @@ impl Episode {
             }
             for (i, px) in self.pixels.iter().enumerate() {
                 let (a, b) = if needed[i] {
-                    (agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?, agent.pgvla.encode_frames(px, Mode::Infer)?.squeeze(0)?)
+                    (
+                        agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?,
+                        agent.pgvla.encode_frames(px, Mode::Infer)?.squeeze(0)?,
+                    )
                 } else {
                     let z = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
                     (z.clone(), z)
@@ -367,10 +417,19 @@ impl Episode {
         let t_vision = t0.elapsed();
 
         // PRM: progress text.
-        let ck = self.prm.sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
+        let ck = self
+            .prm
+            .sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
         let max = cfg.max_progress_tokens;
         let progress = if opts.speculative {
-            speculative_progress(&agent.prm, &mut self.prm.cache, sp.progress, &self.instruction, sp.eos, max)?
+            speculative_progress(
+                &agent.prm,
+                &mut self.prm.cache,
+                sp.progress,
+                &self.instruction,
+                sp.eos,
+                max,
+            )?
         } else {
             greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
         };
@@ -378,14 +437,23 @@ impl Episode {
         let t_prm = t0.elapsed();
 
         // PG-VLA: K actions conditioned on the progress.
-        let ck = self.pgvla.sync(&agent.pgvla, &history, sp.image, &black_pg, reuse)?;
+        let ck = self
+            .pgvla
+            .sync(&agent.pgvla, &history, sp.image, &black_pg, reuse)?;
         let mut prompt = Vec::with_capacity(progress.len() + 2);
         if cfg.use_progress {
             prompt.push(sp.progress);
             prompt.extend_from_slice(&progress);
         }
         prompt.push(sp.actions);
-        let chunk = decode_actions(&agent.pgvla, &mut self.pgvla.cache, &prompt, &sp.action, cfg.chunk, None)?;
+        let chunk = decode_actions(
+            &agent.pgvla,
+            &mut self.pgvla.cache,
+            &prompt,
+            &sp.action,
+            cfg.chunk,
+            None,
+        )?;
         self.pgvla.cache.truncate(ck);
         let t_all = t0.elapsed();
 

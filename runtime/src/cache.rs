@@ -63,7 +63,12 @@ impl KvCache {
 
     /// Writes layer `layer`'s new K/V (`[1, kv_heads, t, head_dim]`) after the cached tokens
     /// and returns views of everything cached for that layer, new tokens included.
-    pub(crate) fn append(&mut self, layer: usize, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub(crate) fn append(
+        &mut self,
+        layer: usize,
+        k: &Tensor,
+        v: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let t = k.dim(2)?;
         if self.len + t > self.cap {
             self.grow((self.len + t).max(self.cap * 2))?;
@@ -84,7 +89,11 @@ impl KvCache {
     fn grow(&mut self, cap: usize) -> Result<()> {
         for bufs in [&mut self.k, &mut self.v] {
             for b in bufs.iter_mut() {
-                let nb = Tensor::zeros((1, self.kv_heads, cap, self.head_dim), DType::F32, &Device::Cpu)?;
+                let nb = Tensor::zeros(
+                    (1, self.kv_heads, cap, self.head_dim),
+                    DType::F32,
+                    &Device::Cpu,
+                )?;
                 if self.len > 0 {
                     nb.slice_set(&b.narrow(2, 0, self.len)?.contiguous()?, 2, 0)?;
                 }

@@ -89,36 +89,54 @@ impl VlmConfig {
         if v.hidden_size == 0 || v.hidden_size % v.num_attention_heads.max(1) != 0 {
             return bad(
                 "vision.hidden_size",
-                format!("{} is not divisible by {} heads", v.hidden_size, v.num_attention_heads),
+                format!(
+                    "{} is not divisible by {} heads",
+                    v.hidden_size, v.num_attention_heads
+                ),
             );
         }
         if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
             return bad(
                 "vision.image_size",
-                format!("{} is not a multiple of patch_size {}", v.image_size, v.patch_size),
+                format!(
+                    "{} is not a multiple of patch_size {}",
+                    v.image_size, v.patch_size
+                ),
             );
         }
         let layers = v.num_hidden_layers as i32;
         if v.select_layer == 0 || v.select_layer < -layers || v.select_layer > layers {
             return bad(
                 "vision.select_layer",
-                format!("{} is outside -{layers}..={layers} (0 is not allowed)", v.select_layer),
+                format!(
+                    "{} is outside -{layers}..={layers} (0 is not allowed)",
+                    v.select_layer
+                ),
             );
         }
         if l.num_attention_heads == 0 || l.hidden_size % l.num_attention_heads != 0 {
             return bad(
                 "llm.hidden_size",
-                format!("{} is not divisible by {} heads", l.hidden_size, l.num_attention_heads),
+                format!(
+                    "{} is not divisible by {} heads",
+                    l.hidden_size, l.num_attention_heads
+                ),
             );
         }
         if l.num_key_value_heads == 0 || l.num_attention_heads % l.num_key_value_heads != 0 {
             return bad(
                 "llm.num_key_value_heads",
-                format!("{} does not divide {} heads", l.num_key_value_heads, l.num_attention_heads),
+                format!(
+                    "{} does not divide {} heads",
+                    l.num_key_value_heads, l.num_attention_heads
+                ),
             );
         }
         if (l.hidden_size / l.num_attention_heads) % 2 != 0 {
-            return bad("llm.hidden_size", "head dimension must be even for RoPE".into());
+            return bad(
+                "llm.hidden_size",
+                "head dimension must be even for RoPE".into(),
+            );
         }
         if l.vocab_size == 0 {
             return bad("llm.vocab_size", "must be positive".into());

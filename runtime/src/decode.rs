@@ -74,12 +74,20 @@ pub fn argmax(v: &[f32]) -> usize {
 
 fn last_logits(vlm: &Vlm, hidden: &Tensor) -> Result<Vec<f32>> {
     let t = hidden.dim(1)?;
-    vlm.logits(&hidden.narrow(1, t - 1, 1)?)?.flatten_all()?.to_vec1()
+    vlm.logits(&hidden.narrow(1, t - 1, 1)?)?
+        .flatten_all()?
+        .to_vec1()
 }
 
 /// Progress text from the PRM, greedy: feeds `marker`, then decodes until `eos` or `max`
 /// tokens. The cache is left after the generated tokens (the caller rolls it back).
-pub fn greedy_progress(vlm: &Vlm, cache: &mut KvCache, marker: u32, eos: u32, max: usize) -> Result<Vec<u32>> {
+pub fn greedy_progress(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    eos: u32,
+    max: usize,
+) -> Result<Vec<u32>> {
     let mut out = Vec::new();
     let h = vlm.forward(&[Piece::Tokens(&[marker])], Some(cache), Mode::Infer)?;
     let mut logits = last_logits(vlm, &h)?;
@@ -202,7 +210,11 @@ pub fn decode_actions(
             prob: lp[index].exp(),
         });
         if j + 1 < k {
-            let h = vlm.forward(&[Piece::Tokens(&[actions[index]])], Some(cache), Mode::Infer)?;
+            let h = vlm.forward(
+                &[Piece::Tokens(&[actions[index]])],
+                Some(cache),
+                Mode::Infer,
+            )?;
             logits = last_logits(vlm, &h)?;
         }
     }

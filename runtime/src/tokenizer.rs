@@ -20,7 +20,15 @@ pub const ACTION_NAMES: [&str; 10] = [
 ];
 
 /// Special tokens, in id order for the tokenizers pthink builds.
-pub const SPECIAL: [&str; 7] = ["<pad>", "<unk>", "<bos>", "<eos>", "<image>", "<progress>", "<actions>"];
+pub const SPECIAL: [&str; 7] = [
+    "<pad>",
+    "<unk>",
+    "<bos>",
+    "<eos>",
+    "<image>",
+    "<progress>",
+    "<actions>",
+];
 
 fn action_token(name: &str) -> String {
     format!("<{name}>")

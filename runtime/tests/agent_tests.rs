@@ -29,7 +29,12 @@ fn executed_actions_per_call_follow_e() {
         let size = a.image_size();
         let mut ep = a.start(common::TEXTS[1]).unwrap();
         let out = ep.step(&common::frame(size, 1), size, size).unwrap();
-        let stop_at = out.chunk.iter().position(|c| c.name == "stop").map(|p| p + 1).unwrap_or(3);
+        let stop_at = out
+            .chunk
+            .iter()
+            .position(|c| c.name == "stop")
+            .map(|p| p + 1)
+            .unwrap_or(3);
         assert_eq!(out.actions.len(), e.min(stop_at));
         assert_eq!(out.actions[..], out.chunk[..out.actions.len()]);
     }
@@ -43,18 +48,30 @@ fn executed_actions_per_call_follow_e() {
 fn bad_inputs_are_typed_errors() {
     let agent = common::agent(Precision::F32, 5);
     let size = agent.image_size();
-    assert!(matches!(agent.start("   ").err().unwrap(), RuntimeError::Instruction(_)));
+    assert!(matches!(
+        agent.start("   ").err().unwrap(),
+        RuntimeError::Instruction(_)
+    ));
     let long = "walk ".repeat(500);
     let err = agent.start(&long).err().unwrap();
-    assert!(matches!(err, RuntimeError::Instruction(ref m) if m.contains("500 tokens")), "{err}");
+    assert!(
+        matches!(err, RuntimeError::Instruction(ref m) if m.contains("500 tokens")),
+        "{err}"
+    );
     let mut ep = agent.start(common::TEXTS[0]).unwrap();
     let err = ep.step(&[0u8; 10], size, size).err().unwrap();
-    assert!(matches!(err, RuntimeError::Frame(ref m) if m.contains("needs")), "{err}");
+    assert!(
+        matches!(err, RuntimeError::Frame(ref m) if m.contains("needs")),
+        "{err}"
+    );
     let err = ep.step(&[], 0, 0).err().unwrap();
     assert!(matches!(err, RuntimeError::Frame(_)), "{err}");
     // The episode is still usable after a bad frame.
     ep.step(&common::frame(size, 1), size, size).unwrap();
-    assert!(matches!("int4".parse::<Precision>().err().unwrap(), RuntimeError::UnknownPrecision(_)));
+    assert!(matches!(
+        "int4".parse::<Precision>().err().unwrap(),
+        RuntimeError::UnknownPrecision(_)
+    ));
 }
 
 #[test]
@@ -65,11 +82,26 @@ fn mismatched_tokenizers_are_rejected() {
     other.pgvla.llm.vocab_size += 5;
     let prm = common::vlm(&cfg, &common::vars(&cfg, 1));
     let store = pthink_runtime::weights::Store::vars(&other.pgvla, 2).unwrap();
-    let pg = pthink_runtime::Vlm::load(&other.pgvla, &pthink_runtime::weights::Loader::new(&store), 512).unwrap();
-    let err = Agent::new(other, tok.clone(), prm.clone(), pg, Precision::F32).err().unwrap();
+    let pg = pthink_runtime::Vlm::load(
+        &other.pgvla,
+        &pthink_runtime::weights::Loader::new(&store),
+        512,
+    )
+    .unwrap();
+    let err = Agent::new(other, tok.clone(), prm.clone(), pg, Precision::F32)
+        .err()
+        .unwrap();
     assert!(matches!(err, RuntimeError::TokenizerMismatch(_)), "{err}");
-    let big = pthink_runtime::Tokenizer::word_level(common::TEXTS.iter().copied().chain(["zebra quokka axolotl"])).unwrap();
-    let err = Agent::new(cfg, big, prm.clone(), prm, Precision::F32).err().unwrap();
+    let big = pthink_runtime::Tokenizer::word_level(
+        common::TEXTS
+            .iter()
+            .copied()
+            .chain(["zebra quokka axolotl"]),
+    )
+    .unwrap();
+    let err = Agent::new(cfg, big, prm.clone(), prm, Precision::F32)
+        .err()
+        .unwrap();
     assert!(matches!(err, RuntimeError::TokenizerMismatch(_)), "{err}");
 }
 
@@ -78,20 +110,33 @@ fn model_directories_load_with_clear_errors() {
     let tok = common::tokenizer();
     let cfg = common::config(&tok);
     let dir = tempfile::tempdir().unwrap();
-    let err = Agent::load(dir.path(), Precision::Int8).err().unwrap().to_string();
+    let err = Agent::load(dir.path(), Precision::Int8)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("config.json"), "{err}");
-    std::fs::write(dir.path().join("config.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
+    std::fs::write(
+        dir.path().join("config.json"),
+        serde_json::to_vec(&cfg).unwrap(),
+    )
+    .unwrap();
     std::fs::write(dir.path().join("tokenizer.json"), tok.to_json()).unwrap();
     for m in ["prm", "pgvla"] {
         let b = pthink_runtime::weights::random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap();
         std::fs::write(dir.path().join(format!("{m}.int8.safetensors")), b).unwrap();
     }
     Agent::load(dir.path(), Precision::Int8).unwrap();
-    let err = Agent::load(dir.path(), Precision::F16).err().unwrap().to_string();
+    let err = Agent::load(dir.path(), Precision::F16)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("prm.f16.safetensors"), "{err}");
     let mut bad = serde_json::to_value(&cfg).unwrap();
     bad["prm"]["llm"]["num_key_value_heads"] = serde_json::json!(3);
     std::fs::write(dir.path().join("config.json"), bad.to_string()).unwrap();
-    let err = Agent::load(dir.path(), Precision::Int8).err().unwrap().to_string();
+    let err = Agent::load(dir.path(), Precision::Int8)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("num_key_value_heads"), "{err}");
 }

@@ -21,10 +21,13 @@ fn speculative_decoding_equals_greedy_on_100_prompts() {
         let prompt: Vec<u32> = (0..len).map(|_| rng.random_range(0..v)).collect();
         let run = |spec: Option<&[u32]>| {
             let mut cache = KvCache::new(&cfg.prm.llm, 64).unwrap();
-            vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer).unwrap();
+            vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer)
+                .unwrap();
             match spec {
                 None => greedy_progress(&vlm, &mut cache, sp.progress, sp.eos, 24).unwrap(),
-                Some(d) => speculative_progress(&vlm, &mut cache, sp.progress, d, sp.eos, 24).unwrap(),
+                Some(d) => {
+                    speculative_progress(&vlm, &mut cache, sp.progress, d, sp.eos, 24).unwrap()
+                }
             }
         };
         let greedy = run(None);
@@ -33,7 +36,9 @@ fn speculative_decoding_equals_greedy_on_100_prompts() {
         let keep = rng.random_range(0..=greedy.len());
         let mut d1: Vec<u32> = greedy[..keep].to_vec();
         d1.extend((0..rng.random_range(0..10)).map(|_| rng.random_range(0..v)));
-        let d2: Vec<u32> = (0..rng.random_range(1..30)).map(|_| rng.random_range(0..v)).collect();
+        let d2: Vec<u32> = (0..rng.random_range(1..30))
+            .map(|_| rng.random_range(0..v))
+            .collect();
         for d in [&d1[..], &d2[..], &[][..]] {
             assert_eq!(run(Some(d)), greedy, "case {case}, draft {d:?}");
         }
@@ -41,7 +46,10 @@ fn speculative_decoding_equals_greedy_on_100_prompts() {
             accepted_some += 1;
         }
     }
-    assert!(accepted_some > 10, "the accept path was exercised {accepted_some} times");
+    assert!(
+        accepted_some > 10,
+        "the accept path was exercised {accepted_some} times"
+    );
 }
 
 #[test]
@@ -53,10 +61,14 @@ fn the_action_grammar_always_yields_k_valid_actions() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut sampler = Sampler::new(5, 1.5, 1.0);
     for _ in 0..50 {
-        let prompt: Vec<u32> = (0..rng.random_range(1..12)).map(|_| rng.random_range(0..tok.vocab_size() as u32)).chain([sp.actions]).collect();
+        let prompt: Vec<u32> = (0..rng.random_range(1..12))
+            .map(|_| rng.random_range(0..tok.vocab_size() as u32))
+            .chain([sp.actions])
+            .collect();
         for k in 1..=3 {
             let mut cache = KvCache::new(&cfg.prm.llm, 32).unwrap();
-            let out = decode_actions(&vlm, &mut cache, &prompt, &sp.action, k, Some(&mut sampler)).unwrap();
+            let out = decode_actions(&vlm, &mut cache, &prompt, &sp.action, k, Some(&mut sampler))
+                .unwrap();
             assert_eq!(out.len(), k);
             for a in &out {
                 assert!(a.index < 10);

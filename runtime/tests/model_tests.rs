@@ -15,8 +15,23 @@ fn pixels(n: usize, size: usize, seed: u64) -> Tensor {
 }
 
 fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt();
-    let n = b.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt();
+    let d = (a - b)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .sqrt();
+    let n = b
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .sqrt();
     d / n.max(1e-12)
 }
 
@@ -33,7 +48,16 @@ fn training_and_inference_modes_give_the_same_logits() {
         let frames = vlm.encode_frames(&px, mode).unwrap();
         let (f0, f1) = (frames.get(0).unwrap(), frames.get(1).unwrap());
         let h = vlm
-            .forward(&[Piece::Tokens(&ids[..5]), Piece::Frame(&f0), Piece::Tokens(&ids[5..9]), Piece::Frame(&f1)], None, mode)
+            .forward(
+                &[
+                    Piece::Tokens(&ids[..5]),
+                    Piece::Frame(&f0),
+                    Piece::Tokens(&ids[5..9]),
+                    Piece::Frame(&f1),
+                ],
+                None,
+                mode,
+            )
             .unwrap();
         out.push(vlm.logits(&h).unwrap());
     }
@@ -47,22 +71,46 @@ fn every_parameter_receives_a_gradient_in_training_mode() {
     let cfg = common::config(&tok);
     let store = common::vars(&cfg, 2);
     let vlm = common::vlm(&cfg, &store);
-    let frames = vlm.encode_frames(&pixels(1, cfg.prm.vision.image_size, 5), Mode::Train).unwrap();
+    let frames = vlm
+        .encode_frames(&pixels(1, cfg.prm.vision.image_size, 5), Mode::Train)
+        .unwrap();
     let f0 = frames.get(0).unwrap();
     let ids = tok.encode(common::TEXTS[1]).unwrap();
-    let h = vlm.forward(&[Piece::Tokens(&ids[..4]), Piece::Frame(&f0), Piece::Tokens(&ids[4..])], None, Mode::Train).unwrap();
+    let h = vlm
+        .forward(
+            &[
+                Piece::Tokens(&ids[..4]),
+                Piece::Frame(&f0),
+                Piece::Tokens(&ids[4..]),
+            ],
+            None,
+            Mode::Train,
+        )
+        .unwrap();
     let logits = vlm.logits(&h).unwrap().squeeze(0).unwrap();
     let targets = Tensor::new(&ids[1..], &Device::Cpu).unwrap();
     let n = targets.dim(0).unwrap();
     let t = logits.dim(0).unwrap();
-    let loss = candle_nn::loss::cross_entropy(&logits.narrow(0, t - n - 1, n).unwrap(), &targets).unwrap();
+    let loss =
+        candle_nn::loss::cross_entropy(&logits.narrow(0, t - n - 1, n).unwrap(), &targets).unwrap();
     let grads = loss.backward().unwrap();
     let vars = store.variables();
     assert!(vars.len() > 30);
     for (name, v) in vars {
-        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
-        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(norm > 0.0 && norm.is_finite(), "zero or bad gradient for {name}: {norm}");
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            norm > 0.0 && norm.is_finite(),
+            "zero or bad gradient for {name}: {norm}"
+        );
     }
 }
 
@@ -74,14 +122,20 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
     let vlm = common::vlm(&cfg, &store);
     let size = cfg.prm.vision.image_size;
     let frames: Vec<Tensor> = (0..12)
-        .map(|i| vlm.encode_frames(&pixels(1, size, 10 + i), Mode::Infer).unwrap().squeeze(0).unwrap())
+        .map(|i| {
+            vlm.encode_frames(&pixels(1, size, 10 + i), Mode::Infer)
+                .unwrap()
+                .squeeze(0)
+                .unwrap()
+        })
         .collect();
     let ids = tok.encode(common::TEXTS[2]).unwrap();
     let sp = tok.special.clone();
     let prefix: Vec<u32> = std::iter::once(sp.bos).chain(ids.iter().copied()).collect();
     let image = [sp.image];
     let mut cache = KvCache::new(&cfg.prm.llm, 16).unwrap(); // small: forces growth
-    vlm.forward(&[Piece::Tokens(&prefix)], Some(&mut cache), Mode::Infer).unwrap();
+    vlm.forward(&[Piece::Tokens(&prefix)], Some(&mut cache), Mode::Infer)
+        .unwrap();
     let mut window: Vec<usize> = Vec::new();
     let mut worst = 0f32;
     for step in 0..12 {
@@ -97,11 +151,23 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
             vlm.forward(&pieces, Some(&mut cache), Mode::Infer).unwrap();
         }
         window.push(step);
-        vlm.forward(&[Piece::Tokens(&image), Piece::Frame(&frames[step])], Some(&mut cache), Mode::Infer).unwrap();
+        vlm.forward(
+            &[Piece::Tokens(&image), Piece::Frame(&frames[step])],
+            Some(&mut cache),
+            Mode::Infer,
+        )
+        .unwrap();
         let ck = cache.checkpoint();
         // A per-step suffix, then rolled back.
-        let suffix: Vec<u32> = vec![sp.progress, ids[step % ids.len()], ids[(step * 3) % ids.len()], sp.actions];
-        let h_cached = vlm.forward(&[Piece::Tokens(&suffix)], Some(&mut cache), Mode::Infer).unwrap();
+        let suffix: Vec<u32> = vec![
+            sp.progress,
+            ids[step % ids.len()],
+            ids[(step * 3) % ids.len()],
+            sp.actions,
+        ];
+        let h_cached = vlm
+            .forward(&[Piece::Tokens(&suffix)], Some(&mut cache), Mode::Infer)
+            .unwrap();
         let cached = vlm.logits(&h_cached).unwrap();
         cache.truncate(ck);
         // The same sequence, uncached.
@@ -113,7 +179,9 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
         pieces.push(Piece::Tokens(&suffix));
         let h_full = vlm.forward(&pieces, None, Mode::Infer).unwrap();
         let t = h_full.dim(1).unwrap();
-        let full = vlm.logits(&h_full.narrow(1, t - suffix.len(), suffix.len()).unwrap()).unwrap();
+        let full = vlm
+            .logits(&h_full.narrow(1, t - suffix.len(), suffix.len()).unwrap())
+            .unwrap();
         let e = rel_err(&cached, &full);
         worst = worst.max(e);
         assert_eq!(cache.len(), ck);
@@ -127,7 +195,8 @@ fn agent_with_caches_acts_like_agent_without() {
     // every call: identical progress and chunks over 20 steps.
     let a = common::agent(pthink_runtime::Precision::F32, 7);
     let b = {
-        let mut b = std::sync::Arc::try_unwrap(common::agent(pthink_runtime::Precision::F32, 7)).unwrap();
+        let mut b =
+            std::sync::Arc::try_unwrap(common::agent(pthink_runtime::Precision::F32, 7)).unwrap();
         b.options.cache = false;
         std::sync::Arc::new(b)
     };
@@ -138,10 +207,19 @@ fn agent_with_caches_acts_like_agent_without() {
         let f = common::frame(size, 100 + step);
         let oa = ea.step(&f, size, size).unwrap();
         let ob = eb.step(&f, size, size).unwrap();
-        assert_eq!(oa.chunk.iter().map(|c| c.index).collect::<Vec<_>>(), ob.chunk.iter().map(|c| c.index).collect::<Vec<_>>(), "step {step}");
+        assert_eq!(
+            oa.chunk.iter().map(|c| c.index).collect::<Vec<_>>(),
+            ob.chunk.iter().map(|c| c.index).collect::<Vec<_>>(),
+            "step {step}"
+        );
         assert_eq!(oa.progress, ob.progress, "step {step}");
         for (x, y) in oa.chunk.iter().zip(&ob.chunk) {
-            assert!((x.prob - y.prob).abs() < 1e-4, "step {step}: {} vs {}", x.prob, y.prob);
+            assert!(
+                (x.prob - y.prob).abs() < 1e-4,
+                "step {step}: {} vs {}",
+                x.prob,
+                y.prob
+            );
         }
     }
 }

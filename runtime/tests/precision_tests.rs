@@ -18,19 +18,51 @@ fn logits(p: Precision, seed: u64) -> Vec<Tensor> {
     let size = cfg.prm.vision.image_size;
     let mut out = Vec::new();
     for k in 0..4 {
-        let px: Vec<f32> = common::frame(size, 50 + k).iter().map(|&b| b as f32 / 127.5 - 1.0).collect();
+        let px: Vec<f32> = common::frame(size, 50 + k)
+            .iter()
+            .map(|&b| b as f32 / 127.5 - 1.0)
+            .collect();
         let px = Tensor::from_vec(px, (1, 3, size, size), &Device::Cpu).unwrap();
-        let f = vlm.encode_frames(&px, Mode::Infer).unwrap().squeeze(0).unwrap();
+        let f = vlm
+            .encode_frames(&px, Mode::Infer)
+            .unwrap()
+            .squeeze(0)
+            .unwrap();
         let ids = tok.encode(common::TEXTS[(k % 3) as usize]).unwrap();
-        let h = vlm.forward(&[Piece::Tokens(&ids), Piece::Frame(&f), Piece::Tokens(&ids[..3])], None, Mode::Infer).unwrap();
+        let h = vlm
+            .forward(
+                &[
+                    Piece::Tokens(&ids),
+                    Piece::Frame(&f),
+                    Piece::Tokens(&ids[..3]),
+                ],
+                None,
+                Mode::Infer,
+            )
+            .unwrap();
         out.push(vlm.logits(&h).unwrap());
     }
     out
 }
 
 fn rel(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt();
-    d / b.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap().sqrt()
+    let d = (a - b)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .sqrt();
+    d / b
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .sqrt()
 }
 
 #[test]
@@ -50,7 +82,9 @@ fn int8_and_f16_logits_stay_close_to_f32() {
 
 #[test]
 fn q8_round_trip_error_is_within_half_a_step() {
-    let row: Vec<f32> = (0..256).map(|i| ((i * 37 % 101) as f32 - 50.0) / 13.0).collect();
+    let row: Vec<f32> = (0..256)
+        .map(|i| ((i * 37 % 101) as f32 - 50.0) / 13.0)
+        .collect();
     let (mut qs, mut sc) = (Vec::new(), Vec::new());
     quantize_row(&row, &mut qs, &mut sc);
     let mut blocks = Vec::new();
@@ -64,7 +98,10 @@ fn q8_round_trip_error_is_within_half_a_step() {
         let amax = chunk.iter().fold(0f32, |m, v| m.max(v.abs()));
         for (i, v) in chunk.iter().enumerate() {
             let err = (back[b * 32 + i] - v).abs();
-            assert!(err <= amax / 254.0 + amax * 1e-3, "block {b}: {err} > step/2");
+            assert!(
+                err <= amax / 254.0 + amax * 1e-3,
+                "block {b}: {err} > step/2"
+            );
         }
     }
 }
@@ -75,17 +112,32 @@ fn greedy_action_chunks_agree_across_precisions() {
     let mut agree = [0usize; 2];
     for seed in 0..4u64 {
         let reference = common::agent(Precision::F32, 20 + 2 * seed);
-        let others = [common::agent(Precision::F16, 20 + 2 * seed), common::agent(Precision::Int8, 20 + 2 * seed)];
+        let others = [
+            common::agent(Precision::F16, 20 + 2 * seed),
+            common::agent(Precision::Int8, 20 + 2 * seed),
+        ];
         let size = reference.image_size();
         for (e, text) in common::TEXTS.iter().enumerate() {
             let mut r = reference.start(text).unwrap();
             let mut o: Vec<_> = others.iter().map(|a| a.start(text).unwrap()).collect();
             for step in 0..10 {
                 let f = common::frame(size, seed * 1000 + e as u64 * 100 + step);
-                let want: Vec<usize> = r.step(&f, size, size).unwrap().chunk.iter().map(|c| c.index).collect();
+                let want: Vec<usize> = r
+                    .step(&f, size, size)
+                    .unwrap()
+                    .chunk
+                    .iter()
+                    .map(|c| c.index)
+                    .collect();
                 total += 1;
                 for (k, ep) in o.iter_mut().enumerate() {
-                    let got: Vec<usize> = ep.step(&f, size, size).unwrap().chunk.iter().map(|c| c.index).collect();
+                    let got: Vec<usize> = ep
+                        .step(&f, size, size)
+                        .unwrap()
+                        .chunk
+                        .iter()
+                        .map(|c| c.index)
+                        .collect();
                     agree[k] += (got == want) as usize;
                 }
             }
@@ -94,6 +146,10 @@ fn greedy_action_chunks_agree_across_precisions() {
     for (k, name) in ["f16", "int8"].iter().enumerate() {
         let rate = agree[k] as f64 / total as f64;
         eprintln!("{name}: {}/{total} chunks agree", agree[k]);
-        assert!(rate >= 0.99, "{name}: {:.1}% of greedy chunks agree with f32", 100.0 * rate);
+        assert!(
+            rate >= 0.99,
+            "{name}: {:.1}% of greedy chunks agree with f32",
+            100.0 * rate
+        );
     }
 }

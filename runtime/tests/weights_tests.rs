@@ -1,7 +1,9 @@
 mod common;
 
 use pthink_runtime::config::VlmConfig;
-use pthink_runtime::weights::{io, module_bytes, nvila, random_module_bytes, specs, Loader, Store, Stored};
+use pthink_runtime::weights::{
+    io, module_bytes, nvila, random_module_bytes, specs, Loader, Store, Stored,
+};
 use pthink_runtime::{Precision, RuntimeError, Vlm};
 use std::collections::BTreeMap;
 
@@ -25,8 +27,14 @@ fn f32_files_round_trip_exactly_and_f16_int8_are_smaller() {
     let store = common::vars(&cfg, 1);
     let back = common::at_precision(&cfg, &store, Precision::F32);
     assert_eq!(tensors(&store), tensors(&back));
-    let sizes: Vec<usize> = Precision::ALL.iter().map(|&p| module_bytes(&cfg.prm, &store, p).unwrap().len()).collect();
-    assert!(sizes[1] < sizes[0] * 6 / 10 && sizes[2] < sizes[1], "sizes {sizes:?}");
+    let sizes: Vec<usize> = Precision::ALL
+        .iter()
+        .map(|&p| module_bytes(&cfg.prm, &store, p).unwrap().len())
+        .collect();
+    assert!(
+        sizes[1] < sizes[0] * 6 / 10 && sizes[2] < sizes[1],
+        "sizes {sizes:?}"
+    );
 }
 
 #[test]
@@ -34,14 +42,21 @@ fn int8_files_are_plain_safetensors_with_i8_blocks_and_f16_scales() {
     let (_, cfg) = tiny();
     let bytes = random_module_bytes(&cfg.prm, 3, Precision::Int8).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let q = st.tensor("llm.model.layers.0.mlp.up_proj.weight.q8").unwrap();
+    let q = st
+        .tensor("llm.model.layers.0.mlp.up_proj.weight.q8")
+        .unwrap();
     assert_eq!(q.dtype(), safetensors::Dtype::I8);
     assert_eq!(q.shape(), &[128, 64]);
-    let s = st.tensor("llm.model.layers.0.mlp.up_proj.weight.scale").unwrap();
+    let s = st
+        .tensor("llm.model.layers.0.mlp.up_proj.weight.scale")
+        .unwrap();
     assert_eq!(s.dtype(), safetensors::Dtype::F16);
     assert_eq!(s.shape(), &[128, 2]);
     // Norms stay F16, never quantised.
-    assert_eq!(st.tensor("llm.model.norm.weight").unwrap().dtype(), safetensors::Dtype::F16);
+    assert_eq!(
+        st.tensor("llm.model.norm.weight").unwrap().dtype(),
+        safetensors::Dtype::F16
+    );
 }
 
 #[test]
@@ -65,21 +80,57 @@ fn widths_not_divisible_by_32_stay_f16_in_int8_files() {
 fn bad_files_give_clear_errors() {
     let (_, cfg) = tiny();
     let bytes = random_module_bytes(&cfg.prm, 3, Precision::F32).unwrap();
-    let err = io::deserialize("prm.f32.safetensors", &bytes[..bytes.len() / 2], false).err().unwrap().to_string();
-    assert!(err.contains("prm.f32.safetensors") && err.contains("truncated or corrupt"), "{err}");
-    let err = io::deserialize("prm.f32.safetensors", b"hello", false).err().unwrap().to_string();
+    let err = io::deserialize("prm.f32.safetensors", &bytes[..bytes.len() / 2], false)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("prm.f32.safetensors") && err.contains("truncated or corrupt"),
+        "{err}"
+    );
+    let err = io::deserialize("prm.f32.safetensors", b"hello", false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("not a valid safetensors file"), "{err}");
     // A missing tensor and a wrong shape are named.
     let store = io::deserialize("m.safetensors", &bytes, false).unwrap();
-    let Store::File { mut tensors, .. } = store else { unreachable!() };
+    let Store::File { mut tensors, .. } = store else {
+        unreachable!()
+    };
     tensors.remove("llm.model.norm.weight");
-    let s = Store::File { file: "m.safetensors".into(), tensors: tensors.clone(), upcast: false };
+    let s = Store::File {
+        file: "m.safetensors".into(),
+        tensors: tensors.clone(),
+        upcast: false,
+    };
     let err = Vlm::load(&cfg.prm, &Loader::new(&s), 64).err().unwrap();
-    assert!(matches!(&err, RuntimeError::Tensor { tensor, .. } if tensor == "llm.model.norm.weight"), "{err}");
-    tensors.insert("llm.model.norm.weight".into(), Stored::Dense(candle_core::Tensor::zeros(3, candle_core::DType::F32, &candle_core::Device::Cpu).unwrap()));
-    let s = Store::File { file: "m.safetensors".into(), tensors, upcast: false };
-    let err = Vlm::load(&cfg.prm, &Loader::new(&s), 64).err().unwrap().to_string();
-    assert!(err.contains("m.safetensors") && err.contains("norm.weight") && err.contains("expected [64]"), "{err}");
+    assert!(
+        matches!(&err, RuntimeError::Tensor { tensor, .. } if tensor == "llm.model.norm.weight"),
+        "{err}"
+    );
+    tensors.insert(
+        "llm.model.norm.weight".into(),
+        Stored::Dense(
+            candle_core::Tensor::zeros(3, candle_core::DType::F32, &candle_core::Device::Cpu)
+                .unwrap(),
+        ),
+    );
+    let s = Store::File {
+        file: "m.safetensors".into(),
+        tensors,
+        upcast: false,
+    };
+    let err = Vlm::load(&cfg.prm, &Loader::new(&s), 64)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("m.safetensors")
+            && err.contains("norm.weight")
+            && err.contains("expected [64]"),
+        "{err}"
+    );
 }
 
 fn write_st(path: &std::path::Path, tensors: &[(String, candle_core::Tensor)], bf16: bool) {
@@ -88,25 +139,46 @@ fn write_st(path: &std::path::Path, tensors: &[(String, candle_core::Tensor)], b
         .map(|(n, t)| {
             let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
             let bytes = if bf16 {
-                v.iter().flat_map(|x| half::bf16::from_f32(*x).to_le_bytes()).collect()
+                v.iter()
+                    .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
+                    .collect()
             } else {
                 v.iter().flat_map(|x| x.to_le_bytes()).collect()
             };
             (n.clone(), bytes, t.dims().to_vec())
         })
         .collect();
-    let dt = if bf16 { safetensors::Dtype::BF16 } else { safetensors::Dtype::F32 };
+    let dt = if bf16 {
+        safetensors::Dtype::BF16
+    } else {
+        safetensors::Dtype::F32
+    };
     let tv: Vec<(String, safetensors::tensor::TensorView)> = views
         .iter()
-        .map(|(n, b, s)| (n.clone(), safetensors::tensor::TensorView::new(dt, s.clone(), b).unwrap()))
+        .map(|(n, b, s)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(dt, s.clone(), b).unwrap(),
+            )
+        })
         .collect();
     std::fs::write(path, safetensors::serialize(tv, None).unwrap()).unwrap();
 }
 
 /// Writes `store` as an HF/NVILA-layout checkpoint.
-fn write_nvila(dir: &std::path::Path, cfg: &VlmConfig, store: &Store, tok: &pthink_runtime::Tokenizer, bf16: bool) {
+fn write_nvila(
+    dir: &std::path::Path,
+    cfg: &VlmConfig,
+    store: &Store,
+    tok: &pthink_runtime::Tokenizer,
+    bf16: bool,
+) {
     let dense = io::dense_tensors(store).unwrap();
-    for (folder, prefix) in [("llm", "llm."), ("vision_tower", "vision_tower."), ("mm_projector", "mm_projector.")] {
+    for (folder, prefix) in [
+        ("llm", "llm."),
+        ("vision_tower", "vision_tower."),
+        ("mm_projector", "mm_projector."),
+    ] {
         std::fs::create_dir_all(dir.join(folder)).unwrap();
         let t: Vec<(String, candle_core::Tensor)> = dense
             .iter()
@@ -115,8 +187,16 @@ fn write_nvila(dir: &std::path::Path, cfg: &VlmConfig, store: &Store, tok: &pthi
         // Split the LLM into two shards, as large HF checkpoints are.
         if folder == "llm" {
             let (a, b) = t.split_at(t.len() / 2);
-            write_st(&dir.join(folder).join("model-00001-of-00002.safetensors"), a, bf16);
-            write_st(&dir.join(folder).join("model-00002-of-00002.safetensors"), b, bf16);
+            write_st(
+                &dir.join(folder).join("model-00001-of-00002.safetensors"),
+                a,
+                bf16,
+            );
+            write_st(
+                &dir.join(folder).join("model-00002-of-00002.safetensors"),
+                b,
+                bf16,
+            );
         } else {
             write_st(&dir.join(folder).join("model.safetensors"), &t, bf16);
         }

@@ -85,7 +85,12 @@ impl Decoder {
     /// Runs `x` (`[1, t, hidden]`) through the layers. With a cache, the new tokens take the
     /// positions after the cached ones and their K/V are appended; without, positions start
     /// at 0. Returns the final-norm hidden states `[1, t, hidden]`.
-    pub fn forward(&self, x: &Tensor, mut cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mut cache: Option<&mut KvCache>,
+        mode: Mode,
+    ) -> Result<Tensor> {
         let (_, t, _) = x.dims3()?;
         let start = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         if start + t > self.cos.dim(0)? {
@@ -110,9 +115,21 @@ impl Decoder {
         let mut x = x.clone();
         for (li, l) in self.layers.iter().enumerate() {
             let h = l.ln1.forward(&x, mode)?;
-            let q = l.q.forward(&h)?.reshape((1, t, heads, hd))?.transpose(1, 2)?.contiguous()?;
-            let k = l.k.forward(&h)?.reshape((1, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
-            let v = l.v.forward(&h)?.reshape((1, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let q =
+                l.q.forward(&h)?
+                    .reshape((1, t, heads, hd))?
+                    .transpose(1, 2)?
+                    .contiguous()?;
+            let k =
+                l.k.forward(&h)?
+                    .reshape((1, t, kvh, hd))?
+                    .transpose(1, 2)?
+                    .contiguous()?;
+            let v =
+                l.v.forward(&h)?
+                    .reshape((1, t, kvh, hd))?
+                    .transpose(1, 2)?
+                    .contiguous()?;
             let (q, k) = match mode {
                 Mode::Train => (
                     candle_nn::rotary_emb::rope_slow(&q, &cos, &sin)?,
@@ -168,7 +185,15 @@ impl Decoder {
 fn causal_mask(t: usize, start: usize, dev: &Device) -> Result<Tensor> {
     let total = start + t;
     let data: Vec<f32> = (0..t)
-        .flat_map(|i| (0..total).map(move |j| if j <= start + i { 0.0 } else { f32::NEG_INFINITY }))
+        .flat_map(|i| {
+            (0..total).map(move |j| {
+                if j <= start + i {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+        })
         .collect();
     Tensor::from_vec(data, (t, total), dev)
 }
@@ -194,4 +219,3 @@ impl Embedding {
         }
     }
 }
-

@@ -31,7 +31,13 @@ pub struct Linear {
 }
 
 impl Linear {
-    pub fn load(lw: &Loader, name: &str, out: usize, inp: usize, bias: bool) -> crate::Result<Linear> {
+    pub fn load(
+        lw: &Loader,
+        name: &str,
+        out: usize,
+        inp: usize,
+        bias: bool,
+    ) -> crate::Result<Linear> {
         let weight = lw.matmul(&format!("{name}.weight"), out, inp)?;
         let bias = if bias {
             Some(lw.dense(&format!("{name}.bias"), &[out])?)

@@ -53,8 +53,14 @@ impl Vit {
                 fc2: Linear::load(&b, "mlp.fc2", w, cfg.intermediate_size, true)?,
             });
         }
-        let post_ln = if cfg.select_layer == -1 || cfg.select_layer == cfg.num_hidden_layers as i32 {
-            Some(LayerNorm::load(&lw.push("vision_model"), "post_layernorm", w, eps)?)
+        let post_ln = if cfg.select_layer == -1 || cfg.select_layer == cfg.num_hidden_layers as i32
+        {
+            Some(LayerNorm::load(
+                &lw.push("vision_model"),
+                "post_layernorm",
+                w,
+                eps,
+            )?)
         } else {
             None
         };

@@ -31,7 +31,11 @@ impl Vlm {
         Ok(Vlm {
             cfg: cfg.clone(),
             vit: Vit::load(&cfg.vision, &lw.push("vision_tower"))?,
-            projector: Projector::load(&lw.push("mm_projector"), cfg.vision.hidden_size, cfg.llm.hidden_size)?,
+            projector: Projector::load(
+                &lw.push("mm_projector"),
+                cfg.vision.hidden_size,
+                cfg.llm.hidden_size,
+            )?,
             llm: Decoder::load(&cfg.llm, &lw.push("llm"), max_positions)?,
         })
     }
@@ -55,7 +59,7 @@ impl Vlm {
         let mut parts = Vec::with_capacity(pieces.len());
         for p in pieces {
             match p {
-                Piece::Tokens(ids) if ids.is_empty() => {}
+                Piece::Tokens([]) => {}
                 Piece::Tokens(ids) => parts.push(self.llm.embed(ids)?),
                 Piece::Frame(f) => parts.push((*f).clone()),
             }
@@ -64,7 +68,12 @@ impl Vlm {
     }
 
     /// Decoder pass over a prompt; returns hidden states `[1, t, hidden]`.
-    pub fn forward(&self, pieces: &[Piece], cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        pieces: &[Piece],
+        cache: Option<&mut KvCache>,
+        mode: Mode,
+    ) -> Result<Tensor> {
         let x = self.embed(pieces)?;
         self.llm.forward(&x, cache, mode)
     }

@@ -3,7 +3,7 @@
 //! weight's shape) and `NAME.scale` (F16, `[rows, cols / 32]`), the Q8_0 layout (one scale per
 //! block of 32 values along each row).
 
-use super::{Precision, Spec, Stored, Store};
+use super::{Precision, Spec, Store, Stored};
 use crate::error::{Result, RuntimeError};
 use candle_core::quantized::{ggml_file::qtensor_from_ggml, GgmlDType};
 use candle_core::{DType, Device, Tensor};
@@ -22,7 +22,11 @@ pub fn quantize_row(row: &[f32], qs: &mut Vec<i8>, scales: &mut Vec<f16>) {
         let d = amax / 127.0;
         let id = if d > 0.0 { 1.0 / d } else { 0.0 };
         scales.push(f16::from_f32(d));
-        qs.extend(block.iter().map(|v| (v * id).round().clamp(-127.0, 127.0) as i8));
+        qs.extend(
+            block
+                .iter()
+                .map(|v| (v * id).round().clamp(-127.0, 127.0) as i8),
+        );
     }
 }
 
@@ -49,7 +53,11 @@ pub enum Encoded {
 pub fn encode(spec: &Spec, t: &Tensor, precision: Precision) -> Result<Encoded> {
     let shape = t.dims().to_vec();
     let data: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-    let f16_bytes = |d: &[f32]| d.iter().flat_map(|v| f16::from_f32(*v).to_le_bytes()).collect::<Vec<u8>>();
+    let f16_bytes = |d: &[f32]| {
+        d.iter()
+            .flat_map(|v| f16::from_f32(*v).to_le_bytes())
+            .collect::<Vec<u8>>()
+    };
     Ok(match precision {
         Precision::F32 => Encoded::F32(shape, data.iter().flat_map(|v| v.to_le_bytes()).collect()),
         Precision::F16 => Encoded::F16(shape, f16_bytes(&data)),
@@ -76,12 +84,24 @@ pub fn serialize(tensors: &[(String, Encoded)], precision: Precision) -> Result<
     let bad = |e: safetensors::SafeTensorError| RuntimeError::Invalid(format!("safetensors: {e}"));
     for (name, enc) in tensors {
         match enc {
-            Encoded::F32(s, b) => views.push((name.clone(), TensorView::new(Dtype::F32, s.clone(), b).map_err(bad)?)),
-            Encoded::F16(s, b) => views.push((name.clone(), TensorView::new(Dtype::F16, s.clone(), b).map_err(bad)?)),
+            Encoded::F32(s, b) => views.push((
+                name.clone(),
+                TensorView::new(Dtype::F32, s.clone(), b).map_err(bad)?,
+            )),
+            Encoded::F16(s, b) => views.push((
+                name.clone(),
+                TensorView::new(Dtype::F16, s.clone(), b).map_err(bad)?,
+            )),
             Encoded::Q8 { shape, qs, scales } => {
-                views.push((format!("{name}.q8"), TensorView::new(Dtype::I8, shape.clone(), qs).map_err(bad)?));
+                views.push((
+                    format!("{name}.q8"),
+                    TensorView::new(Dtype::I8, shape.clone(), qs).map_err(bad)?,
+                ));
                 let sshape = vec![shape[0], shape[1] / 32];
-                views.push((format!("{name}.scale"), TensorView::new(Dtype::F16, sshape, scales).map_err(bad)?));
+                views.push((
+                    format!("{name}.scale"),
+                    TensorView::new(Dtype::F16, sshape, scales).map_err(bad)?,
+                ));
             }
         }
     }
@@ -105,7 +125,11 @@ pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
     let mut tensors = BTreeMap::new();
     let names: Vec<String> = st.names().into_iter().map(|s| s.to_string()).collect();
     for name in &names {
-        if name.ends_with(".scale") && names.iter().any(|n| n == &format!("{}.q8", name.trim_end_matches(".scale"))) {
+        if name.ends_with(".scale")
+            && names
+                .iter()
+                .any(|n| n == &format!("{}.q8", name.trim_end_matches(".scale")))
+        {
             continue;
         }
         let view = st.tensor(name).map_err(|e| terr(name, e.to_string()))?;
@@ -119,7 +143,15 @@ pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
                 .tensor(&sname)
                 .map_err(|_| terr(name, format!("int8 weight without its `{sname}`")))?;
             if scale.dtype() != Dtype::F16 || scale.shape() != [shape[0], shape[1] / 32] {
-                return Err(terr(&sname, format!("expected F16 {:?}, got {:?} {:?}", [shape[0], shape[1] / 32], scale.dtype(), scale.shape())));
+                return Err(terr(
+                    &sname,
+                    format!(
+                        "expected F16 {:?}, got {:?} {:?}",
+                        [shape[0], shape[1] / 32],
+                        scale.dtype(),
+                        scale.shape()
+                    ),
+                ));
             }
             let (qs, sc) = (view.data(), scale.data());
             let blocks = shape[0] * shape[1] / 32;
@@ -136,11 +168,20 @@ pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
             Dtype::F32 => DType::F32,
             Dtype::F16 => DType::F16,
             Dtype::BF16 => DType::BF16,
-            other => return Err(terr(name, format!("dtype {other:?} is not supported (F32, F16, BF16 or int8 pairs)"))),
+            other => {
+                return Err(terr(
+                    name,
+                    format!("dtype {other:?} is not supported (F32, F16, BF16 or int8 pairs)"),
+                ))
+            }
         };
         let t = Tensor::from_raw_buffer(view.data(), dtype, &shape, &Device::Cpu)?;
         // bf16 arithmetic is slow on CPUs: keep f32.
-        let t = if dtype == DType::BF16 { t.to_dtype(DType::F32)? } else { t };
+        let t = if dtype == DType::BF16 {
+            t.to_dtype(DType::F32)?
+        } else {
+            t
+        };
         tensors.insert(name.clone(), Stored::Dense(t));
     }
     Ok(Store::File {

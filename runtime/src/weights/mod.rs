@@ -93,15 +93,28 @@ impl Spec {
 /// Every tensor of a module, in a fixed order.
 pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
     let mut out = Vec::new();
-    let mut add = |name: String, shape: Vec<usize>, kind: Kind| out.push(Spec { name, shape, kind });
+    let mut add =
+        |name: String, shape: Vec<usize>, kind: Kind| out.push(Spec { name, shape, kind });
     let v = &cfg.vision;
     let w = v.hidden_size;
     let p = v.patch_size;
     let n_patches = (v.image_size / p).pow(2);
     let vt = "vision_tower.vision_model";
-    add(format!("{vt}.embeddings.patch_embedding.weight"), vec![w, 3 * p * p], Kind::Matmul);
-    add(format!("{vt}.embeddings.patch_embedding.bias"), vec![w], Kind::Bias);
-    add(format!("{vt}.embeddings.position_embedding.weight"), vec![n_patches, w], Kind::Position);
+    add(
+        format!("{vt}.embeddings.patch_embedding.weight"),
+        vec![w, 3 * p * p],
+        Kind::Matmul,
+    );
+    add(
+        format!("{vt}.embeddings.patch_embedding.bias"),
+        vec![w],
+        Kind::Bias,
+    );
+    add(
+        format!("{vt}.embeddings.position_embedding.weight"),
+        vec![n_patches, w],
+        Kind::Position,
+    );
     for i in 0..crate::model::vit::used_layers(v) {
         let b = format!("{vt}.encoder.layers.{i}");
         for ln in ["layer_norm1", "layer_norm2"] {
@@ -109,12 +122,28 @@ pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
             add(format!("{b}.{ln}.bias"), vec![w], Kind::Bias);
         }
         for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            add(format!("{b}.self_attn.{proj}.weight"), vec![w, w], Kind::Matmul);
+            add(
+                format!("{b}.self_attn.{proj}.weight"),
+                vec![w, w],
+                Kind::Matmul,
+            );
             add(format!("{b}.self_attn.{proj}.bias"), vec![w], Kind::Bias);
         }
-        add(format!("{b}.mlp.fc1.weight"), vec![v.intermediate_size, w], Kind::Matmul);
-        add(format!("{b}.mlp.fc1.bias"), vec![v.intermediate_size], Kind::Bias);
-        add(format!("{b}.mlp.fc2.weight"), vec![w, v.intermediate_size], Kind::Matmul);
+        add(
+            format!("{b}.mlp.fc1.weight"),
+            vec![v.intermediate_size, w],
+            Kind::Matmul,
+        );
+        add(
+            format!("{b}.mlp.fc1.bias"),
+            vec![v.intermediate_size],
+            Kind::Bias,
+        );
+        add(
+            format!("{b}.mlp.fc2.weight"),
+            vec![w, v.intermediate_size],
+            Kind::Matmul,
+        );
         add(format!("{b}.mlp.fc2.bias"), vec![w], Kind::Bias);
     }
     if v.select_layer == -1 || v.select_layer == v.num_hidden_layers as i32 {
@@ -123,32 +152,76 @@ pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
     }
     let l = &cfg.llm;
     let h = l.hidden_size;
-    add("mm_projector.layers.1.weight".into(), vec![4 * w], Kind::Scale);
+    add(
+        "mm_projector.layers.1.weight".into(),
+        vec![4 * w],
+        Kind::Scale,
+    );
     add("mm_projector.layers.1.bias".into(), vec![4 * w], Kind::Bias);
-    add("mm_projector.layers.2.weight".into(), vec![h, 4 * w], Kind::Matmul);
+    add(
+        "mm_projector.layers.2.weight".into(),
+        vec![h, 4 * w],
+        Kind::Matmul,
+    );
     add("mm_projector.layers.2.bias".into(), vec![h], Kind::Bias);
-    add("mm_projector.layers.4.weight".into(), vec![h, h], Kind::Matmul);
+    add(
+        "mm_projector.layers.4.weight".into(),
+        vec![h, h],
+        Kind::Matmul,
+    );
     add("mm_projector.layers.4.bias".into(), vec![h], Kind::Bias);
     let kv = l.num_key_value_heads * (h / l.num_attention_heads);
-    add("llm.model.embed_tokens.weight".into(), vec![l.vocab_size, h], Kind::Embedding);
+    add(
+        "llm.model.embed_tokens.weight".into(),
+        vec![l.vocab_size, h],
+        Kind::Embedding,
+    );
     for i in 0..l.num_hidden_layers {
         let b = format!("llm.model.layers.{i}");
         add(format!("{b}.input_layernorm.weight"), vec![h], Kind::Scale);
-        add(format!("{b}.post_attention_layernorm.weight"), vec![h], Kind::Scale);
+        add(
+            format!("{b}.post_attention_layernorm.weight"),
+            vec![h],
+            Kind::Scale,
+        );
         for (proj, out) in [("q_proj", h), ("k_proj", kv), ("v_proj", kv)] {
-            add(format!("{b}.self_attn.{proj}.weight"), vec![out, h], Kind::Matmul);
+            add(
+                format!("{b}.self_attn.{proj}.weight"),
+                vec![out, h],
+                Kind::Matmul,
+            );
             if l.qkv_bias {
                 add(format!("{b}.self_attn.{proj}.bias"), vec![out], Kind::Bias);
             }
         }
-        add(format!("{b}.self_attn.o_proj.weight"), vec![h, h], Kind::Matmul);
-        add(format!("{b}.mlp.gate_proj.weight"), vec![l.intermediate_size, h], Kind::Matmul);
-        add(format!("{b}.mlp.up_proj.weight"), vec![l.intermediate_size, h], Kind::Matmul);
-        add(format!("{b}.mlp.down_proj.weight"), vec![h, l.intermediate_size], Kind::Matmul);
+        add(
+            format!("{b}.self_attn.o_proj.weight"),
+            vec![h, h],
+            Kind::Matmul,
+        );
+        add(
+            format!("{b}.mlp.gate_proj.weight"),
+            vec![l.intermediate_size, h],
+            Kind::Matmul,
+        );
+        add(
+            format!("{b}.mlp.up_proj.weight"),
+            vec![l.intermediate_size, h],
+            Kind::Matmul,
+        );
+        add(
+            format!("{b}.mlp.down_proj.weight"),
+            vec![h, l.intermediate_size],
+            Kind::Matmul,
+        );
     }
     add("llm.model.norm.weight".into(), vec![h], Kind::Scale);
     if !l.tie_word_embeddings {
-        add("llm.lm_head.weight".into(), vec![l.vocab_size, h], Kind::Matmul);
+        add(
+            "llm.lm_head.weight".into(),
+            vec![l.vocab_size, h],
+            Kind::Matmul,
+        );
     }
     out
 }

@@ -61,7 +61,9 @@ pub struct Imported {
 /// Reads an NVILA-layout directory.
 pub fn import(dir: &Path) -> Result<Imported> {
     let select_layer = if dir.join("config.json").exists() {
-        json::<TopConfig>(&dir.join("config.json"))?.mm_vision_select_layer.unwrap_or(-2)
+        json::<TopConfig>(&dir.join("config.json"))?
+            .mm_vision_select_layer
+            .unwrap_or(-2)
     } else {
         -2
     };
@@ -69,18 +71,26 @@ pub fn import(dir: &Path) -> Result<Imported> {
     vision.select_layer = select_layer;
     let mut llm: DecoderConfig = json(&dir.join("llm/config.json"))?;
     let tok_path = dir.join("llm/tokenizer.json");
-    let tokenizer = Tokenizer::with_special_tokens(&tok_path.display().to_string(), &read(&tok_path)?)?;
+    let tokenizer =
+        Tokenizer::with_special_tokens(&tok_path.display().to_string(), &read(&tok_path)?)?;
     llm.vocab_size = llm.vocab_size.max(tokenizer.vocab_size());
     let config = VlmConfig { vision, llm };
     config.validate()?;
     let mut tensors: BTreeMap<String, Stored> = BTreeMap::new();
-    for (folder, prefix) in [("llm", "llm."), ("vision_tower", "vision_tower."), ("mm_projector", "mm_projector.")] {
+    for (folder, prefix) in [
+        ("llm", "llm."),
+        ("vision_tower", "vision_tower."),
+        ("mm_projector", "mm_projector."),
+    ] {
         for file in shards(&dir.join(folder))? {
             let bytes = read(&file)?;
             let store = super::io::deserialize(&file.display().to_string(), &bytes, false)?;
             if let Store::File { tensors: t, .. } = store {
                 for (name, v) in t {
-                    let name = name.strip_prefix("mm_projector.").unwrap_or(&name).to_string();
+                    let name = name
+                        .strip_prefix("mm_projector.")
+                        .unwrap_or(&name)
+                        .to_string();
                     tensors.insert(format!("{prefix}{name}"), v);
                 }
             }
@@ -91,11 +101,19 @@ pub fn import(dir: &Path) -> Result<Imported> {
     if let Some(Stored::Dense(t)) = tensors.get(emb).cloned() {
         let (rows, cols) = t.dims2()?;
         if rows < config.llm.vocab_size {
-            let pad = candle_core::Tensor::zeros((config.llm.vocab_size - rows, cols), t.dtype(), t.device())?;
-            tensors.insert(emb.to_string(), Stored::Dense(candle_core::Tensor::cat(&[&t, &pad], 0)?));
+            let pad = candle_core::Tensor::zeros(
+                (config.llm.vocab_size - rows, cols),
+                t.dtype(),
+                t.device(),
+            )?;
+            tensors.insert(
+                emb.to_string(),
+                Stored::Dense(candle_core::Tensor::cat(&[&t, &pad], 0)?),
+            );
         }
     }
-    let wanted: std::collections::BTreeSet<String> = specs(&config).into_iter().map(|s| s.name).collect();
+    let wanted: std::collections::BTreeSet<String> =
+        specs(&config).into_iter().map(|s| s.name).collect();
     for name in &wanted {
         if !tensors.contains_key(name) {
             return Err(RuntimeError::Tensor {

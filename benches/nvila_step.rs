@@ -1,0 +1,59 @@
+//! One nvila-2b agent step with int8 weights: cold (first frame) and warm (the next ones),
+//! split into vision / PRM / PG-VLA. Gated: it runs only with
+//! `PTHINK_BENCH_NVILA=DIR`, a directory made by
+//! `pthink init --preset nvila-2b --precision int8 --out DIR` (minutes on 2 cores), e.g.
+//! `PTHINK_BENCH_NVILA=/tmp/nvila cargo bench --bench nvila_step`.
+
+use pthink_runtime::{Agent, Precision};
+use pthink_sim::{Camera, Dataset, DatasetConfig, Env, Split};
+use std::sync::Arc;
+
+fn main() {
+    let Ok(dir) = std::env::var("PTHINK_BENCH_NVILA") else {
+        eprintln!("nvila_step: set PTHINK_BENCH_NVILA=DIR (see the file's header) to run");
+        return;
+    };
+    let steps: usize = std::env::var("PTHINK_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let t0 = std::time::Instant::now();
+    let mut agent = Agent::load(std::path::Path::new(&dir), Precision::Int8)
+        .expect("nvila-2b int8 model directory");
+    // Random weights never emit <eos>: cap the progress text as the criterion benches do.
+    agent.config.max_progress_tokens = 24;
+    let agent = Arc::new(agent);
+    println!("load: {:.1} s", t0.elapsed().as_secs_f64());
+    let cfg = DatasetConfig {
+        val_unseen_episodes: 1,
+        ..DatasetConfig::default()
+    };
+    let ds = Dataset::generate(Split::ValUnseen, &cfg).expect("val_unseen");
+    let ep = &ds.episodes[0];
+    let size = agent.image_size();
+    let mut env = Env::new(
+        ds.world(ep).expect("world"),
+        ep,
+        Camera::square(size as u32),
+    );
+    let mut episode = agent.start(&ep.instruction_text).expect("start");
+    println!("step  vision_s  prm_s  pgvla_s  total_s");
+    for s in 0..steps {
+        let frame = env.observe();
+        let out = episode.step(&frame.data, size, size).expect("step");
+        let t = &out.timings;
+        println!(
+            "{:>4} {:>9.2} {:>6.2} {:>8.2} {:>8.2}",
+            s + 1,
+            t.vision_ms / 1e3,
+            t.prm_ms / 1e3,
+            t.pgvla_ms / 1e3,
+            t.total_ms / 1e3
+        );
+        for a in &out.actions {
+            if let Some(act) = pthink_sim::Action::from_name(&a.name) {
+                env.step(act);
+            }
+        }
+    }
+}
