@@ -72,6 +72,45 @@ enum Command {
         #[arg(long)]
         model: PathBuf,
     },
+    /// The HTTP service: POST /act for simulators and robots.
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Model directory (default: the bundled model in models/).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, default_value = "int8")]
+    precision: Precision,
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: String,
+    /// Bearer token required on every route but /healthz (also PTHINK_API_KEY).
+    #[arg(long, env = "PTHINK_API_KEY")]
+    api_key: Option<String>,
+    /// Inference workers (steps run at once).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Steps that may wait for a worker before the server answers 503.
+    #[arg(long, default_value_t = 64)]
+    queue: usize,
+    #[arg(long, default_value_t = 256)]
+    max_sessions: usize,
+    /// KV-cache memory all sessions may hold, MiB.
+    #[arg(long, default_value_t = 2048)]
+    max_cache_mib: usize,
+    /// Seconds an idle episode is kept.
+    #[arg(long, default_value_t = 600)]
+    ttl_secs: u64,
+    /// Seconds a request may take.
+    #[arg(long, default_value_t = 120)]
+    timeout_secs: u64,
+    /// Largest request body, MiB.
+    #[arg(long, default_value_t = 16)]
+    body_limit_mib: usize,
+    /// Actions executed per call (E, 1..=3).
+    #[arg(long, default_value_t = 3)]
+    executed: usize,
 }
 
 #[derive(Subcommand)]
@@ -160,8 +199,14 @@ impl std::str::FromStr for AgentSpec {
 #[derive(Args)]
 struct EvalArgs {
     /// expert, random, forward, or model:DIR (a model directory).
-    #[arg(long)]
-    agent: AgentSpec,
+    #[arg(long, required_unless_present = "remote")]
+    agent: Option<AgentSpec>,
+    /// Drive a running `pthink serve` over HTTP instead (e.g. http://127.0.0.1:8080).
+    #[arg(long, conflicts_with = "agent")]
+    remote: Option<String>,
+    /// Bearer token for --remote (also PTHINK_API_KEY).
+    #[arg(long, env = "PTHINK_API_KEY")]
+    api_key: Option<String>,
     /// Weights to load for model:DIR.
     #[arg(long, default_value = "int8")]
     precision: Precision,
@@ -240,6 +285,7 @@ fn main() -> Result<()> {
             precision,
         } => import_nvila(&from, &out, precision),
         Command::Info { model } => info(&model),
+        Command::Serve(args) => serve(args),
     }
 }
 
@@ -350,9 +396,23 @@ fn policy(kind: AgentKind, seed: u64) -> Box<dyn Policy> {
 
 fn eval(args: EvalArgs) -> Result<()> {
     let ds = dataset(args.split, &args.data, args.episodes)?;
-    let (mut p, name, camera): (Box<dyn Policy>, String, Camera) = match &args.agent {
-        AgentSpec::Builtin(n) => {
-            let kind = match *n {
+    let spec = match (&args.agent, &args.remote) {
+        (_, Some(url)) => None.ok_or(url.clone()),
+        (Some(a), None) => Ok(a.clone()),
+        (None, None) => bail!("give --agent or --remote"),
+    };
+    let (mut p, name, camera): (Box<dyn Policy>, String, Camera) = match spec {
+        Err(url) => {
+            let remote = RemotePolicy::connect(&url, args.api_key.clone())?;
+            let size = remote.image_size;
+            (
+                Box::new(remote),
+                format!("remote:{url}"),
+                Camera::square(size),
+            )
+        }
+        Ok(AgentSpec::Builtin(n)) => {
+            let kind = match n {
                 "expert" => AgentKind::Expert,
                 "random" => AgentKind::Random,
                 _ => AgentKind::Forward,
@@ -363,8 +423,8 @@ fn eval(args: EvalArgs) -> Result<()> {
                 Camera::default(),
             )
         }
-        AgentSpec::Model(dir) => {
-            let mut agent = Agent::load(dir, args.precision)
+        Ok(AgentSpec::Model(dir)) => {
+            let mut agent = Agent::load(&dir, args.precision)
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
             agent.options.executed = args.executed;
             let size = agent.image_size() as u32;
@@ -788,5 +848,159 @@ fn bytes_h(n: usize) -> String {
         n if n >= 1 << 30 => format!("{:.2} GiB", n as f64 / (1u64 << 30) as f64),
         n if n >= 1 << 20 => format!("{:.1} MiB", n as f64 / (1u64 << 20) as f64),
         n => format!("{:.1} KiB", n as f64 / 1024.0),
+    }
+}
+
+/// Default model directory: the bundled agent.
+const BUNDLED_MODEL: &str = "models/small";
+
+fn serve(args: ServeArgs) -> Result<()> {
+    let dir = args
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(BUNDLED_MODEL));
+    if !dir.join("config.json").exists() {
+        bail!(
+            "no model at {} (the bundled model ships with the trainer; pass --model DIR, e.g. one made by `pthink init`)",
+            dir.display()
+        );
+    }
+    let mut agent = Agent::load(&dir, args.precision)
+        .with_context(|| format!("loading the model in {}", dir.display()))?;
+    agent.options.executed = args.executed;
+    let limits = pthink_server::Limits {
+        workers: args.workers.max(1),
+        queue: args.queue,
+        max_sessions: args.max_sessions.max(1),
+        max_cache_bytes: args.max_cache_mib << 20,
+        ttl: std::time::Duration::from_secs(args.ttl_secs),
+        request_timeout: std::time::Duration::from_secs(args.timeout_secs),
+        body_limit: args.body_limit_mib << 20,
+    };
+    let state = pthink_server::AppState::new(Arc::new(agent), limits, args.api_key.clone());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&args.addr)
+            .await
+            .with_context(|| format!("binding {}", args.addr))?;
+        eprintln!(
+            "pthink serve: {} ({}) on http://{}{}",
+            dir.display(),
+            args.precision,
+            listener.local_addr()?,
+            if args.api_key.is_some() {
+                " (bearer token required)"
+            } else {
+                ""
+            }
+        );
+        let shutdown = async {
+            #[cfg(unix)]
+            {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .expect("SIGTERM handler");
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+            eprintln!("shutting down: draining requests in flight");
+        };
+        pthink_server::serve(listener, state, shutdown).await?;
+        Ok(())
+    })
+}
+
+/// Drives a remote `pthink serve` through its HTTP API.
+struct RemotePolicy {
+    base: String,
+    key: Option<String>,
+    image_size: u32,
+    episode: Option<String>,
+    instruction: String,
+}
+
+impl RemotePolicy {
+    fn connect(url: &str, key: Option<String>) -> Result<RemotePolicy> {
+        let base = url.trim_end_matches('/').to_string();
+        let mut req = ureq::get(&format!("{base}/v1/model"));
+        if let Some(k) = &key {
+            req = req.set("authorization", &format!("Bearer {k}"));
+        }
+        let model: serde_json::Value = req
+            .call()
+            .map_err(|e| anyhow::anyhow!("GET {base}/v1/model: {e}"))?
+            .into_json()?;
+        let image_size = model["image_size"]
+            .as_u64()
+            .ok_or_else(|| anyhow::anyhow!("{base}/v1/model has no image_size"))?
+            as u32;
+        Ok(RemotePolicy {
+            base,
+            key,
+            image_size,
+            episode: None,
+            instruction: String::new(),
+        })
+    }
+
+    fn request(&self, method: &str, path: &str) -> ureq::Request {
+        let mut r = ureq::request(method, &format!("{}{path}", self.base));
+        if let Some(k) = &self.key {
+            r = r.set("authorization", &format!("Bearer {k}"));
+        }
+        r
+    }
+}
+
+impl Policy for RemotePolicy {
+    fn reset(&mut self, episode: &Episode) -> Result<(), pthink_sim::BoxError> {
+        if let Some(id) = self.episode.take() {
+            let _ = self.request("DELETE", &format!("/v1/episodes/{id}")).call();
+        }
+        self.instruction = episode.instruction_text.clone();
+        Ok(())
+    }
+
+    fn act(
+        &mut self,
+        obs: &pthink_sim::Observation<'_>,
+    ) -> Result<Vec<pthink_sim::Action>, pthink_sim::BoxError> {
+        use base64::Engine as _;
+        let f = obs.frame();
+        let mut body = serde_json::json!({"image": {
+            "format": "rgb8", "width": f.width, "height": f.height,
+            "data": base64::engine::general_purpose::STANDARD.encode(&f.data),
+        }});
+        match &self.episode {
+            Some(id) => body["episode_id"] = id.clone().into(),
+            None => body["instruction"] = self.instruction.clone().into(),
+        }
+        let resp: serde_json::Value = match self.request("POST", "/act").send_json(body) {
+            Ok(r) => r.into_json()?,
+            Err(ureq::Error::Status(code, r)) => {
+                return Err(
+                    format!("POST /act: {code}: {}", r.into_string().unwrap_or_default()).into(),
+                )
+            }
+            Err(e) => return Err(format!("POST /act: {e}").into()),
+        };
+        self.episode = resp["episode_id"].as_str().map(|s| s.to_string());
+        let actions = resp["actions"]
+            .as_array()
+            .ok_or("POST /act: no actions in the answer")?;
+        actions
+            .iter()
+            .map(|a| {
+                let name = a["name"].as_str().unwrap_or("");
+                pthink_sim::Action::from_name(name)
+                    .ok_or_else(|| format!("unknown action `{name}`").into())
+            })
+            .collect()
     }
 }

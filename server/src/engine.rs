@@ -104,7 +104,11 @@ fn finish_step(
 }
 
 fn lock_err<T>(_: T) -> ApiError {
-    ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "session table lock poisoned")
+    ApiError::new(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        "internal",
+        "session table lock poisoned",
+    )
 }
 
 impl Engine {
@@ -131,7 +135,11 @@ impl Engine {
     pub fn cache_bytes(&self) -> usize {
         self.sessions
             .lock()
-            .map(|s| s.values().map(|x| x.cache_bytes.load(Ordering::Relaxed)).sum())
+            .map(|s| {
+                s.values()
+                    .map(|x| x.cache_bytes.load(Ordering::Relaxed))
+                    .sum()
+            })
             .unwrap_or(0)
     }
 
@@ -144,14 +152,17 @@ impl Engine {
         let before = s.len();
         s.retain(|_, v| v.idle(now) <= self.limits.ttl);
         let n = before - s.len();
-        self.metrics.evictions.fetch_add(n as u64, Ordering::Relaxed);
+        self.metrics
+            .evictions
+            .fetch_add(n as u64, Ordering::Relaxed);
         n
     }
 
     /// Starts (or restarts) an episode; `id` is chosen by the client or generated.
     pub fn create(&self, id: Option<String>, instruction: &str) -> Result<Arc<Session>, ApiError> {
         let episode = self.agent.start(instruction)?;
-        let id = id.unwrap_or_else(|| format!("ep-{}", self.next_id.fetch_add(1, Ordering::Relaxed)));
+        let id =
+            id.unwrap_or_else(|| format!("ep-{}", self.next_id.fetch_add(1, Ordering::Relaxed)));
         let session = Arc::new(Session {
             id: id.clone(),
             instruction: Mutex::new(instruction.to_string()),
@@ -173,7 +184,10 @@ impl Engine {
     fn evict_over_caps(&self, s: &mut HashMap<String, Arc<Session>>, keep: &str) {
         let now = Instant::now();
         loop {
-            let bytes: usize = s.values().map(|x| x.cache_bytes.load(Ordering::Relaxed)).sum();
+            let bytes: usize = s
+                .values()
+                .map(|x| x.cache_bytes.load(Ordering::Relaxed))
+                .sum();
             if s.len() <= self.limits.max_sessions && bytes <= self.limits.max_cache_bytes {
                 return;
             }
@@ -202,8 +216,18 @@ impl Engine {
     }
 
     /// Resolves the session of an `/act` request.
-    pub fn session_for(&self, id: Option<String>, instruction: Option<&str>, reset: bool) -> Result<Arc<Session>, ApiError> {
-        let missing = || ApiError::bad_request("missing_instruction", "`instruction` is required to start an episode");
+    pub fn session_for(
+        &self,
+        id: Option<String>,
+        instruction: Option<&str>,
+        reset: bool,
+    ) -> Result<Arc<Session>, ApiError> {
+        let missing = || {
+            ApiError::bad_request(
+                "missing_instruction",
+                "`instruction` is required to start an episode",
+            )
+        };
         match id {
             None => self.create(None, instruction.ok_or_else(missing)?),
             Some(id) => match self.get(&id)? {
@@ -237,20 +261,33 @@ impl Engine {
                 if self.waiting.fetch_add(1, Ordering::SeqCst) >= self.limits.queue {
                     self.waiting.fetch_sub(1, Ordering::SeqCst);
                     self.metrics.rejected.fetch_add(1, Ordering::Relaxed);
-                    let mut e = ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "overloaded", "all inference workers are busy and the queue is full; retry later");
+                    let mut e = ApiError::new(
+                        StatusCode::SERVICE_UNAVAILABLE,
+                        "overloaded",
+                        "all inference workers are busy and the queue is full; retry later",
+                    );
                     e.retry_after = Some(1);
                     return Err(e);
                 }
                 let p = self.workers.clone().acquire_owned().await;
                 self.waiting.fetch_sub(1, Ordering::SeqCst);
-                p.map_err(|_| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", "the server is shutting down"))?
+                p.map_err(|_| {
+                    ApiError::new(
+                        StatusCode::SERVICE_UNAVAILABLE,
+                        "shutting_down",
+                        "the server is shutting down",
+                    )
+                })?
             }
         };
         let mut guard = guard;
-        let mut episode = guard
-            .episode
-            .take()
-            .ok_or_else(|| ApiError::new(StatusCode::CONFLICT, "episode_busy", "the previous step of this episode failed to finish"))?;
+        let mut episode = guard.episode.take().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "episode_busy",
+                "the previous step of this episode failed to finish",
+            )
+        })?;
         let timeout = self.limits.request_timeout;
         let mut handle = tokio::task::spawn_blocking(move || {
             let t0 = Instant::now();
@@ -259,7 +296,13 @@ impl Engine {
             (episode, out, t0.elapsed())
         });
         let result = match tokio::time::timeout(timeout, &mut handle).await {
-            Ok(joined) => joined.map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "inference_failed", e.to_string()))?,
+            Ok(joined) => joined.map_err(|e| {
+                ApiError::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "inference_failed",
+                    e.to_string(),
+                )
+            })?,
             Err(_) => {
                 // The step keeps running on its worker; the session stays locked until it
                 // finishes and its caches are put back, so the episode is never lost and its

@@ -46,7 +46,11 @@ impl From<pthink_runtime::RuntimeError> for ApiError {
             R::Frame(m) => ApiError::bad_request("bad_image", m),
             R::Instruction(m) => ApiError::bad_request("bad_instruction", m),
             R::Invalid(m) => ApiError::bad_request("invalid", m),
-            other => ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "inference_failed", other.to_string()),
+            other => ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "inference_failed",
+                other.to_string(),
+            ),
         }
     }
 }

@@ -16,22 +16,37 @@ const MAX_SIDE: usize = 4096;
 pub fn decode_base64(data: &str) -> Result<Vec<u8>, ApiError> {
     base64::engine::general_purpose::STANDARD
         .decode(data.trim())
-        .map_err(|e| ApiError::bad_request("bad_base64", format!("image.data is not valid base64: {e}")))
+        .map_err(|e| {
+            ApiError::bad_request("bad_base64", format!("image.data is not valid base64: {e}"))
+        })
 }
 
 /// Decodes `bytes` in `format` ("png", "jpeg" or "rgb8"); `declared` is the (width, height)
 /// the client stated, required for rgb8 and checked for the others.
-pub fn decode(format: &str, bytes: &[u8], declared: Option<(usize, usize)>) -> Result<Rgb, ApiError> {
+pub fn decode(
+    format: &str,
+    bytes: &[u8],
+    declared: Option<(usize, usize)>,
+) -> Result<Rgb, ApiError> {
     let img = match format {
         "rgb8" => {
-            let (w, h) = declared.ok_or_else(|| ApiError::bad_request("bad_image", "rgb8 images need width and height"))?;
+            let (w, h) = declared.ok_or_else(|| {
+                ApiError::bad_request("bad_image", "rgb8 images need width and height")
+            })?;
             if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
-                return Err(ApiError::bad_request("bad_image", format!("{w}x{h} is not a usable frame size")));
+                return Err(ApiError::bad_request(
+                    "bad_image",
+                    format!("{w}x{h} is not a usable frame size"),
+                ));
             }
             if bytes.len() != w * h * 3 {
                 return Err(ApiError::bad_request(
                     "bad_image",
-                    format!("rgb8 {w}x{h} needs {} bytes, got {}", w * h * 3, bytes.len()),
+                    format!(
+                        "rgb8 {w}x{h} needs {} bytes, got {}",
+                        w * h * 3,
+                        bytes.len()
+                    ),
                 ));
             }
             Rgb {
@@ -53,7 +68,10 @@ pub fn decode(format: &str, bytes: &[u8], declared: Option<(usize, usize)>) -> R
         if (w, h) != (img.width, img.height) {
             return Err(ApiError::bad_request(
                 "bad_image",
-                format!("declared {w}x{h} but the image is {}x{}", img.width, img.height),
+                format!(
+                    "declared {w}x{h} but the image is {}x{}",
+                    img.width, img.height
+                ),
             ));
         }
     }
@@ -81,16 +99,25 @@ fn decode_png(bytes: &[u8]) -> Result<Rgb, ApiError> {
         return Err(bad(format!("{w}x{h} is not a usable frame size")));
     }
     let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf).map_err(|e| bad(e.to_string()))?;
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| bad(e.to_string()))?;
     if info.bit_depth != png::BitDepth::Eight {
         return Err(bad(format!("bit depth {:?} (need 8)", info.bit_depth)));
     }
     let px = w * h;
     let data = match info.color_type {
         png::ColorType::Rgb => buf[..px * 3].to_vec(),
-        png::ColorType::Rgba => buf[..px * 4].chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect(),
+        png::ColorType::Rgba => buf[..px * 4]
+            .chunks_exact(4)
+            .flat_map(|c| [c[0], c[1], c[2]])
+            .collect(),
         png::ColorType::Grayscale => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
-        other => return Err(bad(format!("colour type {other:?} (need RGB, RGBA or grayscale)"))),
+        other => {
+            return Err(bad(format!(
+                "colour type {other:?} (need RGB, RGBA or grayscale)"
+            )))
+        }
     };
     Ok(Rgb {
         width: w,
@@ -103,12 +130,18 @@ fn decode_jpeg(bytes: &[u8]) -> Result<Rgb, ApiError> {
     let bad = |m: String| ApiError::bad_request("bad_image", format!("JPEG: {m}"));
     let mut dec = jpeg_decoder::Decoder::new(std::io::Cursor::new(bytes));
     let pixels = dec.decode().map_err(|e| bad(e.to_string()))?;
-    let info = dec.info().ok_or_else(|| bad("no image information".into()))?;
+    let info = dec
+        .info()
+        .ok_or_else(|| bad("no image information".into()))?;
     let (w, h) = (info.width as usize, info.height as usize);
     let data = match info.pixel_format {
         jpeg_decoder::PixelFormat::RGB24 => pixels,
         jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
-        other => return Err(bad(format!("pixel format {other:?} (need RGB or grayscale)"))),
+        other => {
+            return Err(bad(format!(
+                "pixel format {other:?} (need RGB or grayscale)"
+            )))
+        }
     };
     Ok(Rgb {
         width: w,

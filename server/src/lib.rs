@@ -34,7 +34,11 @@ pub struct AppState {
 }
 
 impl AppState {
-    pub fn new(agent: Arc<pthink_runtime::Agent>, limits: Limits, api_key: Option<String>) -> AppState {
+    pub fn new(
+        agent: Arc<pthink_runtime::Agent>,
+        limits: Limits,
+        api_key: Option<String>,
+    ) -> AppState {
         AppState {
             engine: Arc::new(Engine::new(agent, limits)),
             api_key,
@@ -51,10 +55,17 @@ pub fn app(state: AppState) -> Router {
         .route("/v1/model", get(model))
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/metrics", get(metrics))
-        .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
+        .route(
+            "/openapi.json",
+            get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }),
+        )
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
         .method_not_allowed_fallback(|| async {
-            ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "method not allowed on this route")
+            ApiError::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method_not_allowed",
+                "method not allowed on this route",
+            )
         })
         .layer(middleware::from_fn_with_state(state.clone(), auth))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
@@ -71,12 +82,15 @@ async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Respon
         .unwrap_or_else(|| "unmatched".to_string());
     let t0 = Instant::now();
     let resp = next.run(req).await;
-    st.engine.metrics.record(&route, resp.status().as_u16(), t0.elapsed().as_secs_f64());
+    st.engine
+        .metrics
+        .record(&route, resp.status().as_u16(), t0.elapsed().as_secs_f64());
     resp
 }
 
 async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response {
-    let open = matches!(req.uri().path(), "/healthz" | "/openapi.json") || req.method() == axum::http::Method::OPTIONS;
+    let open = matches!(req.uri().path(), "/healthz" | "/openapi.json")
+        || req.method() == axum::http::Method::OPTIONS;
     if let (Some(key), false) = (&st.api_key, open) {
         let given = req
             .headers()
@@ -84,7 +98,12 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         if given != Some(key.as_str()) {
-            return ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "missing or wrong bearer token").into_response();
+            return ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "missing or wrong bearer token",
+            )
+            .into_response();
         }
     }
     next.run(req).await
@@ -122,7 +141,8 @@ struct ActMeta {
 }
 
 fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(bytes).map_err(|e| ApiError::bad_request("bad_json", format!("invalid request JSON: {e}")))
+    serde_json::from_slice(bytes)
+        .map_err(|e| ApiError::bad_request("bad_json", format!("invalid request JSON: {e}")))
 }
 
 async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiError> {
@@ -155,7 +175,12 @@ async fn act(State(st): State<AppState>, req: Request) -> Result<Json<Value>, Ap
         let declared = match (img.width, img.height) {
             (Some(w), Some(h)) => Some((w, h)),
             (None, None) => None,
-            _ => return Err(ApiError::bad_request("bad_image", "give both image.width and image.height, or neither")),
+            _ => {
+                return Err(ApiError::bad_request(
+                    "bad_image",
+                    "give both image.width and image.height, or neither",
+                ))
+            }
         };
         let frame = image::decode(&img.format, &raw, declared)?;
         (
@@ -169,9 +194,9 @@ async fn act(State(st): State<AppState>, req: Request) -> Result<Json<Value>, Ap
             frame,
         )
     };
-    let session = st
-        .engine
-        .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
+    let session =
+        st.engine
+            .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
     let acted = st.engine.step(session, frame).await?;
     Ok(Json(act_json(&acted)))
 }
@@ -180,7 +205,11 @@ async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::R
     let limit = st.engine.limits.body_limit;
     let (parts, body) = req.into_parts();
     let bytes = axum::body::to_bytes(body, limit).await.map_err(|_| {
-        ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", format!("request body larger than {limit} bytes"))
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload_too_large",
+            format!("request body larger than {limit} bytes"),
+        )
     })?;
     let req = Request::from_parts(parts, Body::from(bytes));
     let mut mp = Multipart::from_request(req, &())
@@ -201,7 +230,12 @@ async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::R
         match name.as_str() {
             "request" | "json" => meta = Some(parse_json(&data)?),
             "image" => image = Some(data.to_vec()),
-            other => return Err(ApiError::bad_request("bad_multipart", format!("unexpected part `{other}` (expected `image` and `request`)"))),
+            other => {
+                return Err(ApiError::bad_request(
+                    "bad_multipart",
+                    format!("unexpected part `{other}` (expected `image` and `request`)"),
+                ))
+            }
         }
     }
     let meta = meta.unwrap_or(ActMeta {
@@ -211,8 +245,12 @@ async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::R
         width: None,
         height: None,
     });
-    let image = image.ok_or_else(|| ApiError::bad_request("missing_image", "multipart `/act` needs an `image` part"))?;
-    let format = image::sniff(&image).ok_or_else(|| ApiError::bad_request("bad_image", "the `image` part is neither PNG nor JPEG"))?;
+    let image = image.ok_or_else(|| {
+        ApiError::bad_request("missing_image", "multipart `/act` needs an `image` part")
+    })?;
+    let format = image::sniff(&image).ok_or_else(|| {
+        ApiError::bad_request("bad_image", "the `image` part is neither PNG nor JPEG")
+    })?;
     let declared = meta.width.zip(meta.height);
     let frame = image::decode(format, &image, declared)?;
     Ok((meta, frame))
@@ -225,11 +263,23 @@ fn act_json(a: &Acted) -> Value {
         .iter()
         .map(|c| {
             let mut v = json!({"name": c.name});
-            if let Some(m) = c.name.strip_prefix("forward_").and_then(|d| d.parse::<f64>().ok()) {
+            if let Some(m) = c
+                .name
+                .strip_prefix("forward_")
+                .and_then(|d| d.parse::<f64>().ok())
+            {
                 v["forward_m"] = json!(m / 100.0);
-            } else if let Some(d) = c.name.strip_prefix("left_").and_then(|d| d.parse::<f64>().ok()) {
+            } else if let Some(d) = c
+                .name
+                .strip_prefix("left_")
+                .and_then(|d| d.parse::<f64>().ok())
+            {
                 v["turn_deg"] = json!(d);
-            } else if let Some(d) = c.name.strip_prefix("right_").and_then(|d| d.parse::<f64>().ok()) {
+            } else if let Some(d) = c
+                .name
+                .strip_prefix("right_")
+                .and_then(|d| d.parse::<f64>().ok())
+            {
                 v["turn_deg"] = json!(-d);
             }
             v
@@ -252,18 +302,28 @@ struct CreateIn {
     episode_id: Option<String>,
 }
 
-async fn create_episode(State(st): State<AppState>, body: Body) -> Result<(StatusCode, Json<Value>), ApiError> {
+async fn create_episode(
+    State(st): State<AppState>,
+    body: Body,
+) -> Result<(StatusCode, Json<Value>), ApiError> {
     let bytes = read_body(&st, body).await?;
     let c: CreateIn = parse_json(&bytes)?;
     let s = st.engine.create(c.episode_id, &c.instruction)?;
     Ok((StatusCode::CREATED, Json(json!({"episode_id": s.id}))))
 }
 
-async fn delete_episode(State(st): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+async fn delete_episode(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
     if st.engine.delete(&id)? {
         Ok(StatusCode::NO_CONTENT)
     } else {
-        Err(ApiError::new(StatusCode::NOT_FOUND, "unknown_episode", format!("episode `{id}` is unknown")))
+        Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "unknown_episode",
+            format!("episode `{id}` is unknown"),
+        ))
     }
 }
 
@@ -291,7 +351,8 @@ async fn metrics(State(st): State<AppState>, _h: HeaderMap) -> impl IntoResponse
     let e = &st.engine;
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        e.metrics.render(e.live_sessions(), e.queue_depth(), e.cache_bytes()),
+        e.metrics
+            .render(e.live_sessions(), e.queue_depth(), e.cache_bytes()),
     )
 }
 
@@ -310,7 +371,9 @@ pub async fn serve(
             engine.sweep();
         }
     });
-    let r = axum::serve(listener, app(state)).with_graceful_shutdown(shutdown).await;
+    let r = axum::serve(listener, app(state))
+        .with_graceful_shutdown(shutdown)
+        .await;
     sweeper.abort();
     r
 }

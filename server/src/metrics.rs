@@ -5,7 +5,9 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-const BUCKETS: [f64; 12] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0];
+const BUCKETS: [f64; 12] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
 
 #[derive(Default)]
 struct Histogram {
@@ -28,11 +30,24 @@ impl Histogram {
     fn render(&self, name: &str, labels: &str, out: &mut String) {
         let sep = if labels.is_empty() { "" } else { "," };
         for (i, b) in BUCKETS.iter().enumerate() {
-            out.push_str(&format!("{name}_bucket{{{labels}{sep}le=\"{b}\"}} {}\n", self.counts[i]));
+            out.push_str(&format!(
+                "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {}\n",
+                self.counts[i]
+            ));
         }
-        out.push_str(&format!("{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}\n", self.n));
-        let l = if labels.is_empty() { String::new() } else { format!("{{{labels}}}") };
-        out.push_str(&format!("{name}_sum{l} {}\n{name}_count{l} {}\n", self.sum, self.n));
+        out.push_str(&format!(
+            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}\n",
+            self.n
+        ));
+        let l = if labels.is_empty() {
+            String::new()
+        } else {
+            format!("{{{labels}}}")
+        };
+        out.push_str(&format!(
+            "{name}_sum{l} {}\n{name}_count{l} {}\n",
+            self.sum, self.n
+        ));
     }
 }
 
@@ -66,13 +81,19 @@ impl Metrics {
         out.push_str("# HELP pthink_requests_total HTTP requests by route and status.\n# TYPE pthink_requests_total counter\n");
         if let Ok(r) = self.requests.lock() {
             for ((route, status), n) in r.iter() {
-                out.push_str(&format!("pthink_requests_total{{route=\"{route}\",status=\"{status}\"}} {n}\n"));
+                out.push_str(&format!(
+                    "pthink_requests_total{{route=\"{route}\",status=\"{status}\"}} {n}\n"
+                ));
             }
         }
         out.push_str("# HELP pthink_request_duration_seconds Request latency by route.\n# TYPE pthink_request_duration_seconds histogram\n");
         if let Ok(l) = self.latency.lock() {
             for (route, h) in l.iter() {
-                h.render("pthink_request_duration_seconds", &format!("route=\"{route}\""), &mut out);
+                h.render(
+                    "pthink_request_duration_seconds",
+                    &format!("route=\"{route}\""),
+                    &mut out,
+                );
             }
         }
         out.push_str("# HELP pthink_step_duration_seconds Agent step (inference) latency.\n# TYPE pthink_step_duration_seconds histogram\n");

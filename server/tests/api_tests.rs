@@ -14,7 +14,12 @@ fn code(v: &Value) -> &str {
 #[tokio::test]
 async fn act_starts_and_continues_an_episode() {
     let st = state(Limits::default(), None);
-    let (s, v, _) = post_json(&st, "/act", &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)})).await;
+    let (s, v, _) = post_json(
+        &st,
+        "/act",
+        &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     let id = v["episode_id"].as_str().unwrap().to_string();
     assert_eq!(v["step"], 1);
@@ -41,30 +46,74 @@ async fn act_starts_and_continues_an_episode() {
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["step"], 2);
     // Reset restarts the episode with its instruction.
-    let (s, v, _) = post_json(&st, "/act", &json!({"episode_id": id, "reset": true, "image": rgb_image(32, 3)})).await;
+    let (s, v, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": id, "reset": true, "image": rgb_image(32, 3)}),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["step"], 1);
     // DELETE, then the episode is unknown.
-    let (s, _, _) = call(&st, "DELETE", &format!("/v1/episodes/{id}"), None, vec![], None).await;
+    let (s, _, _) = call(
+        &st,
+        "DELETE",
+        &format!("/v1/episodes/{id}"),
+        None,
+        vec![],
+        None,
+    )
+    .await;
     assert_eq!(s, StatusCode::NO_CONTENT);
-    let (s, v, _) = post_json(&st, "/act", &json!({"episode_id": id, "image": rgb_image(32, 4)})).await;
-    assert_eq!((s, code(&v)), (StatusCode::NOT_FOUND, "unknown_episode"), "{v}");
-    let (s, v, _) = call(&st, "DELETE", &format!("/v1/episodes/{id}"), None, vec![], None).await;
+    let (s, v, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": id, "image": rgb_image(32, 4)}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::NOT_FOUND, "unknown_episode"),
+        "{v}"
+    );
+    let (s, v, _) = call(
+        &st,
+        "DELETE",
+        &format!("/v1/episodes/{id}"),
+        None,
+        vec![],
+        None,
+    )
+    .await;
     assert_eq!((s, code(&v)), (StatusCode::NOT_FOUND, "unknown_episode"));
 }
 
 #[tokio::test]
 async fn episodes_route_creates_sessions_with_client_ids() {
     let st = state(Limits::default(), None);
-    let (s, v, _) = post_json(&st, "/v1/episodes", &json!({"instruction": INSTRUCTION, "episode_id": "habitat-17"})).await;
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes",
+        &json!({"instruction": INSTRUCTION, "episode_id": "habitat-17"}),
+    )
+    .await;
     assert_eq!(s, StatusCode::CREATED, "{v}");
     assert_eq!(v["episode_id"], "habitat-17");
-    let (s, v, _) = post_json(&st, "/act", &json!({"episode_id": "habitat-17", "image": rgb_image(32, 1)})).await;
+    let (s, v, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": "habitat-17", "image": rgb_image(32, 1)}),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     let (s, v, _) = post_json(&st, "/v1/episodes", &json!({"episode_id": "x"})).await;
     assert_eq!((s, code(&v)), (StatusCode::BAD_REQUEST, "bad_json"), "{v}");
     let (s, v, _) = post_json(&st, "/v1/episodes", &json!({"instruction": "  "})).await;
-    assert_eq!((s, code(&v)), (StatusCode::BAD_REQUEST, "bad_instruction"), "{v}");
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_instruction"),
+        "{v}"
+    );
 }
 
 #[tokio::test]
@@ -73,22 +122,53 @@ async fn multipart_act_takes_an_image_file_and_a_json_field() {
     let boundary = "XyZ";
     let meta = json!({"instruction": INSTRUCTION, "width": 40, "height": 40}).to_string();
     let mut body = Vec::new();
-    body.extend(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{meta}\r\n").bytes());
+    body.extend(
+        format!(
+            "--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{meta}\r\n"
+        )
+        .bytes(),
+    );
     body.extend(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"f.png\"\r\nContent-Type: image/png\r\n\r\n").bytes());
     body.extend(png_bytes(40, 5));
     body.extend(format!("\r\n--{boundary}--\r\n").bytes());
-    let (s, v, _) = call(&st, "POST", "/act", Some(&format!("multipart/form-data; boundary={boundary}")), body, None).await;
+    let (s, v, _) = call(
+        &st,
+        "POST",
+        "/act",
+        Some(&format!("multipart/form-data; boundary={boundary}")),
+        body,
+        None,
+    )
+    .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["step"], 1);
     // Multipart without the image part.
     let body = format!("--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{meta}\r\n--{boundary}--\r\n");
-    let (s, v, _) = call(&st, "POST", "/act", Some(&format!("multipart/form-data; boundary={boundary}")), body.into_bytes(), None).await;
-    assert_eq!((s, code(&v)), (StatusCode::BAD_REQUEST, "missing_image"), "{v}");
+    let (s, v, _) = call(
+        &st,
+        "POST",
+        "/act",
+        Some(&format!("multipart/form-data; boundary={boundary}")),
+        body.into_bytes(),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "missing_image"),
+        "{v}"
+    );
 }
 
 #[tokio::test]
 async fn bad_requests_get_4xx_with_a_code_and_a_message() {
-    let st = state(Limits { body_limit: 64 << 10, ..Limits::default() }, None);
+    let st = state(
+        Limits {
+            body_limit: 64 << 10,
+            ..Limits::default()
+        },
+        None,
+    );
     let cases: Vec<(Vec<u8>, StatusCode, &str)> = vec![
         (b"{not json".to_vec(), StatusCode::BAD_REQUEST, "bad_json"),
         (json!({"instruction": INSTRUCTION}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "missing_image"),
@@ -112,23 +192,46 @@ async fn bad_requests_get_4xx_with_a_code_and_a_message() {
     let (s, v, _) = call(&st, "GET", "/nowhere", None, vec![], None).await;
     assert_eq!((s, code(&v)), (StatusCode::NOT_FOUND, "not_found"));
     let (s, v, _) = call(&st, "GET", "/act", None, vec![], None).await;
-    assert_eq!((s, code(&v)), (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"));
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed")
+    );
 }
 
 #[tokio::test]
 async fn a_bad_request_never_changes_another_episode() {
     let st = state(Limits::default(), None);
-    let (_, a, _) = post_json(&st, "/act", &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)})).await;
+    let (_, a, _) = post_json(
+        &st,
+        "/act",
+        &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}),
+    )
+    .await;
     let id = a["episode_id"].as_str().unwrap().to_string();
     // Garbage for the same episode: rejected before it touches the session.
     let (s, _, _) = post_json(&st, "/act", &json!({"episode_id": id, "image": {"format": "rgb8", "width": 3, "height": 3, "data": "AAAA"}})).await;
     assert_eq!(s, StatusCode::BAD_REQUEST);
-    let (_, b, _) = post_json(&st, "/act", &json!({"episode_id": id, "image": rgb_image(32, 2)})).await;
+    let (_, b, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": id, "image": rgb_image(32, 2)}),
+    )
+    .await;
     assert_eq!(b["step"], 2);
     // The same two frames in a fresh session give the same answers.
-    let (_, c, _) = post_json(&st, "/act", &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)})).await;
+    let (_, c, _) = post_json(
+        &st,
+        "/act",
+        &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}),
+    )
+    .await;
     let cid = c["episode_id"].as_str().unwrap().to_string();
-    let (_, d, _) = post_json(&st, "/act", &json!({"episode_id": cid, "image": rgb_image(32, 2)})).await;
+    let (_, d, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": cid, "image": rgb_image(32, 2)}),
+    )
+    .await;
     assert_eq!(a["actions"], c["actions"]);
     assert_eq!(b["actions"], d["actions"]);
 }
@@ -143,7 +246,12 @@ async fn model_health_metrics_and_openapi() {
     assert_eq!(v["actions"].as_array().unwrap().len(), 10);
     let (s, v, _) = call(&st, "GET", "/healthz", None, vec![], None).await;
     assert_eq!((s, v["status"].as_str()), (StatusCode::OK, Some("ok")));
-    post_json(&st, "/act", &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)})).await;
+    post_json(
+        &st,
+        "/act",
+        &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}),
+    )
+    .await;
     post_json(&st, "/act", &json!({"image": rgb_image(32, 1)})).await;
     let (s, v, _) = call(&st, "GET", "/metrics", None, vec![], None).await;
     assert_eq!(s, StatusCode::OK);
@@ -160,7 +268,15 @@ async fn model_health_metrics_and_openapi() {
     }
     let (s, v, _) = call(&st, "GET", "/openapi.json", None, vec![], None).await;
     assert_eq!(s, StatusCode::OK);
-    for path in ["/act", "/v1/episodes", "/v1/episodes/{id}", "/v1/model", "/healthz", "/metrics", "/openapi.json"] {
+    for path in [
+        "/act",
+        "/v1/episodes",
+        "/v1/episodes/{id}",
+        "/v1/model",
+        "/healthz",
+        "/metrics",
+        "/openapi.json",
+    ] {
         assert!(v["paths"].get(path).is_some(), "openapi lacks {path}");
     }
 }
@@ -168,12 +284,38 @@ async fn model_health_metrics_and_openapi() {
 #[tokio::test]
 async fn bearer_token_auth() {
     let st = state(Limits::default(), Some("s3cret"));
-    let body = json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}).to_string().into_bytes();
-    let (s, v, _) = call(&st, "POST", "/act", Some("application/json"), body.clone(), None).await;
+    let body = json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)})
+        .to_string()
+        .into_bytes();
+    let (s, v, _) = call(
+        &st,
+        "POST",
+        "/act",
+        Some("application/json"),
+        body.clone(),
+        None,
+    )
+    .await;
     assert_eq!((s, code(&v)), (StatusCode::UNAUTHORIZED, "unauthorized"));
-    let (s, _, _) = call(&st, "POST", "/act", Some("application/json"), body.clone(), Some("wrong")).await;
+    let (s, _, _) = call(
+        &st,
+        "POST",
+        "/act",
+        Some("application/json"),
+        body.clone(),
+        Some("wrong"),
+    )
+    .await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
-    let (s, _, _) = call(&st, "POST", "/act", Some("application/json"), body, Some("s3cret")).await;
+    let (s, _, _) = call(
+        &st,
+        "POST",
+        "/act",
+        Some("application/json"),
+        body,
+        Some("s3cret"),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK);
     let (s, _, _) = call(&st, "GET", "/healthz", None, vec![], None).await;
     assert_eq!(s, StatusCode::OK, "health checks need no token");
@@ -191,7 +333,9 @@ async fn cors_preflight_is_answered() {
         .header("access-control-request-method", "POST")
         .body(axum::body::Body::empty())
         .unwrap();
-    let resp = tower::ServiceExt::oneshot(pthink_server::app(st), req).await.unwrap();
+    let resp = tower::ServiceExt::oneshot(pthink_server::app(st), req)
+        .await
+        .unwrap();
     assert!(resp.status().is_success());
     assert!(resp.headers().contains_key("access-control-allow-origin"));
 }

@@ -13,14 +13,25 @@ use tower::ServiceExt;
 pub const INSTRUCTION: &str = "Walk out of the bedroom and turn left. Go past the green plant into the kitchen. Stop next to the red table.";
 
 pub fn agent() -> Arc<Agent> {
-    let tok = Tokenizer::word_level([INSTRUCTION, "exit the office into the hallway, then wait by the blue sofa."]).unwrap();
+    let tok = Tokenizer::word_level([
+        INSTRUCTION,
+        "exit the office into the hallway, then wait by the blue sofa.",
+    ])
+    .unwrap();
     let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
     cfg.max_progress_tokens = 12;
     let prm = random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap();
     let pg = random_module_bytes(&cfg.pgvla, 2, Precision::Int8).unwrap();
     let c = serde_json::to_vec(&cfg).unwrap();
     Arc::new(
-        Agent::from_bytes(("config.json", &c), ("tokenizer.json", tok.to_json().as_bytes()), ("prm", &prm), ("pgvla", &pg), Precision::Int8).unwrap(),
+        Agent::from_bytes(
+            ("config.json", &c),
+            ("tokenizer.json", tok.to_json().as_bytes()),
+            ("prm", &prm),
+            ("pgvla", &pg),
+            Precision::Int8,
+        )
+        .unwrap(),
     )
 }
 
@@ -54,13 +65,23 @@ pub fn png_bytes(size: usize, seed: u64) -> Vec<u8> {
         let mut enc = png::Encoder::new(&mut out, size as u32, size as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        enc.write_header().unwrap().write_image_data(&frame(size, seed)).unwrap();
+        enc.write_header()
+            .unwrap()
+            .write_image_data(&frame(size, seed))
+            .unwrap();
     }
     out
 }
 
 /// One in-process request; returns (status, JSON body or Null, headers).
-pub async fn call(state: &AppState, method: &str, uri: &str, ctype: Option<&str>, body: Vec<u8>, key: Option<&str>) -> (StatusCode, Value, axum::http::HeaderMap) {
+pub async fn call(
+    state: &AppState,
+    method: &str,
+    uri: &str,
+    ctype: Option<&str>,
+    body: Vec<u8>,
+    key: Option<&str>,
+) -> (StatusCode, Value, axum::http::HeaderMap) {
     let mut req = Request::builder().method(method).uri(uri);
     if let Some(c) = ctype {
         req = req.header("content-type", c);
@@ -68,14 +89,30 @@ pub async fn call(state: &AppState, method: &str, uri: &str, ctype: Option<&str>
     if let Some(k) = key {
         req = req.header("authorization", format!("Bearer {k}"));
     }
-    let resp = app(state.clone()).oneshot(req.body(Body::from(body)).unwrap()).await.unwrap();
+    let resp = app(state.clone())
+        .oneshot(req.body(Body::from(body)).unwrap())
+        .await
+        .unwrap();
     let status = resp.status();
     let headers = resp.headers().clone();
     let bytes = resp.into_body().collect().await.unwrap().to_bytes();
-    let v = serde_json::from_slice(&bytes).unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into_owned()));
+    let v = serde_json::from_slice(&bytes)
+        .unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into_owned()));
     (status, v, headers)
 }
 
-pub async fn post_json(state: &AppState, uri: &str, v: &Value) -> (StatusCode, Value, axum::http::HeaderMap) {
-    call(state, "POST", uri, Some("application/json"), v.to_string().into_bytes(), None).await
+pub async fn post_json(
+    state: &AppState,
+    uri: &str,
+    v: &Value,
+) -> (StatusCode, Value, axum::http::HeaderMap) {
+    call(
+        state,
+        "POST",
+        uri,
+        Some("application/json"),
+        v.to_string().into_bytes(),
+        None,
+    )
+    .await
 }
