@@ -20,7 +20,7 @@ step "cargo test --release"
 cargo test --workspace --all-features --release
 
 step "benches in test mode"
-cargo test --release --benches
+cargo test --workspace --all-features --release --benches
 
 step "wasm32 build of pthink-sim and pthink-runtime (simd128; flags in .cargo/config.toml)"
 cargo build -p pthink-sim -p pthink-runtime --target wasm32-unknown-unknown --release

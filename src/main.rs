@@ -74,6 +74,27 @@ enum Command {
     },
     /// The HTTP service: POST /act for simulators and robots.
     Serve(ServeArgs),
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Time per episode: our agent against a NaVILA-style baseline on the same expert
+    /// trajectories, an ablation of each optimisation, and the machine's floor.
+    Episodes {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value = "int8")]
+        precision: Precision,
+        #[arg(long, default_value_t = 5)]
+        episodes: usize,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Args)]
@@ -286,6 +307,15 @@ fn main() -> Result<()> {
         } => import_nvila(&from, &out, precision),
         Command::Info { model } => info(&model),
         Command::Serve(args) => serve(args),
+        Command::Bench {
+            command:
+                BenchCommand::Episodes {
+                    preset,
+                    precision,
+                    episodes,
+                    json,
+                },
+        } => bench_episodes(&preset, precision, episodes, json),
     }
 }
 
@@ -1003,4 +1033,55 @@ impl Policy for RemotePolicy {
             })
             .collect()
     }
+}
+
+fn bench_episodes(preset: &str, precision: Precision, episodes: usize, json: bool) -> Result<()> {
+    let bar = spinner("bench");
+    let r = pthink::bench::run(preset, precision, episodes, |m| {
+        bar.set_message(m.to_string())
+    })?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "bench episodes: preset {} ({}), {} val_unseen episodes (expert trajectories replayed), CPU: {}",
+        r.preset, r.precision, r.episodes, r.cpu
+    );
+    println!(
+        "ours: PRM + PG-VLA, {} parameters each; baseline: one VLA of {} parameters ({:.2}x ours together)\n",
+        human(r.ours_params_per_module),
+        human(r.baseline_params),
+        r.baseline_params as f64 / (2 * r.ours_params_per_module) as f64
+    );
+    println!(
+        "{:<38} {:>12} {:>12} {:>12} {:>10}",
+        "agent", "s/episode", "calls/ep", "ms/call", "vs ours"
+    );
+    let rows: Vec<&pthink::bench::Row> = std::iter::once(&r.ours)
+        .chain(&r.ablations)
+        .chain(std::iter::once(&r.baseline))
+        .collect();
+    for row in rows {
+        println!(
+            "{:<38} {:>12.3} {:>12.1} {:>12.2} {:>9.2}x",
+            row.name,
+            row.s_per_episode,
+            row.calls_per_episode,
+            row.ms_per_call,
+            row.s_per_episode / r.ours_s_per_episode
+        );
+    }
+    println!("\nbaseline / ours time per episode: {:.2}x", r.ratio);
+    let f = &r.floor;
+    println!(
+        "floor: copy bandwidth {:.1} GB/s, f32 matmul {:.1} GFLOP/s, int8 matmul {:.1} GFLOP/s",
+        f.bandwidth_gbs, f.f32_matmul_gflops, f.int8_matmul_gflops
+    );
+    println!(
+        "fastest possible decision: ours {:.2} ms (achieved {:.1}x of it), baseline {:.2} ms (achieved {:.1}x)",
+        f.ours_ms_per_decision, f.ours_achieved_over_floor, f.baseline_ms_per_decision, f.baseline_achieved_over_floor
+    );
+    Ok(())
 }

@@ -172,3 +172,25 @@ fn bad_arguments_give_clear_errors() {
         "{err}"
     );
 }
+
+#[test]
+fn bench_episodes_smoke() {
+    // A smoke test of the benchmark command: it runs and reports its keys. No timing assertion.
+    let v = json(&pthink(&[
+        "bench",
+        "episodes",
+        "--preset",
+        "tiny",
+        "--episodes",
+        "2",
+        "--json",
+    ]));
+    for key in ["ours_s_per_episode", "baseline_s_per_episode", "ratio"] {
+        assert!(
+            v[key].as_f64().is_some_and(|x| x.is_finite() && x > 0.0),
+            "{key} in {v}"
+        );
+    }
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["ablations"].as_array().unwrap().len(), 4);
+}

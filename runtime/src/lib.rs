@@ -5,6 +5,7 @@
 //! Builds for wasm32-unknown-unknown.
 
 pub mod agent;
+pub mod baseline;
 pub mod cache;
 pub mod config;
 pub mod decode;

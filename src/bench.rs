@@ -1,0 +1,385 @@
+//! `pthink bench episodes`: the same expert trajectories of val_unseen replayed through our
+//! agent (frame cache, cross-step KV reuse, speculative PRM, 3-action chunks) and through a
+//! NaVILA-style baseline (one VLA with twice our two modules' parameters, 8 sampled frames
+//! re-encoded and re-prefilled every call, free-text actions, one action per call); an
+//! ablation of each of our optimisations; and the machine's floor (memory bandwidth, matmul
+//! peak) against which the achieved time per decision is set.
+
+use anyhow::{Context, Result};
+use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+use candle_core::{Device, Module, Tensor};
+use pthink_runtime::baseline::{baseline_config, Baseline, ANSWER_WORDS};
+use pthink_runtime::weights::{self, io, random_module_bytes, Loader};
+use pthink_runtime::{preset, Agent, Precision, Tokenizer, Vlm};
+use pthink_sim::{Camera, Dataset, DatasetConfig, Env, Split};
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    pub name: String,
+    pub s_per_episode: f64,
+    pub calls_per_episode: f64,
+    pub ms_per_call: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Floor {
+    /// Large-copy memory bandwidth, GB/s (bytes read + written).
+    pub bandwidth_gbs: f64,
+    pub f32_matmul_gflops: f64,
+    pub int8_matmul_gflops: f64,
+    /// Lower bound on one of our decisions (ms): each phase at max(FLOPs / peak, bytes / bandwidth).
+    pub ours_ms_per_decision: f64,
+    pub baseline_ms_per_decision: f64,
+    pub ours_achieved_over_floor: f64,
+    pub baseline_achieved_over_floor: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub preset: String,
+    pub precision: String,
+    pub episodes: usize,
+    pub cpu: String,
+    pub ours_params_per_module: usize,
+    pub baseline_params: usize,
+    pub ours_s_per_episode: f64,
+    pub baseline_s_per_episode: f64,
+    pub ratio: f64,
+    pub ours: Row,
+    pub baseline: Row,
+    /// Our agent with one optimisation turned off at a time.
+    pub ablations: Vec<Row>,
+    pub floor: Floor,
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+struct Replay {
+    instruction: String,
+    /// The frame before each expert action.
+    frames: Vec<Vec<u8>>,
+}
+
+fn replays(n: usize, size: u32) -> Result<Vec<Replay>> {
+    let cfg = DatasetConfig {
+        val_unseen_episodes: n,
+        ..DatasetConfig::default()
+    };
+    let ds = Dataset::generate(Split::ValUnseen, &cfg)?;
+    let mut out = Vec::new();
+    for ep in &ds.episodes {
+        let mut env = Env::new(ds.world(ep)?, ep, Camera::square(size));
+        let mut frames = Vec::new();
+        for &a in &ds.ground_truth[&ep.episode_id].actions {
+            frames.push(env.observe().data);
+            env.step(a);
+        }
+        out.push(Replay {
+            instruction: ep.instruction_text.clone(),
+            frames,
+        });
+    }
+    Ok(out)
+}
+
+fn texts() -> Result<Vec<String>> {
+    let cfg = DatasetConfig {
+        train_episodes: 300,
+        ..DatasetConfig::default()
+    };
+    let mut t: Vec<String> = Dataset::generate(Split::Train, &cfg)?
+        .episodes
+        .into_iter()
+        .map(|e| e.instruction_text)
+        .collect();
+    t.extend(
+        Dataset::generate(Split::ValUnseen, &cfg)?
+            .episodes
+            .into_iter()
+            .map(|e| e.instruction_text),
+    );
+    t.push(ANSWER_WORDS.to_string());
+    Ok(t)
+}
+
+fn agent(tok: &Tokenizer, name: &str, precision: Precision, seed: u64) -> Result<Agent> {
+    let mut cfg = preset(name, tok.vocab_size())?;
+    // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
+    cfg.max_progress_tokens = 24;
+    let prm = random_module_bytes(&cfg.prm, seed, precision)?;
+    let pg = random_module_bytes(&cfg.pgvla, seed + 1, precision)?;
+    let c = serde_json::to_vec(&cfg)?;
+    Ok(Agent::from_bytes(
+        ("config.json", &c),
+        ("tokenizer.json", tok.to_json().as_bytes()),
+        ("prm", &prm),
+        ("pgvla", &pg),
+        precision,
+    )?)
+}
+
+/// Replays every episode through our agent, calling it every `executed` actions.
+fn run_ours(agent: &Arc<Agent>, reps: &[Replay], name: &str) -> Result<Row> {
+    let size = agent.image_size();
+    let e = agent.options.executed;
+    let (mut secs, mut calls) = (0.0, 0usize);
+    for r in reps {
+        let mut ep = agent.start(&r.instruction)?;
+        for f in r.frames.iter().step_by(e) {
+            let t = Instant::now();
+            ep.step(f, size, size)?;
+            secs += t.elapsed().as_secs_f64();
+            calls += 1;
+        }
+    }
+    let n = reps.len().max(1) as f64;
+    Ok(Row {
+        name: name.into(),
+        s_per_episode: secs / n,
+        calls_per_episode: calls as f64 / n,
+        ms_per_call: secs * 1e3 / calls.max(1) as f64,
+    })
+}
+
+fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
+    let size = b.config.vision.image_size;
+    let (mut secs, mut calls) = (0.0, 0usize);
+    for r in reps {
+        let mut ep = b.start(&r.instruction)?;
+        for f in &r.frames {
+            let t = Instant::now();
+            b.step(&mut ep, f, size, size)?;
+            secs += t.elapsed().as_secs_f64();
+            calls += 1;
+        }
+    }
+    let n = reps.len().max(1) as f64;
+    Ok(Row {
+        name: "navila-style baseline".into(),
+        s_per_episode: secs / n,
+        calls_per_episode: calls as f64 / n,
+        ms_per_call: secs * 1e3 / calls.max(1) as f64,
+    })
+}
+
+/// Bandwidth of a large copy and the matmul peaks.
+fn measure_machine() -> Result<(f64, f64, f64)> {
+    let n = 256 << 20;
+    let src = vec![1u8; n];
+    let mut dst = vec![0u8; n];
+    let mut best = f64::INFINITY;
+    for _ in 0..4 {
+        let t = Instant::now();
+        dst.copy_from_slice(&src);
+        std::hint::black_box(&dst);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let bw = 2.0 * n as f64 / best / 1e9;
+    let dev = Device::Cpu;
+    let m = 1024;
+    let a = Tensor::randn(0f32, 1.0, (m, m), &dev)?;
+    let b = Tensor::randn(0f32, 1.0, (m, m), &dev)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..4 {
+        let t = Instant::now();
+        std::hint::black_box(a.matmul(&b)?);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let f32_gflops = 2.0 * (m as f64).powi(3) / best / 1e9;
+    let (rows, k, out) = (256, 2048, 2048);
+    let w = Tensor::randn(0f32, 1.0, (out, k), &dev)?;
+    let q = QMatMul::from_qtensor(QTensor::quantize(&w, GgmlDType::Q8_0)?)?;
+    let x = Tensor::randn(0f32, 1.0, (rows, k), &dev)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..4 {
+        let t = Instant::now();
+        std::hint::black_box(q.forward(&x)?);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let q_gflops = 2.0 * (rows * k * out) as f64 / best / 1e9;
+    Ok((bw, f32_gflops, q_gflops))
+}
+
+/// One forward pass of `tokens` through a module's decoder (or `patches` through its ViT):
+/// FLOPs and the weight bytes it must read.
+fn pass_cost(
+    cfg: &pthink_runtime::VlmConfig,
+    precision: Precision,
+    tokens: usize,
+    context: usize,
+    vision_patches: usize,
+) -> (f64, f64) {
+    let specs = weights::specs(cfg);
+    let count = |p: &str| {
+        specs
+            .iter()
+            .filter(|s| s.name.starts_with(p))
+            .map(|s| s.numel())
+            .sum::<usize>() as f64
+    };
+    let vocab = (cfg.llm.vocab_size * cfg.llm.hidden_size) as f64;
+    let llm = count("llm.") - vocab; // embedding lookups are gathers, not matmuls
+    let vis = count("vision_tower.") + count("mm_projector.");
+    let per = |p: f64| match precision {
+        Precision::F32 => 4.0 * p,
+        Precision::F16 => 2.0 * p,
+        Precision::Int8 => 1.0625 * p,
+    };
+    let l = &cfg.llm;
+    let attn = 4.0 * (l.num_hidden_layers * l.hidden_size) as f64 * tokens as f64 * context as f64;
+    let mut flops = 2.0 * llm * tokens as f64 + attn + 2.0 * vocab; // one row of logits
+    let mut bytes = per(llm + vocab);
+    if vision_patches > 0 {
+        flops += 2.0 * vis * vision_patches as f64;
+        bytes += per(vis);
+    }
+    (flops, bytes)
+}
+
+fn floor_ms(passes: &[(f64, f64)], peak_gflops: f64, bw_gbs: f64) -> f64 {
+    passes
+        .iter()
+        .map(|&(f, b)| (f / (peak_gflops * 1e9)).max(b / (bw_gbs * 1e9)))
+        .sum::<f64>()
+        * 1e3
+}
+
+pub fn run(
+    preset_name: &str,
+    precision: Precision,
+    episodes: usize,
+    mut progress: impl FnMut(&str),
+) -> Result<Report> {
+    progress("building models");
+    let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
+    let base = agent(&tok, preset_name, precision, 1)?;
+    let size = base.image_size();
+    let cfg = base.config.clone();
+    let bcfg = baseline_config(&cfg.prm, preset_name);
+    let bbytes = random_module_bytes(&bcfg, 9, precision)?;
+    let bstore = io::deserialize("baseline", &bbytes, precision == Precision::Int8)?;
+    let bvlm = Vlm::load(
+        &bcfg,
+        &Loader::new(&bstore),
+        8 * (bcfg.tokens_per_frame() + 1) + 512,
+    )?;
+    let baseline = Baseline::new(bvlm, tok.clone(), bcfg.clone())?;
+    progress("rendering the expert trajectories");
+    let reps = replays(episodes, size as u32).context("replays")?;
+
+    let mut rows = Vec::new();
+    let variants: [(&str, bool, bool, usize, pthink_runtime::HistoryMode); 5] = [
+        (
+            "ours (all optimisations)",
+            true,
+            true,
+            3,
+            pthink_runtime::HistoryMode::Streaming,
+        ),
+        (
+            "ours without frame/KV reuse",
+            false,
+            true,
+            3,
+            pthink_runtime::HistoryMode::Streaming,
+        ),
+        (
+            "ours without speculative PRM",
+            true,
+            false,
+            3,
+            pthink_runtime::HistoryMode::Streaming,
+        ),
+        (
+            "ours without chunks (E = 1)",
+            true,
+            true,
+            1,
+            pthink_runtime::HistoryMode::Streaming,
+        ),
+        (
+            "ours with NaVILA's sampled history",
+            true,
+            true,
+            3,
+            pthink_runtime::HistoryMode::Sampled,
+        ),
+    ];
+    for (name, cache, spec, e, hist) in variants {
+        progress(name);
+        let mut a = agent(&tok, preset_name, precision, 1)?;
+        a.options.cache = cache;
+        a.options.speculative = spec;
+        a.options.executed = e;
+        a.config.history = hist;
+        rows.push(run_ours(&Arc::new(a), &reps, name)?);
+    }
+    progress("navila-style baseline");
+    let brow = run_baseline(&baseline, &reps)?;
+    progress("measuring the machine's floor");
+    let (bw, f32_peak, q_peak) = measure_machine()?;
+    let peak = if precision == Precision::Int8 {
+        q_peak
+    } else {
+        f32_peak
+    };
+    // Our decision, warm: each module encodes one frame and prefills its tokens; the PRM
+    // verifies its draft (instruction length + 1) in one pass; the PG-VLA prefills its
+    // prompt and decodes 2 more action tokens one at a time.
+    let tpf = cfg.prm.tokens_per_frame();
+    let patches = (cfg.prm.vision.image_size / cfg.prm.vision.patch_size).pow(2);
+    let ctx = 40 + cfg.window * (tpf + 1);
+    let instr = 30;
+    let ours_passes = vec![
+        pass_cost(&cfg.prm, precision, tpf + 1, ctx, patches),
+        pass_cost(&cfg.prm, precision, instr + 1, ctx, 0),
+        pass_cost(&cfg.pgvla, precision, tpf + 1, ctx, patches),
+        pass_cost(&cfg.pgvla, precision, instr / 2 + 2, ctx, 0),
+        pass_cost(&cfg.pgvla, precision, 1, ctx, 0),
+        pass_cost(&cfg.pgvla, precision, 1, ctx, 0),
+    ];
+    let btok = 40 + 8 * (bcfg.tokens_per_frame() + 1);
+    let bpatches = 8 * (bcfg.vision.image_size / bcfg.vision.patch_size).pow(2);
+    let mut b_passes = vec![pass_cost(&bcfg, precision, btok, btok, bpatches)];
+    for _ in 0..baseline.answer_tokens {
+        b_passes.push(pass_cost(&bcfg, precision, 1, btok, 0));
+    }
+    let ours_floor = floor_ms(&ours_passes, peak, bw);
+    let b_floor = floor_ms(&b_passes, peak, bw);
+    let ours = rows[0].clone();
+    Ok(Report {
+        preset: preset_name.into(),
+        precision: precision.name().into(),
+        episodes: reps.len(),
+        cpu: cpu_name(),
+        ours_params_per_module: weights::parameter_count(&cfg.prm),
+        baseline_params: weights::parameter_count(&bcfg),
+        ours_s_per_episode: ours.s_per_episode,
+        baseline_s_per_episode: brow.s_per_episode,
+        ratio: brow.s_per_episode / ours.s_per_episode.max(1e-12),
+        floor: Floor {
+            bandwidth_gbs: bw,
+            f32_matmul_gflops: f32_peak,
+            int8_matmul_gflops: q_peak,
+            ours_ms_per_decision: ours_floor,
+            baseline_ms_per_decision: b_floor,
+            ours_achieved_over_floor: ours.ms_per_call / ours_floor,
+            baseline_achieved_over_floor: brow.ms_per_call / b_floor,
+        },
+        ours,
+        baseline: brow,
+        ablations: rows[1..].to_vec(),
+    })
+}
