@@ -14,27 +14,6 @@ fn pixels(n: usize, size: usize, seed: u64) -> Tensor {
     Tensor::from_vec(data, (n, 3, size, size), &Device::Cpu).unwrap()
 }
 
-fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b)
-        .unwrap()
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .sqrt();
-    let n = b
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .sqrt();
-    d / n.max(1e-12)
-}
-
 #[test]
 fn training_and_inference_modes_give_the_same_logits() {
     let tok = common::tokenizer();
@@ -61,7 +40,7 @@ fn training_and_inference_modes_give_the_same_logits() {
             .unwrap();
         out.push(vlm.logits(&h).unwrap());
     }
-    let e = rel_err(&out[0], &out[1]);
+    let e = common::rel_err(&out[0], &out[1]);
     assert!(e < 1e-5, "train vs infer relative error {e}");
 }
 
@@ -182,7 +161,7 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
         let full = vlm
             .logits(&h_full.narrow(1, t - suffix.len(), suffix.len()).unwrap())
             .unwrap();
-        let e = rel_err(&cached, &full);
+        let e = common::rel_err(&cached, &full);
         worst = worst.max(e);
         assert_eq!(cache.len(), ck);
     }

@@ -45,26 +45,6 @@ fn logits(p: Precision, seed: u64) -> Vec<Tensor> {
     out
 }
 
-fn rel(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b)
-        .unwrap()
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .sqrt();
-    d / b
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .sqrt()
-}
-
 #[test]
 fn int8_and_f16_logits_stay_close_to_f32() {
     for seed in [1, 2] {
@@ -72,7 +52,7 @@ fn int8_and_f16_logits_stay_close_to_f32() {
         for (p, bound) in [(Precision::F16, 5e-3), (Precision::Int8, 3e-2)] {
             let other = logits(p, seed);
             for (a, b) in other.iter().zip(&f32s) {
-                let e = rel(a, b);
+                let e = common::rel_err(a, b);
                 eprintln!("{p} seed {seed}: relative logit error {e:.5}");
                 assert!(e < bound, "{p}: relative logit error {e} >= {bound}");
             }

@@ -54,3 +54,17 @@ pub fn frame(size: usize, seed: u64) -> Vec<u8> {
         })
         .collect()
 }
+
+/// Relative L2 error of `a` against the reference `b`.
+pub fn rel_err(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    let norm = |t: &candle_core::Tensor| {
+        t.sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .sqrt()
+    };
+    norm(&(a - b).unwrap()) / norm(b).max(1e-12)
+}
