@@ -22,7 +22,16 @@ pub enum Weight {
     Dense(Tensor),
     /// Q8_0 blocks of 32 with f16 scales, multiplied by candle's quantized kernels.
     Q8(Arc<QMatMul>),
+    /// Q8_0 plus its dequantised f32 copy, for narrow layers: candle's Q8_0 kernel is several
+    /// times slower than f32 on many rows at small widths (docs/BENCHMARKS.md, kernels), and
+    /// the copy costs little there. Single rows (decode) keep the int8 kernel.
+    Q8Narrow(Arc<QMatMul>, Tensor),
 }
+
+/// Rows from which a narrow int8 layer multiplies its f32 copy instead.
+const DENSE_ROWS: usize = 16;
+/// Input widths up to which an int8 layer keeps an f32 copy.
+pub const NARROW_WIDTH: usize = 512;
 
 #[derive(Clone, Debug)]
 pub struct Linear {
@@ -72,6 +81,14 @@ impl Linear {
                 }
             }
             Weight::Q8(q) => q.forward(x)?,
+            Weight::Q8Narrow(q, w) => {
+                let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?;
+                if rows >= DENSE_ROWS {
+                    Linear::from_weight(Weight::Dense(w.clone()), None).forward(x)?
+                } else {
+                    q.forward(x)?
+                }
+            }
         };
         match &self.bias {
             Some(b) => y.broadcast_add(b),

@@ -419,6 +419,10 @@ impl<'a> Loader<'a> {
     /// A matmul weight `[out, in]`.
     pub fn matmul(&self, n: &str, out: usize, inp: usize) -> Result<Weight> {
         match self.fetch(n, &[out, inp])? {
+            Stored::Q8(q) if inp <= crate::model::layers::NARROW_WIDTH => {
+                let dense = q.dequantize(&Device::Cpu)?;
+                Ok(Weight::Q8Narrow(Arc::new(QMatMul::from_arc(q)?), dense))
+            }
             Stored::Q8(q) => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(q)?))),
             Stored::Dense(t) => Ok(Weight::Dense(self.matmul_dtype(t)?)),
         }
