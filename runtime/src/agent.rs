@@ -375,7 +375,6 @@ impl Episode {
         // Vision: each frame through each ViT once, unless caching is off or the mode
         // recomputes everything (NaVILA-style sampling).
         let reuse = opts.cache && cfg.history == HistoryMode::Streaming;
-        let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
         let (black_prm, black_pg);
         if reuse {
             self.prm
@@ -411,8 +410,16 @@ impl Episode {
                 self.prm.frames.push(a);
                 self.pgvla.frames.push(b);
             }
-            black_prm = agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
-            black_pg = agent.pgvla.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+            // Black padding frames exist only in the sampled mode's first calls; encoding one
+            // otherwise would add two ViT passes to every call.
+            if history.iter().any(|f| f.is_none()) {
+                let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
+                black_prm = agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+                black_pg = agent.pgvla.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+            } else {
+                black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
+                black_pg = black_prm.clone();
+            }
         }
         let t_vision = t0.elapsed();
 

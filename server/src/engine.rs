@@ -253,7 +253,7 @@ impl Engine {
 
     /// One step of a session: waits for the session's previous step, then for a worker.
     pub async fn step(&self, session: Arc<Session>, frame: Rgb) -> Result<Acted, ApiError> {
-        let guard = session.state.clone().lock_owned().await;
+        let mut guard = session.state.clone().lock_owned().await;
         // Backpressure: refuse when too many steps already wait for a worker.
         let permit = match self.workers.clone().try_acquire_owned() {
             Ok(p) => p,
@@ -280,7 +280,6 @@ impl Engine {
                 })?
             }
         };
-        let mut guard = guard;
         let mut episode = guard.episode.take().ok_or_else(|| {
             ApiError::new(
                 StatusCode::CONFLICT,
