@@ -15,6 +15,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+mod train;
+
 #[derive(Parser)]
 #[command(
     name = "pthink",
@@ -74,6 +76,13 @@ enum Command {
     },
     /// The HTTP service: POST /act for simulators and robots.
     Serve(ServeArgs),
+    /// Trains Progress-Think (SAPP, PGPP with DAgger, PPCF) or one of the paper's variants.
+    Train(train::TrainArgs),
+    /// Writes a run's model as the runtime's model directory (f16 and int8) and checks int8.
+    Export(train::ExportArgs),
+    /// Evaluates trained runs on val_unseen and rxr_val_unseen, with progress alignment and
+    /// plots; prints the results table.
+    Report(train::ReportArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -307,6 +316,9 @@ fn main() -> Result<()> {
         } => import_nvila(&from, &out, precision),
         Command::Info { model } => info(&model),
         Command::Serve(args) => serve(args),
+        Command::Train(args) => train::train(args),
+        Command::Export(args) => train::export(args),
+        Command::Report(args) => train::report(args),
         Command::Bench {
             command:
                 BenchCommand::Episodes {

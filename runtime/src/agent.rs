@@ -4,7 +4,7 @@
 //! back to the frame checkpoint -> StepOutput.
 
 use crate::cache::{FrameCache, KvCache};
-use crate::config::{HistoryMode, ModelConfig};
+use crate::config::{numeric_progress_text, HistoryMode, ModelConfig, ProgressKind};
 use crate::decode::{decode_actions, greedy_progress, speculative_progress, DecodedAction};
 use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
@@ -53,6 +53,9 @@ pub struct Progress {
     pub text: String,
     /// Progress length in tokens.
     pub tokens: usize,
+    /// The progress token ids (not part of the HTTP API).
+    #[serde(skip)]
+    pub ids: Vec<u32>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -376,10 +379,14 @@ impl Episode {
         // recomputes everything (NaVILA-style sampling).
         let reuse = opts.cache && cfg.history == HistoryMode::Streaming;
         let (black_prm, black_pg);
+        let prm_on = cfg.use_progress;
+        let none = || Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu);
         if reuse {
-            self.prm
-                .frames
-                .push(agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?);
+            self.prm.frames.push(if prm_on {
+                agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?
+            } else {
+                none()?
+            });
             self.pgvla.frames.push(
                 agent
                     .pgvla
@@ -400,7 +407,11 @@ impl Episode {
             for (i, px) in self.pixels.iter().enumerate() {
                 let (a, b) = if needed[i] {
                     (
-                        agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?,
+                        if prm_on {
+                            agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?
+                        } else {
+                            none()?
+                        },
                         agent.pgvla.encode_frames(px, Mode::Infer)?.squeeze(0)?,
                     )
                 } else {
@@ -414,7 +425,11 @@ impl Episode {
             // otherwise would add two ViT passes to every call.
             if history.iter().any(|f| f.is_none()) {
                 let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
-                black_prm = agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+                black_prm = if prm_on {
+                    agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?
+                } else {
+                    none()?
+                };
                 black_pg = agent.pgvla.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
             } else {
                 black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
@@ -423,24 +438,40 @@ impl Episode {
         }
         let t_vision = t0.elapsed();
 
-        // PRM: progress text.
-        let ck = self
-            .prm
-            .sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
-        let max = cfg.max_progress_tokens;
-        let progress = if opts.speculative {
-            speculative_progress(
-                &agent.prm,
-                &mut self.prm.cache,
-                sp.progress,
-                &self.instruction,
-                sp.eos,
-                max,
-            )?
+        // PRM: progress text (not run at all when the PG-VLA does not read it).
+        let progress = if cfg.use_progress {
+            let ck = self
+                .prm
+                .sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
+            let max = cfg.max_progress_tokens;
+            let p = match cfg.progress {
+                ProgressKind::Numeric => {
+                    let h = agent.prm.forward(
+                        &[Piece::Tokens(&[sp.progress])],
+                        Some(&mut self.prm.cache),
+                        Mode::Infer,
+                    )?;
+                    let f: Vec<f32> = agent.prm.progress_fraction(&h)?.flatten_all()?.to_vec1()?;
+                    let text = numeric_progress_text(f.last().copied().unwrap_or(0.0));
+                    agent.tokenizer.encode(&text)?
+                }
+                ProgressKind::Text if opts.speculative => speculative_progress(
+                    &agent.prm,
+                    &mut self.prm.cache,
+                    sp.progress,
+                    &self.instruction,
+                    sp.eos,
+                    max,
+                )?,
+                ProgressKind::Text => {
+                    greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
+                }
+            };
+            self.prm.cache.truncate(ck);
+            p
         } else {
-            greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
+            Vec::new()
         };
-        self.prm.cache.truncate(ck);
         let t_prm = t0.elapsed();
 
         // PG-VLA: K actions conditioned on the progress.
@@ -478,6 +509,7 @@ impl Episode {
             progress: Progress {
                 text: agent.tokenizer.decode(&progress)?,
                 tokens: progress.len(),
+                ids: progress,
             },
             timings: Timings {
                 vision_ms: ms(t_vision),

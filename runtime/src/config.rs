@@ -68,6 +68,10 @@ pub struct DecoderConfig {
 pub struct VlmConfig {
     pub vision: VitConfig,
     pub llm: DecoderConfig,
+    /// A scalar head on the last hidden state (`progress_head.{weight,bias}`), for the
+    /// `numeric-progress` variant's PRM, which regresses the completed fraction of the path.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub progress_head: bool,
 }
 
 impl VlmConfig {
@@ -185,9 +189,30 @@ pub struct ModelConfig {
     /// Longest instruction accepted, tokens.
     #[serde(default = "default_max_instruction")]
     pub max_instruction_tokens: usize,
-    /// Whether the PG-VLA prompt carries progress (false for the `no-progress` variant).
+    /// Whether the PG-VLA prompt carries progress (false for the `no-progress` and
+    /// `instruction-reasoning` variants; the PRM is then not run at all).
     #[serde(default = "default_true")]
     pub use_progress: bool,
+    /// What the PRM produces: a prefix of the instruction as text (the method), or a
+    /// completed fraction from its scalar head, given to the PG-VLA as text ("40 %").
+    #[serde(default)]
+    pub progress: ProgressKind,
+}
+
+/// The PRM's kind of output.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProgressKind {
+    #[default]
+    Text,
+    Numeric,
+}
+
+/// The text a numeric progress becomes in the PG-VLA's prompt: the fraction rounded to
+/// tens of percent, e.g. "40 %".
+pub fn numeric_progress_text(fraction: f32) -> String {
+    let f = if fraction.is_finite() { fraction.clamp(0.0, 1.0) } else { 0.0 };
+    format!("{} %", ((f * 10.0).round() as u32) * 10)
 }
 
 fn default_k() -> usize {
@@ -220,6 +245,12 @@ impl ModelConfig {
             return Err(RuntimeError::Config {
                 field: "window".into(),
                 message: format!("window {} must be at least 2 frames", self.window),
+            });
+        }
+        if self.progress == ProgressKind::Numeric && !self.prm.progress_head {
+            return Err(RuntimeError::Config {
+                field: "prm.progress_head".into(),
+                message: "numeric progress needs the PRM's scalar head".into(),
             });
         }
         if self.prm.vision.image_size != self.pgvla.vision.image_size {
@@ -269,6 +300,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 tie_word_embeddings: true,
                 qkv_bias: true,
             },
+            progress_head: false,
         },
         // Our trainable default, sized from the measured 2-core training throughput
         // (d=128/4 layers: ~3,000 tokens/s forward+backward): 64x64 frames, 16 tokens a frame,
@@ -297,6 +329,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 tie_word_embeddings: true,
                 qkv_bias: true,
             },
+            progress_head: false,
         },
         // NVILA-2B: SigLIP-so400m at 448 px and Qwen2-1.5B.
         "nvila-2b" => VlmConfig {
@@ -323,6 +356,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 tie_word_embeddings: true,
                 qkv_bias: true,
             },
+            progress_head: false,
         },
         other => return Err(RuntimeError::UnknownPreset(other.to_string())),
     };
@@ -336,5 +370,6 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         max_progress_tokens: 96,
         max_instruction_tokens: 192,
         use_progress: true,
+        progress: ProgressKind::Text,
     })
 }

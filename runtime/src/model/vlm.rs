@@ -2,7 +2,7 @@
 //! token embeddings, through the decoder.
 
 use super::decoder::Decoder;
-use super::layers::Mode;
+use super::layers::{Linear, Mode};
 use super::projector::Projector;
 use super::vit::Vit;
 use crate::cache::KvCache;
@@ -23,6 +23,8 @@ pub struct Vlm {
     vit: Vit,
     projector: Projector,
     llm: Decoder,
+    /// The numeric-progress PRM's scalar head.
+    head: Option<Linear>,
 }
 
 impl Vlm {
@@ -37,6 +39,11 @@ impl Vlm {
                 cfg.llm.hidden_size,
             )?,
             llm: Decoder::load(&cfg.llm, &lw.push("llm"), max_positions)?,
+            head: if cfg.progress_head {
+                Some(Linear::load(lw, "progress_head", 1, cfg.llm.hidden_size, true)?)
+            } else {
+                None
+            },
         })
     }
 
@@ -76,6 +83,15 @@ impl Vlm {
     ) -> Result<Tensor> {
         let x = self.embed(pieces)?;
         self.llm.forward(&x, cache, mode)
+    }
+
+    /// The completed fraction in [0, 1] that the scalar head reads from hidden states
+    /// `[..., hidden]` (`[..., 1]`); an error when this module has no head.
+    pub fn progress_fraction(&self, hidden: &Tensor) -> Result<Tensor> {
+        match &self.head {
+            Some(h) => candle_nn::ops::sigmoid(&h.forward(hidden)?),
+            None => candle_core::bail!("this module has no progress head"),
+        }
     }
 
     /// Logits for hidden states `[..., hidden]`.

@@ -105,8 +105,9 @@ pub fn serialize(tensors: &[(String, Encoded)], precision: Precision) -> Result<
             }
         }
     }
+    // One metadata key: safetensors writes its metadata map in hash order, and a second key
+    // would make identical weights give different bytes.
     let mut meta = std::collections::HashMap::new();
-    meta.insert("format".to_string(), "pthink".to_string());
     meta.insert("precision".to_string(), precision.name().to_string());
     safetensors::serialize(views, Some(meta)).map_err(bad)
 }

@@ -223,6 +223,11 @@ pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
             Kind::Matmul,
         );
     }
+    if cfg.progress_head {
+        // One output row: kept dense (Position is dense in every precision).
+        add("progress_head.weight".into(), vec![1, h], Kind::Position);
+        add("progress_head.bias".into(), vec![1], Kind::Bias);
+    }
     out
 }
 

@@ -74,7 +74,11 @@ pub fn import(dir: &Path) -> Result<Imported> {
     let tokenizer =
         Tokenizer::with_special_tokens(&tok_path.display().to_string(), &read(&tok_path)?)?;
     llm.vocab_size = llm.vocab_size.max(tokenizer.vocab_size());
-    let config = VlmConfig { vision, llm };
+    let config = VlmConfig {
+        vision,
+        llm,
+        progress_head: false,
+    };
     config.validate()?;
     let mut tensors: BTreeMap<String, Stored> = BTreeMap::new();
     for (folder, prefix) in [

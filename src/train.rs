@@ -1,0 +1,315 @@
+//! `pthink train`, `pthink export`, `pthink report`: argument parsing and progress bars over
+//! the trainer crate.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use pthink_runtime::{Agent, Precision};
+use pthink_sim::Split;
+use pthink_trainer::config::{Stage, TrainConfig, Variant};
+use pthink_trainer::run::{Event, Observer, RunSpec, Trainer};
+use pthink_trainer::{eval, export as texport, plots};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// tiny (tests, seconds) or small (this machine's default, under 90 minutes).
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// no-progress, numeric-progress, instruction-reasoning, sapp-prefix, sapp-prefix-mono,
+    /// ppcf-ar-fr or full.
+    #[arg(long, default_value = "full")]
+    variant: String,
+    /// Run directory (created; with --resume, continued).
+    #[arg(long)]
+    out: PathBuf,
+    /// Stages to run, e.g. `1,2` (default: all of the variant's).
+    #[arg(long, value_delimiter = ',')]
+    stages: Option<Vec<usize>>,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Caps every stage at N optimiser steps.
+    #[arg(long)]
+    max_steps: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Start from the weights of a model directory (e.g. another run's after_pgpp/).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Train on offline trajectories (episodes.json + PNG frames) instead of the simulator's.
+    #[arg(long)]
+    offline: Option<PathBuf>,
+    /// Named SAPP remedy: the empty progress is the target at the first decision point.
+    #[arg(long)]
+    start_anchor: bool,
+    /// Named SAPP remedy: weight of the time prior on p(k) centred on L t / T (0: off).
+    #[arg(long)]
+    time_prior: Option<f64>,
+    /// Any other setting, as dotted-path=JSON (e.g. `pgpp.steps=800`, `dagger_rounds=0`).
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Run directory.
+    #[arg(long)]
+    run: PathBuf,
+    /// Model directory to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// val_unseen episodes for the int8-vs-f32 check.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+pub struct ReportArgs {
+    /// Run directories (or model directories) to evaluate, `NAME=DIR` or `DIR`.
+    #[arg(long = "run", required = true)]
+    runs: Vec<String>,
+    /// Episodes of val_unseen.
+    #[arg(long, default_value_t = 200)]
+    episodes: usize,
+    /// Episodes of rxr_val_unseen (0: skip).
+    #[arg(long, default_value_t = 100)]
+    rxr_episodes: usize,
+    /// val_unseen episodes whose expert trajectories score progress alignment.
+    #[arg(long, default_value_t = 30)]
+    alignment_episodes: usize,
+    #[arg(long, default_value = "int8")]
+    precision: Precision,
+    /// Where the JSON reports and plots go.
+    #[arg(long, default_value = "out/report")]
+    out: PathBuf,
+}
+
+fn set_path(v: &mut serde_json::Value, path: &str, value: &str) -> Result<()> {
+    let parsed: serde_json::Value =
+        serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.into()));
+    let mut cur = v;
+    let parts: Vec<&str> = path.split('.').collect();
+    for (i, p) in parts.iter().enumerate() {
+        let obj = cur
+            .as_object_mut()
+            .with_context(|| format!("--set {path}: `{p}` is not inside an object"))?;
+        if !obj.contains_key(*p) {
+            bail!(
+                "--set {path}: no setting `{p}` (settings: {})",
+                obj.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
+        }
+        if i + 1 == parts.len() {
+            obj.insert(p.to_string(), parsed.clone());
+            return Ok(());
+        }
+        cur = obj.get_mut(*p).expect("checked");
+    }
+    Ok(())
+}
+
+struct Bars {
+    bar: Option<ProgressBar>,
+}
+
+impl Observer for Bars {
+    fn event(&mut self, e: &Event) {
+        match e {
+            Event::StageStart { stage, steps, from } => {
+                let b = ProgressBar::new(*steps as u64);
+                b.set_style(
+                    ProgressStyle::with_template(
+                        "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
+                    )
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+                );
+                b.set_prefix(format!("{} {}", stage.number(), stage.name()));
+                b.set_position(*from as u64);
+                b.reset_eta();
+                self.bar = Some(b);
+            }
+            Event::Step { metrics, .. } => {
+                if let Some(b) = &self.bar {
+                    b.inc(1);
+                    let mut msg = String::new();
+                    for k in ["loss", "k_hat_frac", "acc_first", "reward", "mse"] {
+                        if let Some(v) = metrics.get(k) {
+                            msg.push_str(&format!("{k} {v:.3} "));
+                        }
+                    }
+                    b.set_message(msg);
+                }
+            }
+            Event::Info(s) => match &self.bar {
+                Some(b) => b.println(s),
+                None => eprintln!("{s}"),
+            },
+            Event::StageEnd { stage, seconds } => {
+                if let Some(b) = self.bar.take() {
+                    b.finish_and_clear();
+                }
+                eprintln!("stage {} ({}) done in {:.1} min", stage.number(), stage.name(), seconds / 60.0);
+            }
+        }
+    }
+}
+
+pub fn train(a: TrainArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let mut trainer = if a.resume {
+        Trainer::resume(&a.out).with_context(|| format!("resuming the run in {}", a.out.display()))?
+    } else {
+        let variant: Variant = a.variant.parse()?;
+        let mut cfg = TrainConfig::new(&a.preset, variant, a.seed)?;
+        cfg.start_anchor = a.start_anchor;
+        if let Some(w) = a.time_prior {
+            cfg.time_prior = w;
+        }
+        if !a.sets.is_empty() {
+            let mut v = serde_json::to_value(&cfg)?;
+            for s in &a.sets {
+                let (k, val) = s
+                    .split_once('=')
+                    .with_context(|| format!("--set `{s}`: expected key=value"))?;
+                set_path(&mut v, k, val)?;
+            }
+            cfg = serde_json::from_value(v).context("--set gave a setting a value of the wrong type")?;
+        }
+        if let Some(n) = a.max_steps {
+            cfg.cap_steps(n);
+        }
+        let stages = match &a.stages {
+            Some(v) => v.iter().map(|&n| Stage::from_number(n)).collect::<Result<Vec<_>, _>>()?,
+            None => variant.stages(),
+        };
+        eprintln!(
+            "training {} ({} preset, seed {}), stages {:?} -> {}",
+            variant,
+            cfg.preset,
+            cfg.seed,
+            stages.iter().map(|s| s.number()).collect::<Vec<_>>(),
+            a.out.display()
+        );
+        Trainer::create(
+            &a.out,
+            RunSpec {
+                train: cfg,
+                stages,
+                offline: a.offline.clone(),
+                init: a.init.clone(),
+            },
+        )?
+    };
+    trainer.run(&mut Bars { bar: None })?;
+    eprintln!(
+        "done in {:.1} min; model: {}",
+        t0.elapsed().as_secs_f64() / 60.0,
+        a.out.join("model").display()
+    );
+    Ok(())
+}
+
+pub fn export(a: ExportArgs) -> Result<()> {
+    let rep = texport::export(&a.run, &a.out, a.episodes)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        for (f, b) in &rep.files {
+            println!("{:>10} B  {}", b, a.out.join(f).display());
+        }
+        println!(
+            "int8 vs f32 on {} decision points of val_unseen expert trajectories: first action {:.1}% equal, whole chunk {:.1}%",
+            rep.compared, rep.first_action_agreement, rep.chunk_agreement
+        );
+        println!(
+            "val_unseen, {} episodes: SR f32 {:.1} / int8 {:.1}, SPL f32 {:.1} / int8 {:.1}",
+            rep.episodes, rep.sr_f32, rep.sr_int8, rep.spl_f32, rep.spl_int8
+        );
+    }
+    Ok(())
+}
+
+pub fn report(a: ReportArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut rows = Vec::new();
+    let mut for_plot = Vec::new();
+    for r in &a.runs {
+        let (name, dir) = match r.split_once('=') {
+            Some((n, d)) => (n.to_string(), PathBuf::from(d)),
+            None => (
+                PathBuf::from(r).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.clone()),
+                PathBuf::from(r),
+            ),
+        };
+        let mdir = if dir.join("config.json").exists() && dir.join("prm.f32.safetensors").exists()
+            || dir.join(pthink_runtime::agent::weights_file("prm", a.precision)).exists()
+        {
+            dir.clone()
+        } else {
+            texport::run_model_dir(&dir)?
+        };
+        let mdir = if mdir.join(pthink_runtime::agent::weights_file("prm", a.precision)).exists() {
+            mdir
+        } else {
+            // A run's f32 model: quantise on the fly by exporting next to the report.
+            let tmp = a.out.join(format!("{name}_model"));
+            if a.precision != Precision::F32 {
+                texport::export(&dir, &tmp, 0)?;
+                tmp
+            } else {
+                mdir
+            }
+        };
+        let agent = Arc::new(
+            Agent::load(&mdir, a.precision).with_context(|| format!("loading {}", mdir.display()))?,
+        );
+        let bar = ProgressBar::new((a.episodes + a.rxr_episodes) as u64);
+        bar.set_style(
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(name.clone());
+        let mut val = eval::evaluate(&agent, Split::ValUnseen, a.episodes, &mut |_| bar.inc(1))?;
+        let rxr = if a.rxr_episodes > 0 {
+            Some(eval::evaluate(&agent, Split::RxrValUnseen, a.rxr_episodes, &mut |_| bar.inc(1))?)
+        } else {
+            None
+        };
+        bar.finish_and_clear();
+        if agent.config.use_progress && a.alignment_episodes > 0 {
+            let al = eval::alignment(&agent, Split::ValUnseen, a.alignment_episodes)?;
+            if !al.example.is_empty() && agent.config.progress == pthink_runtime::ProgressKind::Text {
+                plots::progress_curve(&al, &a.out.join(format!("{name}_progress.png")))?;
+            }
+            val.alignment = Some(al);
+        }
+        let j = a.out.join(format!("{name}.json"));
+        std::fs::write(&j, serde_json::to_string_pretty(&serde_json::json!({"val_unseen": val, "rxr_val_unseen": rxr}))?)
+            .with_context(|| format!("writing {}", j.display()))?;
+        if dir.join("log.jsonl").exists() {
+            plots::loss_curves(&dir, &a.out.join(format!("{name}_loss")))?;
+        }
+        rows.push((name.clone(), val.clone(), rxr));
+        for_plot.push((name, val));
+    }
+    plots::granularity(&for_plot, &a.out)?;
+    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | s/episode |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for (n, v, r) in &rows {
+        let s = &v.summary;
+        let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| (format!("{:.1}", r.summary.sr), format!("{:.1}", r.summary.spl)));
+        let (ae, ins) = v.alignment.as_ref().map_or(("-".into(), "-".into()), |al| (format!("{:.1}", al.mean_abs_error_tokens), format!("{:.1}", al.inside_share)));
+        println!(
+            "| {n} | {:.2} | {:.1} | {:.1} | {:.1} | {rs} | {rp} | {ae} | {ins} | {:.2} |",
+            s.ne, s.osr, s.sr, s.spl, v.seconds_per_episode
+        );
+    }
+    println!("reports and plots: {}", a.out.display());
+    Ok(())
+}

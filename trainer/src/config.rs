@@ -1,0 +1,311 @@
+//! What a run trains: the variant (the paper's Tables 3 and 4), the stages, and every
+//! hyper-parameter, stored in the run directory so that a run can be resumed and reproduced.
+
+use crate::error::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+
+/// The paper's variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// The PG-VLA alone, prompt without progress, trained like stage 2.
+    NoProgress,
+    /// A scalar head regresses the completed fraction of the path; the policy reads it as
+    /// text ("40 %").
+    NumericProgress,
+    /// An auxiliary task reconstructs the whole instruction from the whole trajectory; no
+    /// per-step progress.
+    InstructionReasoning,
+    /// SAPP with L_prefix only (+ the final-step anchor), then PGPP.
+    SappPrefix,
+    /// SAPP with L_prefix + L_mono, then PGPP.
+    SappPrefixMono,
+    /// + PPCF with r_act + r_fmt.
+    PpcfArFr,
+    /// + r_len (the paper's PLR): the full method.
+    Full,
+}
+
+impl Variant {
+    pub const NAMES: [&'static str; 7] = [
+        "no-progress",
+        "numeric-progress",
+        "instruction-reasoning",
+        "sapp-prefix",
+        "sapp-prefix-mono",
+        "ppcf-ar-fr",
+        "full",
+    ];
+    pub const ALL: [Variant; 7] = [
+        Variant::NoProgress,
+        Variant::NumericProgress,
+        Variant::InstructionReasoning,
+        Variant::SappPrefix,
+        Variant::SappPrefixMono,
+        Variant::PpcfArFr,
+        Variant::Full,
+    ];
+
+    pub fn name(self) -> &'static str {
+        Self::NAMES[Self::ALL.iter().position(|v| *v == self).unwrap_or(0)]
+    }
+
+    /// The stages this variant trains, in order.
+    pub fn stages(self) -> Vec<Stage> {
+        match self {
+            Variant::NoProgress | Variant::InstructionReasoning => vec![Stage::Pgpp],
+            Variant::NumericProgress | Variant::SappPrefix | Variant::SappPrefixMono => {
+                vec![Stage::Sapp, Stage::Pgpp]
+            }
+            Variant::PpcfArFr | Variant::Full => vec![Stage::Sapp, Stage::Pgpp, Stage::Ppcf],
+        }
+    }
+
+    /// Whether the PG-VLA's prompt carries the PRM's progress.
+    pub fn uses_progress(self) -> bool {
+        !matches!(self, Variant::NoProgress | Variant::InstructionReasoning)
+    }
+
+    /// Whether stage 1 adds L_mono.
+    pub fn mono(self) -> bool {
+        !matches!(self, Variant::SappPrefix)
+    }
+
+    /// Whether PPCF's reward has r_len.
+    pub fn length_reward(self) -> bool {
+        self == Variant::Full
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Variant> {
+        Self::NAMES
+            .iter()
+            .position(|n| *n == s)
+            .map(|i| Self::ALL[i])
+            .ok_or_else(|| TrainError::UnknownVariant(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The three stages.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// Stage 1: Self-Aligned Progress Pretraining (PRM).
+    Sapp,
+    /// Stage 2: Progress-Guided Policy Pretraining (PG-VLA, PRM frozen), with DAgger.
+    Pgpp,
+    /// Stage 3: Progress-Policy Co-Finetuning (GRPO, both modules).
+    Ppcf,
+}
+
+impl Stage {
+    pub fn number(self) -> usize {
+        match self {
+            Stage::Sapp => 1,
+            Stage::Pgpp => 2,
+            Stage::Ppcf => 3,
+        }
+    }
+
+    pub fn from_number(n: usize) -> Result<Stage> {
+        match n {
+            1 => Ok(Stage::Sapp),
+            2 => Ok(Stage::Pgpp),
+            3 => Ok(Stage::Ppcf),
+            _ => Err(TrainError::Config(format!(
+                "stage {n} does not exist (stages are 1, 2, 3)"
+            ))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Sapp => "sapp",
+            Stage::Pgpp => "pgpp",
+            Stage::Ppcf => "ppcf",
+        }
+    }
+}
+
+/// Optimiser schedule of one stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Schedule {
+    pub steps: usize,
+    pub lr: f64,
+    /// Linear warm-up steps, then cosine decay to `lr / 10`.
+    pub warmup: usize,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip.
+    pub clip: f64,
+}
+
+impl Schedule {
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let span = (self.steps.saturating_sub(self.warmup)).max(1) as f64;
+        let x = ((step - self.warmup) as f64 / span).min(1.0);
+        let floor = self.lr / 10.0;
+        floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
+    }
+}
+
+/// Everything a run needs; `config.json` of the run directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub preset: String,
+    pub variant: Variant,
+    pub seed: u64,
+    /// Training episodes drawn from the sim's train split.
+    pub train_episodes: usize,
+    /// Episodes per optimiser step (each gives `steps_per_episode` decision points).
+    pub episodes_per_step: usize,
+    /// Decision points of one episode per step (L_mono needs at least 2).
+    pub steps_per_episode: usize,
+    pub sapp: Schedule,
+    pub pgpp: Schedule,
+    pub ppcf: Schedule,
+    /// SAPP's temperature tau.
+    pub tau: f64,
+    /// Weight of L_mono (1 in METHOD.md).
+    pub mono_weight: f64,
+    /// Named remedy against the "whole instruction at every step" collapse: at the first
+    /// decision point (before any move) the target is the empty progress. Off by default.
+    pub start_anchor: bool,
+    /// Named remedy: weight of a cross-entropy between p_theta(k) and a discretised Gaussian
+    /// centred on L * t / T (sigma = `time_prior_sigma` * L). 0 = off (the default).
+    pub time_prior: f64,
+    pub time_prior_sigma: f64,
+    /// DAgger: rounds of rollouts during PGPP (0: expert data only).
+    pub dagger_rounds: usize,
+    /// Episodes rolled out per round.
+    pub dagger_episodes: usize,
+    /// Probability of executing the expert's chunk in round r is `dagger_beta ^ r`.
+    pub dagger_beta: f64,
+    /// Weight of the instruction-reasoning auxiliary loss.
+    pub aux_weight: f64,
+    /// GRPO group size N.
+    pub group: usize,
+    /// States per PPCF step.
+    pub ppcf_states: usize,
+    /// Optimiser passes over each batch of samples (the ratio departs from 1 after the first).
+    pub ppcf_epochs: usize,
+    pub clip_eps: f64,
+    /// r_len's penalty per token beyond the instruction.
+    pub length_beta: f64,
+    pub temperature: f32,
+    pub checkpoint_every: usize,
+    /// Episodes of val_unseen scored after each stage (0: none).
+    pub eval_episodes: usize,
+}
+
+impl TrainConfig {
+    /// Defaults for a preset and variant. `small`'s sizes come from the measured throughput of
+    /// this 2-core machine (docs/RESULTS.md records the runs).
+    pub fn new(preset: &str, variant: Variant, seed: u64) -> Result<TrainConfig> {
+        let sched = |steps: usize, lr: f64, warmup: usize| Schedule {
+            steps,
+            lr,
+            warmup,
+            weight_decay: 0.01,
+            clip: 1.0,
+        };
+        let mut c = TrainConfig {
+            preset: preset.to_string(),
+            variant,
+            seed,
+            train_episodes: 2000,
+            episodes_per_step: 2,
+            steps_per_episode: 4,
+            sapp: sched(300, 1e-3, 30),
+            pgpp: sched(800, 1e-3, 40),
+            ppcf: sched(60, 5e-5, 5),
+            tau: 1.0,
+            mono_weight: 1.0,
+            start_anchor: false,
+            time_prior: 0.0,
+            time_prior_sigma: 0.15,
+            dagger_rounds: 2,
+            dagger_episodes: 20,
+            dagger_beta: 0.5,
+            aux_weight: 1.0,
+            group: 4,
+            ppcf_states: 2,
+            ppcf_epochs: 2,
+            clip_eps: 0.28,
+            length_beta: 0.1,
+            temperature: 1.0,
+            checkpoint_every: 50,
+            eval_episodes: 20,
+        };
+        match preset {
+            "small" => {}
+            "tiny" => {
+                c.train_episodes = 40;
+                c.sapp = sched(6, 3e-3, 2);
+                c.pgpp = sched(6, 3e-3, 2);
+                c.ppcf = sched(4, 1e-4, 1);
+                c.dagger_rounds = 1;
+                c.dagger_episodes = 2;
+                c.ppcf_states = 1;
+                c.checkpoint_every = 2;
+                c.eval_episodes = 2;
+            }
+            other => {
+                return Err(TrainError::Config(format!(
+                    "preset `{other}` has no training defaults (train tiny or small; \
+                     nvila-2b needs a GPU and pretrained weights)"
+                )))
+            }
+        }
+        Ok(c)
+    }
+
+    pub fn schedule(&self, stage: Stage) -> &Schedule {
+        match stage {
+            Stage::Sapp => &self.sapp,
+            Stage::Pgpp => &self.pgpp,
+            Stage::Ppcf => &self.ppcf,
+        }
+    }
+
+    /// Caps every stage at `n` steps (`--max-steps`).
+    pub fn cap_steps(&mut self, n: usize) {
+        for s in [&mut self.sapp, &mut self.pgpp, &mut self.ppcf] {
+            s.steps = s.steps.min(n);
+            s.warmup = s.warmup.min(n.max(1));
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.steps_per_episode == 0 || self.episodes_per_step == 0 {
+            return bad("episodes_per_step and steps_per_episode must be positive".into());
+        }
+        if self.group < 2 {
+            return bad(format!("group {} must be at least 2 for GRPO", self.group));
+        }
+        if !(self.tau > 0.0) {
+            return bad(format!("tau {} must be positive", self.tau));
+        }
+        if !(0.0..1.0).contains(&self.clip_eps) {
+            return bad(format!("clip_eps {} is outside [0, 1)", self.clip_eps));
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint_every must be positive".into());
+        }
+        if self.train_episodes == 0 {
+            return bad("train_episodes must be positive".into());
+        }
+        Ok(())
+    }
+}

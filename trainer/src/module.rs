@@ -1,0 +1,109 @@
+//! A trainable module (the PRM or the PG-VLA): the runtime's `Vlm` over trainable variables,
+//! saved and loaded as the runtime's f32 safetensors, and frozen into plain tensors (a
+//! snapshot) for rollouts through the runtime's own agent loop.
+
+use crate::error::{file_err, Result};
+use candle_core::Var;
+use pthink_runtime::weights::{io, module_bytes, Loader, Store, Stored};
+use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer, Vlm, VlmConfig};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+pub struct TrainModule {
+    pub cfg: VlmConfig,
+    pub store: Store,
+    /// The model over the variables: optimiser updates are visible to it without a reload.
+    pub vlm: Vlm,
+    max_positions: usize,
+}
+
+impl TrainModule {
+    pub fn new(cfg: &VlmConfig, seed: u64, max_positions: usize) -> Result<TrainModule> {
+        let store = Store::vars(cfg, seed)?;
+        let vlm = Vlm::load(cfg, &Loader::new(&store), max_positions)?;
+        Ok(TrainModule {
+            cfg: cfg.clone(),
+            store,
+            vlm,
+            max_positions,
+        })
+    }
+
+    pub fn vars(&self) -> Vec<(String, Var)> {
+        self.store.variables()
+    }
+
+    /// The module's f32 safetensors bytes (the runtime's format).
+    pub fn to_bytes(&self, precision: Precision) -> Result<Vec<u8>> {
+        Ok(module_bytes(&self.cfg, &self.store, precision)?)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        write_atomic(path, &self.to_bytes(Precision::F32)?)
+    }
+
+    /// Overwrites the variables with a saved module (f32, f16 or int8 file of this shape).
+    pub fn load(&self, path: &Path) -> Result<()> {
+        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+        let name = path.display().to_string();
+        let store = io::deserialize(&name, &bytes, true)?;
+        let tensors = io::dense_tensors(&store)?;
+        for (n, var) in self.vars() {
+            let t = tensors
+                .get(&n)
+                .ok_or_else(|| file_err(path, format!("tensor `{n}` is missing")))?;
+            if t.dims() != var.as_tensor().dims() {
+                return Err(file_err(
+                    path,
+                    format!(
+                        "tensor `{n}` has shape {:?}, this model needs {:?}",
+                        t.dims(),
+                        var.as_tensor().dims()
+                    ),
+                ));
+            }
+            var.set(&t.to_dtype(candle_core::DType::F32)?)?;
+        }
+        Ok(())
+    }
+
+    /// A frozen copy (no gradient tracking) for inference.
+    pub fn snapshot(&self) -> Result<Vlm> {
+        let mut tensors = BTreeMap::new();
+        for (n, v) in self.vars() {
+            tensors.insert(n, Stored::Dense(v.as_tensor().detach().copy()?));
+        }
+        let store = Store::File {
+            file: "(trainer snapshot)".into(),
+            tensors,
+            upcast: false,
+        };
+        Ok(Vlm::load(&self.cfg, &Loader::new(&store), self.max_positions)?)
+    }
+}
+
+/// The runtime's agent over snapshots of both modules (f32): what the exported model runs.
+pub fn agent(
+    cfg: &ModelConfig,
+    tok: &Tokenizer,
+    prm: &TrainModule,
+    pgvla: &TrainModule,
+) -> Result<Arc<Agent>> {
+    Ok(Arc::new(Agent::new(
+        cfg.clone(),
+        tok.clone(),
+        prm.snapshot()?,
+        pgvla.snapshot()?,
+        Precision::F32,
+    )?))
+}
+
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).map_err(|e| file_err(d, e))?;
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
+}

@@ -1,0 +1,126 @@
+//! Prompts exactly as the runtime's agent builds them (METHOD.md):
+//! `[bos] instruction ([image] frame-tokens)*` for the history that `history_frames` gives,
+//! then the per-step suffix (`<progress> progress <actions> a1 a2 a3`). The runtime prefills
+//! the same sequence in pieces through its KV cache; positions are the same.
+
+use crate::data::Trajectory;
+use crate::error::Result;
+use candle_core::{Device, Tensor};
+use pthink_runtime::agent::preprocess;
+use pthink_runtime::cache::KvCache;
+use pthink_runtime::history::history_frames;
+use pthink_runtime::{Mode, ModelConfig, Piece, Vlm};
+use std::collections::BTreeMap;
+
+/// The frames seen at decision point `t` (0-based): the history of the call after t + 1
+/// frames. `None` is a black frame.
+pub fn history(cfg: &ModelConfig, t: usize) -> Vec<Option<usize>> {
+    history_frames(cfg.history, t + 1, cfg.window)
+}
+
+/// Image tokens of the frames a batch of one trajectory needs, from one ViT pass.
+pub struct FrameBank {
+    rows: BTreeMap<Option<usize>, usize>,
+    tokens: Tensor,
+}
+
+impl FrameBank {
+    pub fn encode(
+        vlm: &Vlm,
+        traj: &Trajectory,
+        needed: impl IntoIterator<Item = Option<usize>>,
+        mode: Mode,
+    ) -> Result<FrameBank> {
+        let size = vlm.config().vision.image_size;
+        let mut rows = BTreeMap::new();
+        for f in needed {
+            let n = rows.len();
+            rows.entry(f).or_insert(n);
+        }
+        let mut px = vec![Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?; rows.len()];
+        for (f, &r) in &rows {
+            px[r] = match f {
+                Some(i) => {
+                    let (w, h) = traj.frame_size;
+                    preprocess(&traj.frames[*i], w, h, size)?
+                }
+                None => Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?,
+            };
+        }
+        let tokens = vlm.encode_frames(&Tensor::cat(&px, 0)?, mode)?;
+        Ok(FrameBank { rows, tokens })
+    }
+
+    pub fn get(&self, f: Option<usize>) -> Result<Tensor> {
+        let r = self.rows.get(&f).ok_or_else(|| {
+            crate::TrainError::Invalid(format!("frame {f:?} was not encoded for this batch"))
+        })?;
+        Ok(self.tokens.get(*r)?)
+    }
+}
+
+/// The token ids that open every prompt: bos and the instruction.
+pub fn prefix(bos: u32, instruction: &[u32]) -> Vec<u32> {
+    let mut p = Vec::with_capacity(instruction.len() + 1);
+    p.push(bos);
+    p.extend_from_slice(instruction);
+    p
+}
+
+/// Hidden states `[1, n, hidden]` of prefix + history frames + `suffix` (no cache).
+pub fn forward(
+    vlm: &Vlm,
+    bank: &FrameBank,
+    prefix: &[u32],
+    image: u32,
+    history: &[Option<usize>],
+    suffix: &[u32],
+    mode: Mode,
+) -> Result<Tensor> {
+    let frames = history
+        .iter()
+        .map(|f| bank.get(*f))
+        .collect::<Result<Vec<_>>>()?;
+    let marker = [image];
+    let mut pieces = Vec::with_capacity(2 * frames.len() + 2);
+    pieces.push(Piece::Tokens(prefix));
+    for f in &frames {
+        pieces.push(Piece::Tokens(&marker));
+        pieces.push(Piece::Frame(f));
+    }
+    pieces.push(Piece::Tokens(suffix));
+    Ok(vlm.forward(&pieces, None, mode)?)
+}
+
+/// Prefills a cache with prefix + history frames (inference), for sampling and greedy
+/// progress; returns the checkpoint to roll back to.
+pub fn prefill(
+    vlm: &Vlm,
+    bank: &FrameBank,
+    prefix: &[u32],
+    image: u32,
+    history: &[Option<usize>],
+    cache: &mut KvCache,
+) -> Result<usize> {
+    cache.truncate(0);
+    let frames = history
+        .iter()
+        .map(|f| bank.get(*f))
+        .collect::<Result<Vec<_>>>()?;
+    let marker = [image];
+    let mut pieces = Vec::with_capacity(2 * frames.len() + 1);
+    pieces.push(Piece::Tokens(prefix));
+    for f in &frames {
+        pieces.push(Piece::Tokens(&marker));
+        pieces.push(Piece::Frame(f));
+    }
+    vlm.forward(&pieces, Some(cache), Mode::Infer)?;
+    Ok(cache.len())
+}
+
+/// Log-softmax rows of the last `rows` positions of `hidden` (`[rows, vocab]`).
+pub fn last_rows_logsoftmax(vlm: &Vlm, hidden: &Tensor, rows: usize) -> Result<Tensor> {
+    let n = hidden.dim(1)?;
+    let h = hidden.narrow(1, n - rows, rows)?.squeeze(0)?;
+    Ok(crate::losses::log_softmax(&vlm.logits(&h)?)?)
+}

@@ -1,0 +1,607 @@
+//! A training run: its directory, the stage loops, checkpoints and resume.
+//!
+//! `DIR/run.json` (the TrainConfig, stages, data source), `config.json` + `tokenizer.json`
+//! (the runtime's model config), `log.jsonl` (one line per optimiser step and per event),
+//! `checkpoint/` (weights, optimiser moments, step, DAgger pool), `after_<stage>/` (a runtime
+//! model directory after each stage, f32), `model/` (the final one), `eval_<stage>.json`.
+//!
+//! Determinism: every random choice of step s of a stage comes from a generator seeded by
+//! (seed, stage, s), and DAgger rounds happen at fixed steps, so a run resumed from a
+//! checkpoint makes the same choices as one that never stopped.
+
+use crate::config::{Stage, TrainConfig, Variant};
+use crate::data::{self, Driver, Trajectory, TrajectoryRecord};
+use crate::error::{file_err, Result, TrainError};
+use crate::eval;
+use crate::module::{self, write_atomic, TrainModule};
+use crate::optim::AdamW;
+use crate::stages::{self, Ctx, Metrics};
+use candle_core::Tensor;
+use pthink_runtime::decode::Sampler;
+use pthink_runtime::{preset, Agent, ModelConfig, Precision, ProgressKind, Tokenizer};
+use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
+use rand::seq::IndexedRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What the trainer reports while it runs (the CLI draws progress bars from it).
+pub enum Event<'a> {
+    StageStart { stage: Stage, steps: usize, from: usize },
+    Step { stage: Stage, step: usize, metrics: &'a Metrics },
+    Info(String),
+    StageEnd { stage: Stage, seconds: f64 },
+}
+
+pub trait Observer {
+    fn event(&mut self, _e: &Event) {}
+}
+
+/// Reports nothing.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// `run.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunSpec {
+    pub train: TrainConfig,
+    pub stages: Vec<Stage>,
+    /// Offline trajectories (the documented layout) instead of the simulator's.
+    pub offline: Option<PathBuf>,
+    /// A model directory whose weights start the run.
+    pub init: Option<PathBuf>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct RunState {
+    completed: Vec<Stage>,
+    stage: Option<Stage>,
+    step: usize,
+    opt_steps: [usize; 2],
+    pool: Vec<TrajectoryRecord>,
+    seconds: HashMap<String, f64>,
+}
+
+pub struct Trainer {
+    pub dir: PathBuf,
+    pub spec: RunSpec,
+    pub model: ModelConfig,
+    pub tok: Tokenizer,
+    pub prm: TrainModule,
+    pub pg: TrainModule,
+    state: RunState,
+    train: Arc<Dataset>,
+    offline: Option<Vec<Trajectory>>,
+    experts: HashMap<usize, Trajectory>,
+    pool: Vec<Trajectory>,
+    /// Stop after this many optimiser steps in this process (tests: simulate a kill).
+    pub stop_after: Option<usize>,
+}
+
+fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
+    let mut x = seed ^ (stage.number() as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (step as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 30)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ChaCha8Rng::seed_from_u64(x ^ (x >> 31))
+}
+
+/// The runtime model config of a variant.
+pub fn model_config(preset_name: &str, variant: Variant, vocab: usize) -> Result<ModelConfig> {
+    let mut m = preset(preset_name, vocab)?;
+    m.use_progress = variant.uses_progress();
+    if variant == Variant::NumericProgress {
+        m.progress = ProgressKind::Numeric;
+        m.prm.progress_head = true;
+    }
+    Ok(m)
+}
+
+/// The word-level tokenizer every pthink model of the sim uses (deterministic).
+pub fn sim_tokenizer() -> Result<Tokenizer> {
+    let texts = data::tokenizer_texts()?;
+    Ok(Tokenizer::word_level(texts.iter().map(String::as_str))?)
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
+    let s = std::fs::read_to_string(p).map_err(|e| file_err(p, e))?;
+    serde_json::from_str(&s).map_err(|e| file_err(p, format!("invalid JSON: {e}")))
+}
+
+fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
+    let s = serde_json::to_string_pretty(v).map_err(|e| file_err(p, e))?;
+    write_atomic(p, s.as_bytes())
+}
+
+/// Writes a runtime model directory (config, tokenizer, both modules at `precisions`).
+pub fn write_model_dir(
+    dir: &Path,
+    model: &ModelConfig,
+    tok: &Tokenizer,
+    prm: &TrainModule,
+    pg: &TrainModule,
+    precisions: &[Precision],
+) -> Result<()> {
+    write_json(&dir.join("config.json"), model)?;
+    write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
+    for &p in precisions {
+        write_atomic(&dir.join(pthink_runtime::agent::weights_file("prm", p)), &prm.to_bytes(p)?)?;
+        write_atomic(&dir.join(pthink_runtime::agent::weights_file("pgvla", p)), &pg.to_bytes(p)?)?;
+    }
+    Ok(())
+}
+
+impl Trainer {
+    /// A new run in `dir` (which must not hold a run already).
+    pub fn create(dir: &Path, spec: RunSpec) -> Result<Trainer> {
+        spec.train.validate()?;
+        if dir.join("run.json").exists() {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                dir.display()
+            )));
+        }
+        for s in &spec.stages {
+            if !spec.train.variant.stages().contains(s) {
+                return Err(TrainError::Config(format!(
+                    "variant {} has no stage {} (its stages: {:?})",
+                    spec.train.variant,
+                    s.number(),
+                    spec.train.variant.stages().iter().map(|s| s.number()).collect::<Vec<_>>()
+                )));
+            }
+        }
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let tok = sim_tokenizer()?;
+        let model = model_config(&spec.train.preset, spec.train.variant, tok.vocab_size())?;
+        write_json(&dir.join("run.json"), &spec)?;
+        write_json(&dir.join("config.json"), &model)?;
+        write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
+        let t = Trainer::open(dir, spec, model, tok)?;
+        if let Some(init) = &t.spec.init {
+            t.prm.load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+            t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
+        }
+        Ok(t)
+    }
+
+    /// Continues the run in `dir` from its last checkpoint (or from the start if it has none).
+    pub fn resume(dir: &Path) -> Result<Trainer> {
+        let spec: RunSpec = read_json(&dir.join("run.json"))?;
+        let model: ModelConfig = read_json(&dir.join("config.json"))?;
+        let tp = dir.join("tokenizer.json");
+        let bytes = std::fs::read(&tp).map_err(|e| file_err(&tp, e))?;
+        let tok = Tokenizer::from_bytes(&tp.display().to_string(), &bytes)?;
+        let mut t = Trainer::open(dir, spec, model, tok)?;
+        let ck = dir.join("checkpoint");
+        if ck.join("state.json").exists() {
+            t.state = read_json(&ck.join("state.json"))?;
+            t.prm.load(&ck.join("prm.safetensors"))?;
+            t.pg.load(&ck.join("pgvla.safetensors"))?;
+            let mut runner = Runner::new(&t.train, data::camera(t.model.prm.vision.image_size));
+            let mut pool = Vec::with_capacity(t.state.pool.len());
+            for r in &t.state.pool {
+                pool.push(r.replay(&mut runner, &t.train, &t.tok)?);
+            }
+            t.pool = pool;
+        } else if let Some(init) = &t.spec.init {
+            t.prm.load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+            t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
+        }
+        Ok(t)
+    }
+
+    fn open(dir: &Path, spec: RunSpec, model: ModelConfig, tok: Tokenizer) -> Result<Trainer> {
+        model.validate()?;
+        let c = &spec.train;
+        let max_pos = model.max_sequence(&model.prm) + model.max_instruction_tokens;
+        let prm = TrainModule::new(&model.prm, c.seed.wrapping_mul(2).wrapping_add(1), max_pos)?;
+        let pg = TrainModule::new(&model.pgvla, c.seed.wrapping_mul(2).wrapping_add(2), max_pos)?;
+        let mut dc = DatasetConfig::default();
+        dc.set_episodes(Split::Train, c.train_episodes);
+        let train = Arc::new(Dataset::generate(Split::Train, &dc)?);
+        let offline = match &spec.offline {
+            Some(p) => Some(data::read_offline(p, &tok, model.chunk)?),
+            None => None,
+        };
+        Ok(Trainer {
+            dir: dir.to_path_buf(),
+            spec,
+            model,
+            tok,
+            prm,
+            pg,
+            state: RunState::default(),
+            train,
+            offline,
+            experts: HashMap::new(),
+            pool: Vec::new(),
+            stop_after: None,
+        })
+    }
+
+    fn ctx(&self) -> Ctx<'_> {
+        Ctx {
+            model: &self.model,
+            tok: &self.tok,
+            cfg: &self.spec.train,
+        }
+    }
+
+    fn log(&self, v: serde_json::Value) -> Result<()> {
+        let p = self.dir.join("log.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&p)
+            .map_err(|e| file_err(&p, e))?;
+        writeln!(f, "{v}").map_err(|e| file_err(&p, e))
+    }
+
+    /// Number of trajectories a stage samples from (expert or offline).
+    fn base_len(&self) -> usize {
+        match &self.offline {
+            Some(o) => o.len(),
+            None => self.train.episodes.len(),
+        }
+    }
+
+    /// The expert (or offline) trajectory `i`, generated once.
+    fn base(&mut self, i: usize) -> Result<&mut Trajectory> {
+        if let Some(o) = &mut self.offline {
+            return Ok(&mut o[i]);
+        }
+        if !self.experts.contains_key(&i) {
+            let train = self.train.clone();
+            let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+            let ep = train.episodes[i].clone();
+            let t = data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, 200, Driver::Expert)?;
+            self.experts.insert(i, t);
+        }
+        Ok(self.experts.get_mut(&i).expect("inserted above"))
+    }
+
+    fn pick_steps(&self, rng: &mut ChaCha8Rng, len: usize) -> Vec<usize> {
+        let g = self.spec.train.steps_per_episode.min(len);
+        let mut all: Vec<usize> = (0..len).collect();
+        let mut out = Vec::with_capacity(g);
+        for _ in 0..g {
+            let j = rng.random_range(0..all.len());
+            out.push(all.swap_remove(j));
+        }
+        out.sort_unstable();
+        out
+    }
+
+    fn checkpoint(&self, prm_opt: Option<&AdamW>, pg_opt: Option<&AdamW>) -> Result<()> {
+        let ck = self.dir.join("checkpoint");
+        std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
+        self.prm.save(&ck.join("prm.safetensors"))?;
+        self.pg.save(&ck.join("pgvla.safetensors"))?;
+        if let Some(o) = prm_opt {
+            o.save(&ck.join("adam_prm.safetensors"))?;
+        }
+        if let Some(o) = pg_opt {
+            o.save(&ck.join("adam_pgvla.safetensors"))?;
+        }
+        // The state last: a checkpoint counts only once its weights are written.
+        write_json(&ck.join("state.json"), &self.state)
+    }
+
+    /// Runs the remaining stages.
+    pub fn run(&mut self, obs: &mut dyn Observer) -> Result<()> {
+        let stages = self.spec.stages.clone();
+        let mut budget = self.stop_after;
+        for stage in stages {
+            if self.state.completed.contains(&stage) {
+                continue;
+            }
+            let stopped = self.run_stage(stage, obs, &mut budget)?;
+            if stopped {
+                return Ok(());
+            }
+        }
+        // The final model (f32) in the runtime's layout.
+        write_model_dir(&self.dir.join("model"), &self.model, &self.tok, &self.prm, &self.pg, &[Precision::F32])?;
+        self.log(serde_json::json!({"event": "done"}))?;
+        Ok(())
+    }
+
+    /// One stage from the saved step; returns true if `budget` ran out (a simulated kill).
+    fn run_stage(&mut self, stage: Stage, obs: &mut dyn Observer, budget: &mut Option<usize>) -> Result<bool> {
+        let sched = self.spec.train.schedule(stage).clone();
+        let resuming = self.state.stage == Some(stage);
+        if !resuming {
+            self.state.stage = Some(stage);
+            self.state.step = 0;
+            self.state.opt_steps = [0, 0];
+        }
+        let ck = self.dir.join("checkpoint");
+        let mut prm_opt = match stage {
+            Stage::Sapp | Stage::Ppcf => Some(AdamW::new(self.prm.vars())?),
+            Stage::Pgpp => None,
+        };
+        let mut pg_opt = match stage {
+            Stage::Pgpp | Stage::Ppcf => Some(AdamW::new(self.pg.vars())?),
+            Stage::Sapp => None,
+        };
+        if resuming && self.state.step > 0 {
+            if let Some(o) = prm_opt.as_mut() {
+                o.load(&ck.join("adam_prm.safetensors"), self.state.opt_steps[0])?;
+            }
+            if let Some(o) = pg_opt.as_mut() {
+                o.load(&ck.join("adam_pgvla.safetensors"), self.state.opt_steps[1])?;
+            }
+        }
+        let from = self.state.step;
+        obs.event(&Event::StageStart { stage, steps: sched.steps, from });
+        self.log(serde_json::json!({"event": "stage_start", "stage": stage.name(), "from": from, "steps": sched.steps}))?;
+        let t0 = Instant::now();
+        let rounds = if self.offline.is_some() { 0 } else { self.spec.train.dagger_rounds };
+        // The frozen PRM (stage 2) for progress labels and DAgger rollouts.
+        let frozen_prm = if stage == Stage::Pgpp { Some(self.prm.snapshot()?) } else { None };
+        for step in from..sched.steps {
+            if let Some(b) = budget {
+                if *b == 0 {
+                    return Ok(true);
+                }
+                *b -= 1;
+            }
+            let mut rng = step_rng(self.spec.train.seed, stage, step);
+            let lr = sched.lr_at(step);
+            let ts = Instant::now();
+            let metrics = match stage {
+                Stage::Sapp => {
+                    let (loss, m) = self.sapp_step(&mut rng)?;
+                    let g = loss.backward()?;
+                    let o = prm_opt.as_mut().expect("stage 1 has a PRM optimiser");
+                    let info = o.step(&g, lr, sched.weight_decay, sched.clip)?;
+                    with_info(m, loss.to_scalar::<f32>()? as f64, info)
+                }
+                Stage::Pgpp => {
+                    if rounds > 0 {
+                        let every = (sched.steps / (rounds + 1)).max(1);
+                        if step > 0 && step % every == 0 && step / every <= rounds {
+                            let r = step / every;
+                            self.dagger(r, frozen_prm.as_ref().expect("stage 2"), obs)?;
+                        }
+                    }
+                    let (loss, m) = self.pgpp_step(&mut rng, frozen_prm.as_ref().expect("stage 2"))?;
+                    let g = loss.backward()?;
+                    let o = pg_opt.as_mut().expect("stage 2 has a PG-VLA optimiser");
+                    let info = o.step(&g, lr, sched.weight_decay, sched.clip)?;
+                    with_info(m, loss.to_scalar::<f32>()? as f64, info)
+                }
+                Stage::Ppcf => self.ppcf_step(&mut rng, lr, &sched, prm_opt.as_mut().expect("both"), pg_opt.as_mut().expect("both"))?,
+            };
+            self.state.step = step + 1;
+            self.state.opt_steps = [prm_opt.as_ref().map_or(0, |o| o.t), pg_opt.as_ref().map_or(0, |o| o.t)];
+            let mut line = serde_json::json!({"stage": stage.name(), "step": step, "lr": lr, "seconds": ts.elapsed().as_secs_f64()});
+            for (k, v) in &metrics {
+                line[k] = (*v).into();
+            }
+            self.log(line)?;
+            obs.event(&Event::Step { stage, step, metrics: &metrics });
+            if (step + 1) % self.spec.train.checkpoint_every == 0 || step + 1 == sched.steps {
+                self.checkpoint(prm_opt.as_ref(), pg_opt.as_ref())?;
+            }
+        }
+        let secs = t0.elapsed().as_secs_f64() + self.state.seconds.get(stage.name()).copied().unwrap_or(0.0);
+        self.state.seconds.insert(stage.name().into(), secs);
+        write_model_dir(&self.dir.join(format!("after_{}", stage.name())), &self.model, &self.tok, &self.prm, &self.pg, &[Precision::F32])?;
+        if self.spec.train.eval_episodes > 0 && self.offline.is_none() {
+            let agent = module::agent(&self.model, &self.tok, &self.prm, &self.pg)?;
+            let rep = eval::evaluate(&agent, Split::ValUnseen, self.spec.train.eval_episodes, &mut |_| {})?;
+            obs.event(&Event::Info(format!(
+                "after {}: val_unseen ({} episodes) SR {:.1} SPL {:.1} NE {:.2}",
+                stage.name(),
+                rep.summary.episodes,
+                rep.summary.sr,
+                rep.summary.spl,
+                rep.summary.ne
+            )));
+            write_json(&self.dir.join(format!("eval_{}.json", stage.name())), &rep)?;
+            self.log(serde_json::json!({"event": "eval", "stage": stage.name(), "sr": rep.summary.sr, "spl": rep.summary.spl, "ne": rep.summary.ne}))?;
+        }
+        self.state.completed.push(stage);
+        self.state.stage = None;
+        self.state.step = 0;
+        self.checkpoint(None, None)?;
+        self.log(serde_json::json!({"event": "stage_end", "stage": stage.name(), "seconds": secs}))?;
+        obs.event(&Event::StageEnd { stage, seconds: secs });
+        Ok(false)
+    }
+
+    fn sapp_step(&mut self, rng: &mut ChaCha8Rng) -> Result<(Tensor, Metrics)> {
+        let mut losses = Vec::new();
+        let mut metrics = Metrics::new();
+        let numeric = self.model.progress == ProgressKind::Numeric;
+        let mono = self.spec.train.variant.mono();
+        for _ in 0..self.spec.train.episodes_per_step {
+            let i = rng.random_range(0..self.base_len());
+            let len = self.base(i)?.len();
+            let steps = self.pick_steps(rng, len);
+            let traj = self.base(i)?.clone();
+            let ctx = self.ctx();
+            let (l, m) = if numeric {
+                stages::numeric(&self.prm.vlm, &traj, &steps, &ctx)?
+            } else {
+                stages::sapp(&self.prm.vlm, &traj, &steps, &ctx, mono)?
+            };
+            losses.push(l);
+            merge(&mut metrics, m);
+        }
+        finish(losses, metrics)
+    }
+
+    fn pgpp_step(&mut self, rng: &mut ChaCha8Rng, frozen: &pthink_runtime::Vlm) -> Result<(Tensor, Metrics)> {
+        let mut losses = Vec::new();
+        let mut metrics = Metrics::new();
+        let aux = self.spec.train.variant == Variant::InstructionReasoning;
+        for _ in 0..self.spec.train.episodes_per_step {
+            let n = self.base_len() + self.pool.len();
+            let i = rng.random_range(0..n);
+            let len = if i < self.base_len() { self.base(i)?.len() } else { self.pool[i - self.base_len()].len() };
+            let steps = self.pick_steps(rng, len);
+            let mut traj = if i < self.base_len() { self.base(i)?.clone() } else { self.pool[i - self.base_len()].clone() };
+            {
+                let ctx = self.ctx();
+                stages::label_progress(frozen, &mut traj, &steps, &ctx)?;
+            }
+            if i < self.base_len() {
+                // Keep the labels (the PRM is frozen in this stage).
+                let p = traj.progress.clone();
+                self.base(i)?.progress = p;
+            }
+            let ctx = self.ctx();
+            let (l, m) = stages::pgpp(&self.pg.vlm, &traj, &steps, &ctx)?;
+            losses.push(l);
+            merge(&mut metrics, m);
+            if aux {
+                let (a, m) = stages::instruction_reasoning(&self.pg.vlm, &traj, &ctx)?;
+                losses.push((a * (self.spec.train.aux_weight * steps.len() as f64))?);
+                merge(&mut metrics, m);
+            }
+        }
+        finish(losses, metrics)
+    }
+
+    /// DAgger round `r`: roll out the current policy mixed with the expert (beta^r) on
+    /// training episodes, labelled by the expert; the trajectories join the pool.
+    fn dagger(&mut self, r: usize, frozen_prm: &pthink_runtime::Vlm, obs: &mut dyn Observer) -> Result<()> {
+        let c = &self.spec.train;
+        let beta = c.dagger_beta.powi(r as i32);
+        let n = c.dagger_episodes;
+        obs.event(&Event::Info(format!("DAgger round {r}: {n} rollouts, beta {beta:.3}")));
+        let agent = Arc::new(Agent::new(self.model.clone(), self.tok.clone(), frozen_prm.clone(), self.pg.snapshot()?, Precision::F32)?);
+        let mut rng = step_rng(c.seed ^ 0xDA66E5, Stage::Pgpp, r);
+        let train = self.train.clone();
+        let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+        let t0 = Instant::now();
+        let mut added = 0;
+        for _ in 0..n {
+            let i = rng.random_range(0..self.train.episodes.len());
+            let ep = self.train.episodes[i].clone();
+            let max = (3 * self.base(i)?.len()).max(10);
+            let t = data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, max, Driver::Mixed { agent: &agent, beta, rng: &mut rng })?;
+            if !t.is_empty() {
+                self.state.pool.push(TrajectoryRecord::of(&t, i));
+                self.pool.push(t);
+                added += 1;
+            }
+        }
+        self.log(serde_json::json!({"event": "dagger", "round": r, "beta": beta, "added": added, "pool": self.pool.len(), "seconds": t0.elapsed().as_secs_f64()}))?;
+        Ok(())
+    }
+
+    fn ppcf_step(&mut self, rng: &mut ChaCha8Rng, lr: f64, sched: &crate::config::Schedule, prm_opt: &mut AdamW, pg_opt: &mut AdamW) -> Result<Metrics> {
+        let c = self.spec.train.clone();
+        let prm_s = self.prm.snapshot()?;
+        let pg_s = self.pg.snapshot()?;
+        // A state distribution the policy visits: a greedy rollout of the current agent.
+        let traj = if self.offline.is_some() {
+            let i = rng.random_range(0..self.base_len());
+            self.base(i)?.clone()
+        } else {
+            let agent = Arc::new(Agent::new(self.model.clone(), self.tok.clone(), prm_s.clone(), pg_s.clone(), Precision::F32)?);
+            let i = rng.random_range(0..self.train.episodes.len());
+            let ep = self.train.episodes[i].clone();
+            let max = (2 * self.base(i)?.len()).max(10);
+            let train = self.train.clone();
+            let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+            let mut rr = ChaCha8Rng::seed_from_u64(rng.random());
+            data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, max, Driver::Mixed { agent: &agent, beta: 0.0, rng: &mut rr })?
+        };
+        let states: Vec<usize> = {
+            let all: Vec<usize> = (0..traj.len()).collect();
+            let mut v: Vec<usize> = all.choose_multiple(rng, c.ppcf_states.min(traj.len())).copied().collect();
+            v.sort_unstable();
+            v
+        };
+        let mut sampler = Sampler::new(rng.random(), c.temperature, 1.0);
+        let ctx = self.ctx();
+        let length_reward = c.variant.length_reward();
+        let mut groups = Vec::new();
+        let mut m = Metrics::new();
+        for &t in &states {
+            let g = stages::ppcf_sample(&prm_s, &pg_s, &traj, t, &ctx, &mut sampler, length_reward)?;
+            let n = g.rewards.len() as f64;
+            *m.entry("reward".into()).or_insert(0.0) += g.rewards.iter().map(|&x| x as f64).sum::<f64>() / n;
+            let expert: Vec<u32> = traj.labels[t].iter().map(|&i| ctx.tok.special.action[i]).collect();
+            *m.entry("r_act".into()).or_insert(0.0) += g.chunks.iter().map(|ch| crate::losses::r_act(ch, &expert) as f64).sum::<f64>() / n;
+            *m.entry("r_fmt".into()).or_insert(0.0) += g.chunks.iter().map(|ch| crate::losses::r_fmt(ch, &ctx.tok.special.action, ctx.model.chunk) as f64).sum::<f64>() / n;
+            *m.entry("progress_len".into()).or_insert(0.0) += g.hypotheses.iter().map(|h| h.0.len() as f64).sum::<f64>() / n;
+            *m.entry("samples".into()).or_insert(0.0) += 1.0;
+            if g.advantages.iter().any(|a| a.abs() > 1e-6) {
+                groups.push(g);
+            }
+        }
+        let mut old: Vec<Option<Vec<f32>>> = vec![None; groups.len()];
+        let mut last_loss = 0.0;
+        let mut clipped = 0usize;
+        let mut count = 0usize;
+        for _epoch in 0..c.ppcf_epochs {
+            if groups.is_empty() {
+                break;
+            }
+            let mut terms = Vec::new();
+            for (gi, g) in groups.iter().enumerate() {
+                let lp = stages::ppcf_logprobs(&self.prm.vlm, &self.pg.vlm, &traj, g, &ctx)?;
+                let vals: Vec<f32> = lp.to_vec1()?;
+                let base = old[gi].get_or_insert_with(|| vals.clone()).clone();
+                for (a, b) in vals.iter().zip(&base) {
+                    let rho = (a - b).exp() as f64;
+                    clipped += (rho < 1.0 - c.clip_eps || rho > 1.0 + c.clip_eps) as usize;
+                    count += 1;
+                }
+                let ratio = (lp - Tensor::from_vec(base, vals.len(), &candle_core::Device::Cpu)?)?;
+                terms.push(crate::losses::surrogate(&ratio, &g.advantages, c.clip_eps)?);
+            }
+            let loss = (Tensor::stack(&terms, 0)?.sum_all()? / terms.len() as f64)?;
+            last_loss = loss.to_scalar::<f32>()? as f64;
+            let grads = loss.backward()?;
+            prm_opt.step(&grads, lr, sched.weight_decay, sched.clip)?;
+            pg_opt.step(&grads, lr, sched.weight_decay, sched.clip)?;
+        }
+        let s = m.get("samples").copied().unwrap_or(1.0).max(1.0);
+        for (k, v) in m.iter_mut() {
+            if k != "samples" {
+                *v /= s;
+            }
+        }
+        m.insert("loss".into(), last_loss);
+        m.insert("groups_used".into(), groups.len() as f64);
+        m.insert("clip_frac".into(), if count > 0 { clipped as f64 / count as f64 } else { 0.0 });
+        Ok(m)
+    }
+}
+
+fn merge(into: &mut Metrics, m: Metrics) {
+    for (k, v) in m {
+        *into.entry(k).or_insert(0.0) += v;
+    }
+}
+
+/// Mean loss over the samples, and per-sample means of the metrics.
+fn finish(losses: Vec<Tensor>, mut m: Metrics) -> Result<(Tensor, Metrics)> {
+    let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
+    let loss = (Tensor::stack(&losses, 0)?.sum_all()? / n)?;
+    for (k, v) in m.iter_mut() {
+        if k != "samples" && !k.starts_with("anchor") {
+            *v /= n;
+        }
+    }
+    Ok((loss, m))
+}
+
+fn with_info(mut m: Metrics, loss: f64, info: crate::optim::StepInfo) -> Metrics {
+    m.insert("loss".into(), loss);
+    m.insert("grad_norm".into(), info.grad_norm);
+    if info.missing > 0 {
+        m.insert("vars_without_grad".into(), info.missing as f64);
+    }
+    m
+}

@@ -1,0 +1,319 @@
+//! The per-sample losses of the three stages and the variants' extra terms. Each function
+//! builds the graph for one trajectory's samples; the trainer sums them and steps.
+
+use crate::config::TrainConfig;
+use crate::data::Trajectory;
+use crate::error::Result;
+use crate::losses;
+use crate::prompt::{self, FrameBank};
+use candle_core::Tensor;
+use pthink_runtime::cache::KvCache;
+use pthink_runtime::decode::{log_softmax as lsm_vec, sample_progress, speculative_progress, Sampler};
+use pthink_runtime::{numeric_progress_text, Mode, ModelConfig, Piece, ProgressKind, Tokenizer, Vlm};
+use std::collections::BTreeMap;
+
+pub type Metrics = BTreeMap<String, f64>;
+
+/// What every loss needs to know.
+pub struct Ctx<'a> {
+    pub model: &'a ModelConfig,
+    pub tok: &'a Tokenizer,
+    pub cfg: &'a TrainConfig,
+}
+
+fn needed(ctx: &Ctx, steps: &[usize]) -> Vec<Option<usize>> {
+    steps.iter().flat_map(|&t| prompt::history(ctx.model, t)).collect()
+}
+
+fn add(m: &mut Metrics, k: &str, v: f64) {
+    *m.entry(k.to_string()).or_insert(0.0) += v;
+}
+
+/// SAPP over decision points `steps` of one trajectory: the sum over samples of L_prefix (or
+/// the final-step anchor CE_L, or the start anchor), plus L_mono over the pairs, plus the
+/// time prior when enabled. Returns (loss, metrics summed over samples).
+pub fn sapp(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx, mono: bool) -> Result<(Tensor, Metrics)> {
+    let sp = &ctx.tok.special;
+    let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let l = traj.instruction.len();
+    let mut suffix = vec![sp.progress];
+    suffix.extend_from_slice(&traj.instruction);
+    let mut total = Vec::new();
+    let mut k_hats = Vec::new();
+    let mut m = Metrics::new();
+    let last = traj.len() - 1;
+    for &t in steps {
+        let hist = prompt::history(ctx.model, t);
+        let h = prompt::forward(prm, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let rows = prompt::last_rows_logsoftmax(prm, &h, l + 1)?;
+        let ce = losses::prefix_ce(&rows, &traj.instruction, sp.eos)?; // CE_0..CE_L
+        let terms = losses::prefix_terms(&ce.narrow(0, 1, l)?, ctx.cfg.tau)?;
+        let loss = if t == last {
+            add(&mut m, "anchor_final", 1.0);
+            ce.get(l)?
+        } else if t == 0 && ctx.cfg.start_anchor {
+            add(&mut m, "anchor_start", 1.0);
+            ce.get(0)?
+        } else {
+            terms.loss.clone()
+        };
+        add(&mut m, "prefix", terms.loss.to_scalar::<f32>()? as f64);
+        let mut loss = loss;
+        if ctx.cfg.time_prior > 0.0 {
+            let center = l as f64 * traj.fraction(t);
+            let tp = losses::time_prior(&terms.log_p, center, ctx.cfg.time_prior_sigma * l as f64)?;
+            add(&mut m, "time_prior", tp.to_scalar::<f32>()? as f64);
+            loss = (loss + (tp * ctx.cfg.time_prior)?)?;
+        }
+        let kh = terms.k_hat.to_scalar::<f32>()? as f64;
+        add(&mut m, "k_hat_frac", kh / l as f64);
+        add(&mut m, "elapsed_frac", traj.fraction(t));
+        add(&mut m, "samples", 1.0);
+        k_hats.push((t, terms.k_hat));
+        total.push(loss);
+    }
+    let mut loss = Tensor::stack(&total, 0)?.sum_all()?;
+    if mono {
+        if let Some(lm) = losses::mono(&k_hats)? {
+            add(&mut m, "mono", lm.to_scalar::<f32>()? as f64);
+            // L_mono is one term per episode; weight it like one sample per pair-set.
+            loss = (loss + (lm * (ctx.cfg.mono_weight * steps.len() as f64))?)?;
+        }
+    }
+    Ok((loss, m))
+}
+
+/// The numeric-progress variant's stage 1: the PRM's scalar head regresses t / (T - 1) at
+/// the progress marker (squared error).
+pub fn numeric(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(Tensor, Metrics)> {
+    let sp = &ctx.tok.special;
+    let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let mut total = Vec::new();
+    let mut m = Metrics::new();
+    for &t in steps {
+        let hist = prompt::history(ctx.model, t);
+        let h = prompt::forward(prm, &bank, &pre, sp.image, &hist, &[sp.progress], Mode::Train)?;
+        let n = h.dim(1)?;
+        let f = prm.progress_fraction(&h.narrow(1, n - 1, 1)?)?.flatten_all()?.squeeze(0)?;
+        let target = traj.fraction(t);
+        let err = (f - target)?.sqr()?;
+        add(&mut m, "mse", err.to_scalar::<f32>()? as f64);
+        add(&mut m, "samples", 1.0);
+        total.push(err);
+    }
+    Ok((Tensor::stack(&total, 0)?.sum_all()?, m))
+}
+
+/// The frozen PRM's progress at decision points `steps`, computed as the runtime computes it
+/// (speculative = greedy decoding, or the numeric head), stored in the trajectory.
+pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &Ctx) -> Result<()> {
+    let todo: Vec<usize> = steps.iter().copied().filter(|&t| traj.progress[t].is_none()).collect();
+    if todo.is_empty() {
+        return Ok(());
+    }
+    let sp = &ctx.tok.special;
+    if !ctx.model.use_progress {
+        for t in todo {
+            traj.progress[t] = Some(Vec::new());
+        }
+        return Ok(());
+    }
+    let bank = FrameBank::encode(prm, traj, needed(ctx, &todo), Mode::Infer)?;
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let mut cache = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
+    for t in todo {
+        let hist = prompt::history(ctx.model, t);
+        prompt::prefill(prm, &bank, &pre, sp.image, &hist, &mut cache)?;
+        let p = match ctx.model.progress {
+            ProgressKind::Text => speculative_progress(
+                prm,
+                &mut cache,
+                sp.progress,
+                &traj.instruction,
+                sp.eos,
+                ctx.model.max_progress_tokens,
+            )?,
+            ProgressKind::Numeric => {
+                let h = prm.forward(&[Piece::Tokens(&[sp.progress])], Some(&mut cache), Mode::Infer)?;
+                let f: Vec<f32> = prm.progress_fraction(&h)?.flatten_all()?.to_vec1()?;
+                ctx.tok.encode(&numeric_progress_text(f.last().copied().unwrap_or(0.0)))?
+            }
+        };
+        traj.progress[t] = Some(p);
+    }
+    Ok(())
+}
+
+/// The PG-VLA's suffix: `<progress> progress <actions>` (just `<actions>` without progress).
+pub fn policy_suffix(ctx: &Ctx, progress: &[u32]) -> Vec<u32> {
+    let sp = &ctx.tok.special;
+    let mut s = Vec::with_capacity(progress.len() + 2 + ctx.model.chunk);
+    if ctx.model.use_progress {
+        s.push(sp.progress);
+        s.extend_from_slice(progress);
+    }
+    s.push(sp.actions);
+    s
+}
+
+/// PGPP: -log pi(a*_t..a*_{t+K-1} | history, instruction, progress), summed over the samples
+/// (progress must be labelled). Metrics: nll, first-action accuracy (argmax over the 10).
+pub fn pgpp(pg: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(Tensor, Metrics)> {
+    let sp = &ctx.tok.special;
+    let k = ctx.model.chunk;
+    let bank = FrameBank::encode(pg, traj, needed(ctx, steps), Mode::Train)?;
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let mut total = Vec::new();
+    let mut m = Metrics::new();
+    for &t in steps {
+        let progress = traj.progress[t].clone().unwrap_or_default();
+        let targets: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
+        let mut suffix = policy_suffix(ctx, &progress);
+        suffix.extend_from_slice(&targets[..k - 1]);
+        let hist = prompt::history(ctx.model, t);
+        let h = prompt::forward(pg, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
+        let lp = losses::sequence_logprob(&rows, &targets)?;
+        let first: Vec<f32> = rows.get(0)?.to_vec1()?;
+        let best = (0..10).max_by(|&a, &b| first[sp.action[a] as usize].total_cmp(&first[sp.action[b] as usize])).unwrap_or(0);
+        add(&mut m, "acc_first", (best == traj.labels[t][0]) as u8 as f64);
+        let nll = lp.neg()?;
+        add(&mut m, "nll", nll.to_scalar::<f32>()? as f64);
+        add(&mut m, "samples", 1.0);
+        total.push(nll);
+    }
+    Ok((Tensor::stack(&total, 0)?.sum_all()?, m))
+}
+
+/// Instruction reasoning (the Aux-Think / NaVid-style variant's auxiliary task): from W frames
+/// spread over the whole trajectory and no instruction in the prompt, reconstruct the
+/// instruction; mean token NLL.
+pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(Tensor, Metrics)> {
+    let sp = &ctx.tok.special;
+    let n = traj.len();
+    let w = ctx.model.window.min(n);
+    let hist: Vec<Option<usize>> = (0..w)
+        .map(|i| Some(if w <= 1 { n - 1 } else { (i * (n - 1) + (w - 1) / 2) / (w - 1) }))
+        .collect();
+    let bank = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
+    let mut suffix = vec![sp.progress];
+    suffix.extend_from_slice(&traj.instruction);
+    let mut targets = traj.instruction.clone();
+    targets.push(sp.eos);
+    let h = prompt::forward(pg, &bank, &[sp.bos], sp.image, &hist, &suffix, Mode::Train)?;
+    let rows = prompt::last_rows_logsoftmax(pg, &h, targets.len())?;
+    let nll = (losses::sequence_logprob(&rows, &targets)?.neg()? / targets.len() as f64)?;
+    let mut m = Metrics::new();
+    add(&mut m, "aux_nll", nll.to_scalar::<f32>()? as f64);
+    Ok((nll, m))
+}
+
+/// One GRPO group for one state: N progress hypotheses, each conditioning one sampled chunk.
+#[derive(Clone, Debug)]
+pub struct Group {
+    pub t: usize,
+    pub hypotheses: Vec<(Vec<u32>, bool)>,
+    pub chunks: Vec<Vec<u32>>,
+    pub rewards: Vec<f32>,
+    pub advantages: Vec<f32>,
+}
+
+fn last_logits(vlm: &Vlm, h: &Tensor) -> Result<Vec<f32>> {
+    let n = h.dim(1)?;
+    Ok(vlm.logits(&h.narrow(1, n - 1, 1)?)?.flatten_all()?.to_vec1()?)
+}
+
+/// Samples a GRPO group at decision point `t` with frozen copies of both modules; rewards
+/// r_act + r_fmt (+ r_len when `length_reward`).
+pub fn ppcf_sample(
+    prm: &Vlm,
+    pg: &Vlm,
+    traj: &Trajectory,
+    t: usize,
+    ctx: &Ctx,
+    sampler: &mut Sampler,
+    length_reward: bool,
+) -> Result<Group> {
+    let sp = &ctx.tok.special;
+    let k = ctx.model.chunk;
+    let hist = prompt::history(ctx.model, t);
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Infer)?;
+    let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Infer)?;
+    let mut cp = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
+    let mut cg = KvCache::new(&pg.config().llm, ctx.model.max_sequence(pg.config()))?;
+    let ckp = prompt::prefill(prm, &bank_p, &pre, sp.image, &hist, &mut cp)?;
+    let ckg = prompt::prefill(pg, &bank_g, &pre, sp.image, &hist, &mut cg)?;
+    let expert: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
+    let mut g = Group {
+        t,
+        hypotheses: Vec::new(),
+        chunks: Vec::new(),
+        rewards: Vec::new(),
+        advantages: Vec::new(),
+    };
+    for _ in 0..ctx.cfg.group {
+        let (hyp, _, ended) = sample_progress(prm, &mut cp, sp.progress, sp.eos, ctx.model.max_progress_tokens, sampler)?;
+        cp.truncate(ckp);
+        // Unconstrained chunk: K tokens from the whole vocabulary (r_fmt scores the format).
+        let suffix = policy_suffix(ctx, &hyp);
+        let h = pg.forward(&[Piece::Tokens(&suffix)], Some(&mut cg), Mode::Infer)?;
+        let mut logits = last_logits(pg, &h)?;
+        let mut chunk = Vec::with_capacity(k);
+        for j in 0..k {
+            let (tok, _) = sampler.sample(&logits);
+            chunk.push(tok as u32);
+            if j + 1 < k {
+                let h = pg.forward(&[Piece::Tokens(&[tok as u32])], Some(&mut cg), Mode::Infer)?;
+                logits = last_logits(pg, &h)?;
+            }
+        }
+        cg.truncate(ckg);
+        let mut r = losses::r_act(&chunk, &expert) + losses::r_fmt(&chunk, &sp.action, k);
+        if length_reward {
+            r += losses::r_len(hyp.len(), traj.instruction.len(), ctx.cfg.length_beta);
+        }
+        g.rewards.push(r);
+        g.hypotheses.push((hyp, ended));
+        g.chunks.push(chunk);
+    }
+    g.advantages = losses::advantages(&g.rewards);
+    let _ = lsm_vec;
+    Ok(g)
+}
+
+/// Sequence log-probs (`[N]`) of a group's hypotheses under the PRM plus its chunks under the
+/// PG-VLA, with gradients (train mode).
+pub fn ppcf_logprobs(prm: &Vlm, pg: &Vlm, traj: &Trajectory, g: &Group, ctx: &Ctx) -> Result<Tensor> {
+    let sp = &ctx.tok.special;
+    let k = ctx.model.chunk;
+    let hist = prompt::history(ctx.model, g.t);
+    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Train)?;
+    let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
+    let mut out = Vec::with_capacity(g.hypotheses.len());
+    for ((hyp, ended), chunk) in g.hypotheses.iter().zip(&g.chunks) {
+        let mut suffix = vec![sp.progress];
+        suffix.extend_from_slice(hyp);
+        let h = prompt::forward(prm, &bank_p, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let mut targets = hyp.clone();
+        if *ended {
+            targets.push(sp.eos);
+        }
+        let lp_f = if targets.is_empty() {
+            Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?
+        } else {
+            let rows = prompt::last_rows_logsoftmax(prm, &h, hyp.len() + 1)?.narrow(0, 0, targets.len())?;
+            losses::sequence_logprob(&rows, &targets)?
+        };
+        let mut suffix = policy_suffix(ctx, hyp);
+        suffix.extend_from_slice(&chunk[..k - 1]);
+        let h = prompt::forward(pg, &bank_g, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
+        let lp_pi = losses::sequence_logprob(&rows, chunk)?;
+        out.push((lp_f + lp_pi)?);
+    }
+    Ok(Tensor::stack(&out, 0)?)
+}
