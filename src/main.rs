@@ -262,6 +262,11 @@ struct EvalArgs {
 struct DemoArgs {
     #[arg(long, default_value_t = 50)]
     episodes: usize,
+    /// The model to run (default: the bundled models/small).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, default_value = "int8")]
+    precision: Precision,
     #[arg(long)]
     json: bool,
     /// Where to write the report (default: out/demo).
@@ -561,7 +566,150 @@ fn render_episode(
     Ok(vec![f1, f2])
 }
 
+/// The bundled trained model, found next to the working directory or the executable.
+fn bundled_model() -> Option<PathBuf> {
+    let mut c = vec![PathBuf::from("models/small")];
+    if let Ok(exe) = std::env::current_exe() {
+        for a in exe.ancestors().skip(1).take(4) {
+            c.push(a.join("models/small"));
+        }
+    }
+    c.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/small"));
+    c.into_iter().find(|p| p.join("config.json").exists())
+}
+
+/// Plays one episode with the agent, recording the frame and the progress at each call.
+fn demo_episode(
+    agent: &Arc<Agent>,
+    ds: &Dataset,
+    ep: &Episode,
+    out: &Path,
+) -> Result<(String, pthink_sim::EpisodeMetrics)> {
+    let world = ds.world(ep)?;
+    let size = agent.image_size() as u32;
+    let mut env = pthink_sim::Env::new(world.clone(), ep, Camera::square(size));
+    let mut episode = agent.start(&ep.instruction_text)?;
+    let mut rows = String::new();
+    let mut k = 0;
+    let shot = |env: &pthink_sim::Env| -> Image {
+        let r = pthink_sim::Renderer::new(env.world(), Camera::square(96));
+        Image::from_frame(&r.render(env.world(), &env.pose()))
+    };
+    while !env.done() {
+        let f = env.observe();
+        let o = episode.step(&f.data, f.width as usize, f.height as usize)?;
+        if k < 40 {
+            let name = format!("{}_{}_step{k:03}.png", ds.split, ep.episode_id);
+            std::fs::write(out.join(&name), shot(&env).to_png()?)
+                .with_context(|| format!("writing {name}"))?;
+            let acts: Vec<&str> = o.actions.iter().map(|a| a.name.as_str()).collect();
+            rows.push_str(&format!(
+                "<tr><td>{k}</td><td><img src=\"{name}\"></td><td>{}</td><td>{}</td></tr>",
+                html_escape(&o.progress.text),
+                acts.join(", ")
+            ));
+        }
+        k += 1;
+        for a in &o.actions {
+            let a = pthink_sim::Action::from_index(a.index)
+                .with_context(|| format!("unknown action {}", a.name))?;
+            if env.step(a) {
+                break;
+            }
+        }
+    }
+    let m = env.metrics();
+    let overlay = MapOverlay {
+        reference_path: ep.reference_path.clone(),
+        agent_path: env.positions().to_vec(),
+        start: Some(ep.start),
+        agent: Some(env.pose()),
+        goal: Some(ep.goal),
+        goal_radius: ep.goal_radius,
+    };
+    let map = format!("{}_{}_map.png", ds.split, ep.episode_id);
+    std::fs::write(out.join(&map), top_down(&world, &overlay).to_png()?)
+        .with_context(|| format!("writing {map}"))?;
+    let html = format!(
+        "<h2>episode {} - {}</h2><p>{}</p><p>NE {:.2} m, SPL {:.2}, {} actions, {k} calls</p><img src=\"{map}\" style=\"max-width:600px\"><table border=1 cellpadding=4><tr><th>call</th><th>frame</th><th>progress (PRM)</th><th>executed</th></tr>{rows}</table>",
+        ep.episode_id,
+        if m.success { "success" } else { "failure" },
+        html_escape(&ep.instruction_text),
+        m.ne,
+        m.spl,
+        m.steps
+    );
+    Ok((html, m))
+}
+
+fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
+    let split = Split::ValUnseen;
+    let agent = Arc::new(
+        Agent::load(dir, args.precision)
+            .with_context(|| format!("loading the model in {}", dir.display()))?,
+    );
+    let data = DataArgs {
+        data: None,
+        seed: 0,
+        train_houses: None,
+        unseen_houses: None,
+    };
+    let ds = dataset(split, &data, Some(args.episodes))?;
+    let t0 = std::time::Instant::now();
+    let ev = evaluate_with(
+        &ds,
+        &mut ModelPolicy::new(agent.clone()),
+        Some(args.episodes),
+        &format!("Progress-Think ({}) on {split}", dir.display()),
+        Camera::square(agent.image_size() as u32),
+    )?;
+    let secs = t0.elapsed().as_secs_f64() / ev.summary.episodes.max(1) as f64;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let s = &ev.summary;
+    let mut html = format!(
+        "<!doctype html><meta charset=utf-8><title>pthink demo</title><body style=\"font-family:sans-serif\"><h1>pthink: Progress-Think ({}, {}) on {split}</h1><p>{} episodes: NE {:.2} m, OSR {:.1}, SR {:.1}, SPL {:.1}; {secs:.2} s per episode on this machine.</p>",
+        dir.display(),
+        args.precision,
+        s.episodes,
+        s.ne,
+        s.osr,
+        s.sr,
+        s.spl
+    );
+    // A few episodes in detail: the first successes and failures.
+    let mut shown = 0;
+    for want in [true, false] {
+        for (rec, ep) in ev.records.iter().zip(&ds.episodes) {
+            if rec.metrics.success == want && shown < if want { 2 } else { 4 } {
+                let (h, _) = demo_episode(&agent, &ds, ep, &args.out)?;
+                html.push_str(&h);
+                shown += 1;
+            }
+        }
+    }
+    let report = args.out.join("index.html");
+    std::fs::write(&report, html).with_context(|| format!("writing {}", report.display()))?;
+    if args.json {
+        let mut v = serde_json::to_value(s)?;
+        v["seconds_per_episode"] = secs.into();
+        println!(
+            "{}",
+            serde_json::json!({"split": split.name(), "model": dir, "precision": args.precision.name(), "summary": v, "report": report})
+        );
+    } else {
+        print_table(&[(format!("progress-think ({})", dir.display()), s)], split);
+        println!("{secs:.2} s per episode");
+        println!("report: {}", report.display());
+    }
+    Ok(())
+}
+
 fn demo(args: DemoArgs) -> Result<()> {
+    if let Some(dir) = args.model.clone().or_else(bundled_model) {
+        return demo_model(&args, &dir);
+    }
+    eprintln!("no trained model found (models/small); showing the expert and a random agent");
     let split = Split::ValUnseen;
     let data = DataArgs {
         data: None,
@@ -624,7 +772,6 @@ fn demo(args: DemoArgs) -> Result<()> {
             split,
         );
         println!("report: {}", report.display());
-        println!("(the trained Progress-Think agent joins this demo once the trainer ships it; see README)");
     }
     Ok(())
 }

@@ -153,7 +153,12 @@ impl Observer for Bars {
                 if let Some(b) = self.bar.take() {
                     b.finish_and_clear();
                 }
-                eprintln!("stage {} ({}) done in {:.1} min", stage.number(), stage.name(), seconds / 60.0);
+                eprintln!(
+                    "stage {} ({}) done in {:.1} min",
+                    stage.number(),
+                    stage.name(),
+                    seconds / 60.0
+                );
             }
         }
     }
@@ -162,7 +167,8 @@ impl Observer for Bars {
 pub fn train(a: TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let mut trainer = if a.resume {
-        Trainer::resume(&a.out).with_context(|| format!("resuming the run in {}", a.out.display()))?
+        Trainer::resume(&a.out)
+            .with_context(|| format!("resuming the run in {}", a.out.display()))?
     } else {
         let variant: Variant = a.variant.parse()?;
         let mut cfg = TrainConfig::new(&a.preset, variant, a.seed)?;
@@ -178,13 +184,17 @@ pub fn train(a: TrainArgs) -> Result<()> {
                     .with_context(|| format!("--set `{s}`: expected key=value"))?;
                 set_path(&mut v, k, val)?;
             }
-            cfg = serde_json::from_value(v).context("--set gave a setting a value of the wrong type")?;
+            cfg = serde_json::from_value(v)
+                .context("--set gave a setting a value of the wrong type")?;
         }
         if let Some(n) = a.max_steps {
             cfg.cap_steps(n);
         }
         let stages = match &a.stages {
-            Some(v) => v.iter().map(|&n| Stage::from_number(n)).collect::<Result<Vec<_>, _>>()?,
+            Some(v) => v
+                .iter()
+                .map(|&n| Stage::from_number(n))
+                .collect::<Result<Vec<_>, _>>()?,
             None => variant.stages(),
         };
         eprintln!(
@@ -242,18 +252,26 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let (name, dir) = match r.split_once('=') {
             Some((n, d)) => (n.to_string(), PathBuf::from(d)),
             None => (
-                PathBuf::from(r).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| r.clone()),
+                PathBuf::from(r)
+                    .file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| r.clone()),
                 PathBuf::from(r),
             ),
         };
         let mdir = if dir.join("config.json").exists() && dir.join("prm.f32.safetensors").exists()
-            || dir.join(pthink_runtime::agent::weights_file("prm", a.precision)).exists()
+            || dir
+                .join(pthink_runtime::agent::weights_file("prm", a.precision))
+                .exists()
         {
             dir.clone()
         } else {
             texport::run_model_dir(&dir)?
         };
-        let mdir = if mdir.join(pthink_runtime::agent::weights_file("prm", a.precision)).exists() {
+        let mdir = if mdir
+            .join(pthink_runtime::agent::weights_file("prm", a.precision))
+            .exists()
+        {
             mdir
         } else {
             // A run's f32 model: quantise on the fly by exporting next to the report.
@@ -266,32 +284,46 @@ pub fn report(a: ReportArgs) -> Result<()> {
             }
         };
         let agent = Arc::new(
-            Agent::load(&mdir, a.precision).with_context(|| format!("loading {}", mdir.display()))?,
+            Agent::load(&mdir, a.precision)
+                .with_context(|| format!("loading {}", mdir.display()))?,
         );
         let bar = ProgressBar::new((a.episodes + a.rxr_episodes) as u64);
         bar.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
         );
         bar.set_prefix(name.clone());
         let mut val = eval::evaluate(&agent, Split::ValUnseen, a.episodes, &mut |_| bar.inc(1))?;
         let rxr = if a.rxr_episodes > 0 {
-            Some(eval::evaluate(&agent, Split::RxrValUnseen, a.rxr_episodes, &mut |_| bar.inc(1))?)
+            Some(eval::evaluate(
+                &agent,
+                Split::RxrValUnseen,
+                a.rxr_episodes,
+                &mut |_| bar.inc(1),
+            )?)
         } else {
             None
         };
         bar.finish_and_clear();
         if agent.config.use_progress && a.alignment_episodes > 0 {
             let al = eval::alignment(&agent, Split::ValUnseen, a.alignment_episodes)?;
-            if !al.example.is_empty() && agent.config.progress == pthink_runtime::ProgressKind::Text {
+            if !al.example.is_empty() && agent.config.progress == pthink_runtime::ProgressKind::Text
+            {
                 plots::progress_curve(&al, &a.out.join(format!("{name}_progress.png")))?;
             }
             val.alignment = Some(al);
         }
         let j = a.out.join(format!("{name}.json"));
-        std::fs::write(&j, serde_json::to_string_pretty(&serde_json::json!({"val_unseen": val, "rxr_val_unseen": rxr}))?)
-            .with_context(|| format!("writing {}", j.display()))?;
+        std::fs::write(
+            &j,
+            serde_json::to_string_pretty(
+                &serde_json::json!({"val_unseen": val, "rxr_val_unseen": rxr}),
+            )?,
+        )
+        .with_context(|| format!("writing {}", j.display()))?;
         if dir.join("log.jsonl").exists() {
             plots::loss_curves(&dir, &a.out.join(format!("{name}_loss")))?;
         }
@@ -303,8 +335,18 @@ pub fn report(a: ReportArgs) -> Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for (n, v, r) in &rows {
         let s = &v.summary;
-        let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| (format!("{:.1}", r.summary.sr), format!("{:.1}", r.summary.spl)));
-        let (ae, ins) = v.alignment.as_ref().map_or(("-".into(), "-".into()), |al| (format!("{:.1}", al.mean_abs_error_tokens), format!("{:.1}", al.inside_share)));
+        let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| {
+            (
+                format!("{:.1}", r.summary.sr),
+                format!("{:.1}", r.summary.spl),
+            )
+        });
+        let (ae, ins) = v.alignment.as_ref().map_or(("-".into(), "-".into()), |al| {
+            (
+                format!("{:.1}", al.mean_abs_error_tokens),
+                format!("{:.1}", al.inside_share),
+            )
+        });
         println!(
             "| {n} | {:.2} | {:.1} | {:.1} | {:.1} | {rs} | {rp} | {ae} | {ins} | {:.2} |",
             s.ne, s.osr, s.sr, s.spl, v.seconds_per_episode

@@ -194,3 +194,101 @@ fn bench_episodes_smoke() {
     assert_eq!(v["episodes"], 2);
     assert_eq!(v["ablations"].as_array().unwrap().len(), 4);
 }
+
+#[test]
+fn train_export_demo_on_the_tiny_preset() {
+    let d = tempfile::tempdir().unwrap();
+    let run = d.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let out = pthink(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--variant",
+        "full",
+        "--out",
+        run_s,
+        "--max-steps",
+        "2",
+        "--set",
+        "eval_episodes=0",
+        "--set",
+        "dagger_episodes=1",
+    ]);
+    assert!(
+        out.status.success(),
+        "train failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
+    for stage in ["sapp", "pgpp", "ppcf"] {
+        assert!(
+            log.contains(&format!("\"stage\":\"{stage}\"")),
+            "no {stage} step in the log"
+        );
+    }
+    // A second train into the same directory without --resume is refused; --resume finishes
+    // at once (nothing left to do).
+    let again = pthink(&["train", "--preset", "tiny", "--out", run_s]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    assert!(pthink(&["train", "--resume", "--out", run_s])
+        .status
+        .success());
+    let model = d.path().join("model");
+    let v = json(&pthink(&[
+        "export",
+        "--run",
+        run_s,
+        "--out",
+        model.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--json",
+    ]));
+    assert!(v["compared"].as_u64().unwrap() > 0, "{v}");
+    for f in [
+        "prm.int8.safetensors",
+        "pgvla.int8.safetensors",
+        "prm.f16.safetensors",
+        "pgvla.f16.safetensors",
+        "config.json",
+        "tokenizer.json",
+    ] {
+        assert!(model.join(f).exists(), "export wrote no {f}");
+    }
+    let demo = d.path().join("demo");
+    let v = json(&pthink(&[
+        "demo",
+        "--model",
+        model.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--json",
+        "--out",
+        demo.to_str().unwrap(),
+    ]));
+    assert_eq!(v["summary"]["episodes"], 1, "{v}");
+    assert!(demo.join("index.html").exists());
+    // Bad settings are named.
+    let bad = pthink(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--out",
+        d.path().join("x").to_str().unwrap(),
+        "--set",
+        "no_such=1",
+    ]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no_such"));
+    let bad = pthink(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--variant",
+        "nope",
+        "--out",
+        d.path().join("y").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown variant `nope`"));
+}

@@ -227,15 +227,15 @@ impl TrainConfig {
             episodes_per_step: 2,
             steps_per_episode: 4,
             sapp: sched(300, 1e-3, 30),
-            pgpp: sched(800, 1e-3, 40),
-            ppcf: sched(60, 5e-5, 5),
+            pgpp: sched(2000, 1e-3, 50),
+            ppcf: sched(100, 5e-5, 5),
             tau: 1.0,
             mono_weight: 1.0,
             start_anchor: false,
             time_prior: 0.0,
             time_prior_sigma: 0.15,
-            dagger_rounds: 2,
-            dagger_episodes: 20,
+            dagger_rounds: 3,
+            dagger_episodes: 40,
             dagger_beta: 0.5,
             aux_weight: 1.0,
             group: 4,
@@ -294,7 +294,7 @@ impl TrainConfig {
         if self.group < 2 {
             return bad(format!("group {} must be at least 2 for GRPO", self.group));
         }
-        if !(self.tau > 0.0) {
+        if self.tau.is_nan() || self.tau <= 0.0 {
             return bad(format!("tau {} must be positive", self.tau));
         }
         if !(0.0..1.0).contains(&self.clip_eps) {

@@ -128,7 +128,10 @@ pub fn rollout(
                 let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
                 progress = Some(out.progress.ids.clone());
                 if rng.random::<f64>() < *beta {
-                    labels[..executed].iter().filter_map(|&i| Action::from_index(i)).collect()
+                    labels[..executed]
+                        .iter()
+                        .filter_map(|&i| Action::from_index(i))
+                        .collect()
                 } else {
                     out.actions
                         .iter()
@@ -191,9 +194,10 @@ impl TrajectoryRecord {
         let mut size = (0, 0);
         let mut actions = Vec::with_capacity(self.actions.len());
         for name in &self.actions {
-            actions.push(Action::from_name(name).ok_or_else(|| {
-                TrainError::Invalid(format!("pool: unknown action `{name}`"))
-            })?);
+            actions
+                .push(Action::from_name(name).ok_or_else(|| {
+                    TrainError::Invalid(format!("pool: unknown action `{name}`"))
+                })?);
         }
         let mut next = 0;
         for (i, &d) in self.decisions.iter().enumerate() {
@@ -254,7 +258,11 @@ pub fn write_offline(dir: &Path, trajectories: &[Trajectory]) -> Result<()> {
             labels: t
                 .labels
                 .iter()
-                .map(|l| l.iter().map(|&i| pthink_runtime::ACTION_NAMES[i].to_string()).collect())
+                .map(|l| {
+                    l.iter()
+                        .map(|&i| pthink_runtime::ACTION_NAMES[i].to_string())
+                        .collect()
+                })
                 .collect(),
         });
     }
@@ -272,7 +280,10 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
     let mut out = Vec::with_capacity(eps.len());
     for (n, e) in eps.iter().enumerate() {
         let bad = |field: String, m: String| {
-            file_err(&p, format!("episode {} (#{n}): `{field}`: {m}", e.episode_id))
+            file_err(
+                &p,
+                format!("episode {} (#{n}): `{field}`: {m}", e.episode_id),
+            )
         };
         if e.frames.len() != e.labels.len() {
             return Err(bad(
@@ -286,14 +297,19 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
         let mut labels = Vec::new();
         for (i, l) in e.labels.iter().enumerate() {
             if l.len() != k {
-                return Err(bad(format!("labels[{i}]"), format!("{} actions, expected {k}", l.len())));
+                return Err(bad(
+                    format!("labels[{i}]"),
+                    format!("{} actions, expected {k}", l.len()),
+                ));
             }
             let mut row = Vec::new();
             for (j, a) in l.iter().enumerate() {
                 let idx = pthink_runtime::ACTION_NAMES
                     .iter()
                     .position(|x| x == a)
-                    .ok_or_else(|| bad(format!("labels[{i}][{j}]"), format!("unknown action `{a}`")))?;
+                    .ok_or_else(|| {
+                        bad(format!("labels[{i}][{j}]"), format!("unknown action `{a}`"))
+                    })?;
                 row.push(idx);
             }
             labels.push(row);
@@ -302,11 +318,15 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
         let mut size = (0, 0);
         for (i, f) in e.frames.iter().enumerate() {
             let fp = dir.join(f);
-            let bytes = std::fs::read(&fp).map_err(|err| bad(format!("frames[{i}]"), format!("{}: {err}", fp.display())))?;
+            let bytes = std::fs::read(&fp)
+                .map_err(|err| bad(format!("frames[{i}]"), format!("{}: {err}", fp.display())))?;
             let img = pthink_sim::map::decode_png(&bytes)
                 .map_err(|err| bad(format!("frames[{i}]"), format!("{}: {err}", fp.display())))?;
             if i > 0 && size != (img.width as usize, img.height as usize) {
-                return Err(bad(format!("frames[{i}]"), "frames of one episode differ in size".into()));
+                return Err(bad(
+                    format!("frames[{i}]"),
+                    "frames of one episode differ in size".into(),
+                ));
             }
             size = (img.width as usize, img.height as usize);
             frames.push(img.data);
@@ -346,7 +366,12 @@ pub fn tokenizer_texts() -> Result<Vec<String>> {
                 .map(|e| e.instruction_text),
         );
     }
-    texts.push((0..=10).map(|i| format!("{} %", i * 10)).collect::<Vec<_>>().join(" "));
+    texts.push(
+        (0..=10)
+            .map(|i| format!("{} %", i * 10))
+            .collect::<Vec<_>>()
+            .join(" "),
+    );
     Ok(texts)
 }
 

@@ -5,7 +5,9 @@
 use crate::data::{self, Driver};
 use crate::error::Result;
 use pthink_runtime::Agent;
-use pthink_sim::{BoxError, Dataset, DatasetConfig, Episode, Observation, Policy, Runner, Split, Summary};
+use pthink_sim::{
+    BoxError, Dataset, DatasetConfig, Episode, Observation, Policy, Runner, Split, Summary,
+};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
@@ -35,7 +37,10 @@ impl Policy for AgentPolicy {
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> std::result::Result<Vec<pthink_sim::Action>, BoxError> {
+    fn act(
+        &mut self,
+        obs: &Observation<'_>,
+    ) -> std::result::Result<Vec<pthink_sim::Action>, BoxError> {
         let ep = self.episode.as_mut().ok_or("act before reset")?;
         let f = obs.frame();
         let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
@@ -43,8 +48,9 @@ impl Policy for AgentPolicy {
         out.actions
             .iter()
             .map(|a| {
-                pthink_sim::Action::from_index(a.index)
-                    .ok_or_else(|| format!("the model produced an unknown action `{}`", a.name).into())
+                pthink_sim::Action::from_index(a.index).ok_or_else(|| {
+                    format!("the model produced an unknown action `{}`", a.name).into()
+                })
             })
             .collect()
     }
@@ -106,7 +112,12 @@ pub fn dataset(split: Split, n: usize) -> Result<Dataset> {
 }
 
 /// Plays `n` episodes of `split` with the agent; `on_episode` is called after each.
-pub fn evaluate(agent: &Arc<Agent>, split: Split, n: usize, on_episode: &mut dyn FnMut(&EpisodeResult)) -> Result<EvalReport> {
+pub fn evaluate(
+    agent: &Arc<Agent>,
+    split: Split,
+    n: usize,
+    on_episode: &mut dyn FnMut(&EpisodeResult),
+) -> Result<EvalReport> {
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
     let mut policy = AgentPolicy::new(agent.clone());
@@ -149,13 +160,27 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let mut pairs = Vec::new();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
-        let Some(gt) = ds.ground_truth.get(&ep.episode_id) else { continue };
+        let Some(gt) = ds.ground_truth.get(&ep.episode_id) else {
+            continue;
+        };
         let ids = agent.tokenizer.encode(&ep.instruction_text)?;
         if ids.len() != ep.instruction_tokens.len() {
             a.skipped += 1;
             continue;
         }
-        let traj = data::rollout(&mut runner, ep, &agent.tokenizer, k, k, 200, Driver::Mixed { agent, beta: 1.0, rng: &mut rng })?;
+        let traj = data::rollout(
+            &mut runner,
+            ep,
+            &agent.tokenizer,
+            k,
+            k,
+            200,
+            Driver::Mixed {
+                agent,
+                beta: 1.0,
+                rng: &mut rng,
+            },
+        )?;
         let l = ids.len();
         let mut curve = Vec::new();
         for (t, p) in traj.progress.iter().enumerate() {
@@ -164,7 +189,17 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             prefix += (agree == p.len()) as usize;
             let s = traj.decisions[t];
             let subs = &gt.sub_instructions;
-            let Some(j) = subs.iter().position(|x| s >= x.steps.0 && s < x.steps.1).or(if subs.is_empty() { None } else { Some(subs.len() - 1) }) else { continue };
+            let Some(j) = subs
+                .iter()
+                .position(|x| s >= x.steps.0 && s < x.steps.1)
+                .or(if subs.is_empty() {
+                    None
+                } else {
+                    Some(subs.len() - 1)
+                })
+            else {
+                continue;
+            };
             let sub = &subs[j];
             let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
             let within = ((s.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
@@ -196,7 +231,10 @@ fn pearson(v: &[(f64, f64)]) -> f64 {
     if n < 2.0 {
         return 0.0;
     }
-    let (mx, my) = (v.iter().map(|p| p.0).sum::<f64>() / n, v.iter().map(|p| p.1).sum::<f64>() / n);
+    let (mx, my) = (
+        v.iter().map(|p| p.0).sum::<f64>() / n,
+        v.iter().map(|p| p.1).sum::<f64>() / n,
+    );
     let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
     for (x, y) in v {
         sxy += (x - mx) * (y - my);

@@ -55,11 +55,15 @@ pub fn export(run: &Path, out: &Path, episodes: usize) -> Result<ExportReport> {
         if a != b {
             std::fs::copy(&a, &b).map_err(|e| file_err(&a, e))?;
         }
-        files.push((name.to_string(), std::fs::metadata(&b).map_err(|e| file_err(&b, e))?.len()));
+        files.push((
+            name.to_string(),
+            std::fs::metadata(&b).map_err(|e| file_err(&b, e))?.len(),
+        ));
     }
     let cfg: pthink_runtime::ModelConfig = {
         let p = src.join("config.json");
-        serde_json::from_slice(&std::fs::read(&p).map_err(|e| file_err(&p, e))?).map_err(|e| file_err(&p, e))?
+        serde_json::from_slice(&std::fs::read(&p).map_err(|e| file_err(&p, e))?)
+            .map_err(|e| file_err(&p, e))?
     };
     for (module, vcfg) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
         let p = src.join(pthink_runtime::agent::weights_file(module, Precision::F32));
@@ -82,14 +86,30 @@ pub fn export(run: &Path, out: &Path, episodes: usize) -> Result<ExportReport> {
         let mut a = f32_agent.start(&ep.instruction_text)?;
         let mut b = int8_agent.start(&ep.instruction_text)?;
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-        let traj = data::rollout(&mut runner, ep, &f32_agent.tokenizer, cfg.chunk, cfg.chunk, 200, Driver::Mixed { agent: &f32_agent, beta: 1.0, rng: &mut rng })?;
+        let traj = data::rollout(
+            &mut runner,
+            ep,
+            &f32_agent.tokenizer,
+            cfg.chunk,
+            cfg.chunk,
+            200,
+            Driver::Mixed {
+                agent: &f32_agent,
+                beta: 1.0,
+                rng: &mut rng,
+            },
+        )?;
         for f in &traj.frames {
             let (w, h) = traj.frame_size;
             let x = a.step(f, w, h)?;
             let y = b.step(f, w, h)?;
             n += 1;
             first += (x.chunk[0].index == y.chunk[0].index) as usize;
-            chunk += x.chunk.iter().zip(&y.chunk).all(|(p, q)| p.index == q.index) as usize;
+            chunk += x
+                .chunk
+                .iter()
+                .zip(&y.chunk)
+                .all(|(p, q)| p.index == q.index) as usize;
         }
     }
     let e32 = eval::evaluate(&f32_agent, Split::ValUnseen, episodes, &mut |_| {})?;

@@ -90,11 +90,7 @@ pub fn log_softmax(logits: &Tensor) -> Result<Tensor> {
 
 /// r_act: the length of the longest correct prefix of the chunk (0..=K).
 pub fn r_act(chunk: &[u32], expert: &[u32]) -> f32 {
-    chunk
-        .iter()
-        .zip(expert)
-        .take_while(|(a, b)| a == b)
-        .count() as f32
+    chunk.iter().zip(expert).take_while(|(a, b)| a == b).count() as f32
 }
 
 /// r_fmt: 1 if the chunk is exactly `k` valid action tokens.

@@ -79,7 +79,11 @@ impl TrainModule {
             tensors,
             upcast: false,
         };
-        Ok(Vlm::load(&self.cfg, &Loader::new(&store), self.max_positions)?)
+        Ok(Vlm::load(
+            &self.cfg,
+            &Loader::new(&store),
+            self.max_positions,
+        )?)
     }
 }
 

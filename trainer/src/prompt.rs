@@ -37,7 +37,8 @@ impl FrameBank {
             let n = rows.len();
             rows.entry(f).or_insert(n);
         }
-        let mut px = vec![Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?; rows.len()];
+        let mut px =
+            vec![Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?; rows.len()];
         for (f, &r) in &rows {
             px[r] = match f {
                 Some(i) => {

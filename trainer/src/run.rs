@@ -32,10 +32,21 @@ use std::time::Instant;
 
 /// What the trainer reports while it runs (the CLI draws progress bars from it).
 pub enum Event<'a> {
-    StageStart { stage: Stage, steps: usize, from: usize },
-    Step { stage: Stage, step: usize, metrics: &'a Metrics },
+    StageStart {
+        stage: Stage,
+        steps: usize,
+        from: usize,
+    },
+    Step {
+        stage: Stage,
+        step: usize,
+        metrics: &'a Metrics,
+    },
     Info(String),
-    StageEnd { stage: Stage, seconds: f64 },
+    StageEnd {
+        stage: Stage,
+        seconds: f64,
+    },
 }
 
 pub trait Observer {
@@ -84,7 +95,9 @@ pub struct Trainer {
 }
 
 fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
-    let mut x = seed ^ (stage.number() as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (step as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let mut x = seed
+        ^ (stage.number() as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (step as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 30)).wrapping_mul(0x94D0_49BB_1331_11EB);
     ChaCha8Rng::seed_from_u64(x ^ (x >> 31))
 }
@@ -128,8 +141,14 @@ pub fn write_model_dir(
     write_json(&dir.join("config.json"), model)?;
     write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
     for &p in precisions {
-        write_atomic(&dir.join(pthink_runtime::agent::weights_file("prm", p)), &prm.to_bytes(p)?)?;
-        write_atomic(&dir.join(pthink_runtime::agent::weights_file("pgvla", p)), &pg.to_bytes(p)?)?;
+        write_atomic(
+            &dir.join(pthink_runtime::agent::weights_file("prm", p)),
+            &prm.to_bytes(p)?,
+        )?;
+        write_atomic(
+            &dir.join(pthink_runtime::agent::weights_file("pgvla", p)),
+            &pg.to_bytes(p)?,
+        )?;
     }
     Ok(())
 }
@@ -150,7 +169,12 @@ impl Trainer {
                     "variant {} has no stage {} (its stages: {:?})",
                     spec.train.variant,
                     s.number(),
-                    spec.train.variant.stages().iter().map(|s| s.number()).collect::<Vec<_>>()
+                    spec.train
+                        .variant
+                        .stages()
+                        .iter()
+                        .map(|s| s.number())
+                        .collect::<Vec<_>>()
                 )));
             }
         }
@@ -162,7 +186,8 @@ impl Trainer {
         write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
         let t = Trainer::open(dir, spec, model, tok)?;
         if let Some(init) = &t.spec.init {
-            t.prm.load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+            t.prm
+                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
             t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
         }
         Ok(t)
@@ -188,7 +213,8 @@ impl Trainer {
             }
             t.pool = pool;
         } else if let Some(init) = &t.spec.init {
-            t.prm.load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+            t.prm
+                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
             t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
         }
         Ok(t)
@@ -199,7 +225,11 @@ impl Trainer {
         let c = &spec.train;
         let max_pos = model.max_sequence(&model.prm) + model.max_instruction_tokens;
         let prm = TrainModule::new(&model.prm, c.seed.wrapping_mul(2).wrapping_add(1), max_pos)?;
-        let pg = TrainModule::new(&model.pgvla, c.seed.wrapping_mul(2).wrapping_add(2), max_pos)?;
+        let pg = TrainModule::new(
+            &model.pgvla,
+            c.seed.wrapping_mul(2).wrapping_add(2),
+            max_pos,
+        )?;
         let mut dc = DatasetConfig::default();
         dc.set_episodes(Split::Train, c.train_episodes);
         let train = Arc::new(Dataset::generate(Split::Train, &dc)?);
@@ -258,7 +288,15 @@ impl Trainer {
             let train = self.train.clone();
             let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
             let ep = train.episodes[i].clone();
-            let t = data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, 200, Driver::Expert)?;
+            let t = data::rollout(
+                &mut runner,
+                &ep,
+                &self.tok,
+                self.model.chunk,
+                self.model.chunk,
+                200,
+                Driver::Expert,
+            )?;
             self.experts.insert(i, t);
         }
         Ok(self.experts.get_mut(&i).expect("inserted above"))
@@ -305,13 +343,25 @@ impl Trainer {
             }
         }
         // The final model (f32) in the runtime's layout.
-        write_model_dir(&self.dir.join("model"), &self.model, &self.tok, &self.prm, &self.pg, &[Precision::F32])?;
+        write_model_dir(
+            &self.dir.join("model"),
+            &self.model,
+            &self.tok,
+            &self.prm,
+            &self.pg,
+            &[Precision::F32],
+        )?;
         self.log(serde_json::json!({"event": "done"}))?;
         Ok(())
     }
 
     /// One stage from the saved step; returns true if `budget` ran out (a simulated kill).
-    fn run_stage(&mut self, stage: Stage, obs: &mut dyn Observer, budget: &mut Option<usize>) -> Result<bool> {
+    fn run_stage(
+        &mut self,
+        stage: Stage,
+        obs: &mut dyn Observer,
+        budget: &mut Option<usize>,
+    ) -> Result<bool> {
         let sched = self.spec.train.schedule(stage).clone();
         let resuming = self.state.stage == Some(stage);
         if !resuming {
@@ -337,12 +387,24 @@ impl Trainer {
             }
         }
         let from = self.state.step;
-        obs.event(&Event::StageStart { stage, steps: sched.steps, from });
+        obs.event(&Event::StageStart {
+            stage,
+            steps: sched.steps,
+            from,
+        });
         self.log(serde_json::json!({"event": "stage_start", "stage": stage.name(), "from": from, "steps": sched.steps}))?;
         let t0 = Instant::now();
-        let rounds = if self.offline.is_some() { 0 } else { self.spec.train.dagger_rounds };
+        let rounds = if self.offline.is_some() {
+            0
+        } else {
+            self.spec.train.dagger_rounds
+        };
         // The frozen PRM (stage 2) for progress labels and DAgger rollouts.
-        let frozen_prm = if stage == Stage::Pgpp { Some(self.prm.snapshot()?) } else { None };
+        let frozen_prm = if stage == Stage::Pgpp {
+            Some(self.prm.snapshot()?)
+        } else {
+            None
+        };
         for step in from..sched.steps {
             if let Some(b) = budget {
                 if *b == 0 {
@@ -369,32 +431,59 @@ impl Trainer {
                             self.dagger(r, frozen_prm.as_ref().expect("stage 2"), obs)?;
                         }
                     }
-                    let (loss, m) = self.pgpp_step(&mut rng, frozen_prm.as_ref().expect("stage 2"))?;
+                    let (loss, m) =
+                        self.pgpp_step(&mut rng, frozen_prm.as_ref().expect("stage 2"))?;
                     let g = loss.backward()?;
                     let o = pg_opt.as_mut().expect("stage 2 has a PG-VLA optimiser");
                     let info = o.step(&g, lr, sched.weight_decay, sched.clip)?;
                     with_info(m, loss.to_scalar::<f32>()? as f64, info)
                 }
-                Stage::Ppcf => self.ppcf_step(&mut rng, lr, &sched, prm_opt.as_mut().expect("both"), pg_opt.as_mut().expect("both"))?,
+                Stage::Ppcf => self.ppcf_step(
+                    &mut rng,
+                    lr,
+                    &sched,
+                    prm_opt.as_mut().expect("both"),
+                    pg_opt.as_mut().expect("both"),
+                )?,
             };
             self.state.step = step + 1;
-            self.state.opt_steps = [prm_opt.as_ref().map_or(0, |o| o.t), pg_opt.as_ref().map_or(0, |o| o.t)];
+            self.state.opt_steps = [
+                prm_opt.as_ref().map_or(0, |o| o.t),
+                pg_opt.as_ref().map_or(0, |o| o.t),
+            ];
             let mut line = serde_json::json!({"stage": stage.name(), "step": step, "lr": lr, "seconds": ts.elapsed().as_secs_f64()});
             for (k, v) in &metrics {
                 line[k] = (*v).into();
             }
             self.log(line)?;
-            obs.event(&Event::Step { stage, step, metrics: &metrics });
+            obs.event(&Event::Step {
+                stage,
+                step,
+                metrics: &metrics,
+            });
             if (step + 1) % self.spec.train.checkpoint_every == 0 || step + 1 == sched.steps {
                 self.checkpoint(prm_opt.as_ref(), pg_opt.as_ref())?;
             }
         }
-        let secs = t0.elapsed().as_secs_f64() + self.state.seconds.get(stage.name()).copied().unwrap_or(0.0);
+        let secs = t0.elapsed().as_secs_f64()
+            + self.state.seconds.get(stage.name()).copied().unwrap_or(0.0);
         self.state.seconds.insert(stage.name().into(), secs);
-        write_model_dir(&self.dir.join(format!("after_{}", stage.name())), &self.model, &self.tok, &self.prm, &self.pg, &[Precision::F32])?;
+        write_model_dir(
+            &self.dir.join(format!("after_{}", stage.name())),
+            &self.model,
+            &self.tok,
+            &self.prm,
+            &self.pg,
+            &[Precision::F32],
+        )?;
         if self.spec.train.eval_episodes > 0 && self.offline.is_none() {
             let agent = module::agent(&self.model, &self.tok, &self.prm, &self.pg)?;
-            let rep = eval::evaluate(&agent, Split::ValUnseen, self.spec.train.eval_episodes, &mut |_| {})?;
+            let rep = eval::evaluate(
+                &agent,
+                Split::ValUnseen,
+                self.spec.train.eval_episodes,
+                &mut |_| {},
+            )?;
             obs.event(&Event::Info(format!(
                 "after {}: val_unseen ({} episodes) SR {:.1} SPL {:.1} NE {:.2}",
                 stage.name(),
@@ -410,8 +499,13 @@ impl Trainer {
         self.state.stage = None;
         self.state.step = 0;
         self.checkpoint(None, None)?;
-        self.log(serde_json::json!({"event": "stage_end", "stage": stage.name(), "seconds": secs}))?;
-        obs.event(&Event::StageEnd { stage, seconds: secs });
+        self.log(
+            serde_json::json!({"event": "stage_end", "stage": stage.name(), "seconds": secs}),
+        )?;
+        obs.event(&Event::StageEnd {
+            stage,
+            seconds: secs,
+        });
         Ok(false)
     }
 
@@ -437,16 +531,28 @@ impl Trainer {
         finish(losses, metrics)
     }
 
-    fn pgpp_step(&mut self, rng: &mut ChaCha8Rng, frozen: &pthink_runtime::Vlm) -> Result<(Tensor, Metrics)> {
+    fn pgpp_step(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        frozen: &pthink_runtime::Vlm,
+    ) -> Result<(Tensor, Metrics)> {
         let mut losses = Vec::new();
         let mut metrics = Metrics::new();
         let aux = self.spec.train.variant == Variant::InstructionReasoning;
         for _ in 0..self.spec.train.episodes_per_step {
             let n = self.base_len() + self.pool.len();
             let i = rng.random_range(0..n);
-            let len = if i < self.base_len() { self.base(i)?.len() } else { self.pool[i - self.base_len()].len() };
+            let len = if i < self.base_len() {
+                self.base(i)?.len()
+            } else {
+                self.pool[i - self.base_len()].len()
+            };
             let steps = self.pick_steps(rng, len);
-            let mut traj = if i < self.base_len() { self.base(i)?.clone() } else { self.pool[i - self.base_len()].clone() };
+            let mut traj = if i < self.base_len() {
+                self.base(i)?.clone()
+            } else {
+                self.pool[i - self.base_len()].clone()
+            };
             {
                 let ctx = self.ctx();
                 stages::label_progress(frozen, &mut traj, &steps, &ctx)?;
@@ -471,12 +577,25 @@ impl Trainer {
 
     /// DAgger round `r`: roll out the current policy mixed with the expert (beta^r) on
     /// training episodes, labelled by the expert; the trajectories join the pool.
-    fn dagger(&mut self, r: usize, frozen_prm: &pthink_runtime::Vlm, obs: &mut dyn Observer) -> Result<()> {
+    fn dagger(
+        &mut self,
+        r: usize,
+        frozen_prm: &pthink_runtime::Vlm,
+        obs: &mut dyn Observer,
+    ) -> Result<()> {
         let c = &self.spec.train;
         let beta = c.dagger_beta.powi(r as i32);
         let n = c.dagger_episodes;
-        obs.event(&Event::Info(format!("DAgger round {r}: {n} rollouts, beta {beta:.3}")));
-        let agent = Arc::new(Agent::new(self.model.clone(), self.tok.clone(), frozen_prm.clone(), self.pg.snapshot()?, Precision::F32)?);
+        obs.event(&Event::Info(format!(
+            "DAgger round {r}: {n} rollouts, beta {beta:.3}"
+        )));
+        let agent = Arc::new(Agent::new(
+            self.model.clone(),
+            self.tok.clone(),
+            frozen_prm.clone(),
+            self.pg.snapshot()?,
+            Precision::F32,
+        )?);
         let mut rng = step_rng(c.seed ^ 0xDA66E5, Stage::Pgpp, r);
         let train = self.train.clone();
         let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
@@ -486,7 +605,19 @@ impl Trainer {
             let i = rng.random_range(0..self.train.episodes.len());
             let ep = self.train.episodes[i].clone();
             let max = (3 * self.base(i)?.len()).max(10);
-            let t = data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, max, Driver::Mixed { agent: &agent, beta, rng: &mut rng })?;
+            let t = data::rollout(
+                &mut runner,
+                &ep,
+                &self.tok,
+                self.model.chunk,
+                self.model.chunk,
+                max,
+                Driver::Mixed {
+                    agent: &agent,
+                    beta,
+                    rng: &mut rng,
+                },
+            )?;
             if !t.is_empty() {
                 self.state.pool.push(TrajectoryRecord::of(&t, i));
                 self.pool.push(t);
@@ -497,7 +628,14 @@ impl Trainer {
         Ok(())
     }
 
-    fn ppcf_step(&mut self, rng: &mut ChaCha8Rng, lr: f64, sched: &crate::config::Schedule, prm_opt: &mut AdamW, pg_opt: &mut AdamW) -> Result<Metrics> {
+    fn ppcf_step(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        lr: f64,
+        sched: &crate::config::Schedule,
+        prm_opt: &mut AdamW,
+        pg_opt: &mut AdamW,
+    ) -> Result<Metrics> {
         let c = self.spec.train.clone();
         let prm_s = self.prm.snapshot()?;
         let pg_s = self.pg.snapshot()?;
@@ -506,18 +644,39 @@ impl Trainer {
             let i = rng.random_range(0..self.base_len());
             self.base(i)?.clone()
         } else {
-            let agent = Arc::new(Agent::new(self.model.clone(), self.tok.clone(), prm_s.clone(), pg_s.clone(), Precision::F32)?);
+            let agent = Arc::new(Agent::new(
+                self.model.clone(),
+                self.tok.clone(),
+                prm_s.clone(),
+                pg_s.clone(),
+                Precision::F32,
+            )?);
             let i = rng.random_range(0..self.train.episodes.len());
             let ep = self.train.episodes[i].clone();
             let max = (2 * self.base(i)?.len()).max(10);
             let train = self.train.clone();
             let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
             let mut rr = ChaCha8Rng::seed_from_u64(rng.random());
-            data::rollout(&mut runner, &ep, &self.tok, self.model.chunk, self.model.chunk, max, Driver::Mixed { agent: &agent, beta: 0.0, rng: &mut rr })?
+            data::rollout(
+                &mut runner,
+                &ep,
+                &self.tok,
+                self.model.chunk,
+                self.model.chunk,
+                max,
+                Driver::Mixed {
+                    agent: &agent,
+                    beta: 0.0,
+                    rng: &mut rr,
+                },
+            )?
         };
         let states: Vec<usize> = {
             let all: Vec<usize> = (0..traj.len()).collect();
-            let mut v: Vec<usize> = all.choose_multiple(rng, c.ppcf_states.min(traj.len())).copied().collect();
+            let mut v: Vec<usize> = all
+                .choose_multiple(rng, c.ppcf_states.min(traj.len()))
+                .copied()
+                .collect();
             v.sort_unstable();
             v
         };
@@ -527,13 +686,29 @@ impl Trainer {
         let mut groups = Vec::new();
         let mut m = Metrics::new();
         for &t in &states {
-            let g = stages::ppcf_sample(&prm_s, &pg_s, &traj, t, &ctx, &mut sampler, length_reward)?;
+            let g =
+                stages::ppcf_sample(&prm_s, &pg_s, &traj, t, &ctx, &mut sampler, length_reward)?;
             let n = g.rewards.len() as f64;
-            *m.entry("reward".into()).or_insert(0.0) += g.rewards.iter().map(|&x| x as f64).sum::<f64>() / n;
-            let expert: Vec<u32> = traj.labels[t].iter().map(|&i| ctx.tok.special.action[i]).collect();
-            *m.entry("r_act".into()).or_insert(0.0) += g.chunks.iter().map(|ch| crate::losses::r_act(ch, &expert) as f64).sum::<f64>() / n;
-            *m.entry("r_fmt".into()).or_insert(0.0) += g.chunks.iter().map(|ch| crate::losses::r_fmt(ch, &ctx.tok.special.action, ctx.model.chunk) as f64).sum::<f64>() / n;
-            *m.entry("progress_len".into()).or_insert(0.0) += g.hypotheses.iter().map(|h| h.0.len() as f64).sum::<f64>() / n;
+            *m.entry("reward".into()).or_insert(0.0) +=
+                g.rewards.iter().map(|&x| x as f64).sum::<f64>() / n;
+            let expert: Vec<u32> = traj.labels[t]
+                .iter()
+                .map(|&i| ctx.tok.special.action[i])
+                .collect();
+            *m.entry("r_act".into()).or_insert(0.0) += g
+                .chunks
+                .iter()
+                .map(|ch| crate::losses::r_act(ch, &expert) as f64)
+                .sum::<f64>()
+                / n;
+            *m.entry("r_fmt".into()).or_insert(0.0) += g
+                .chunks
+                .iter()
+                .map(|ch| crate::losses::r_fmt(ch, &ctx.tok.special.action, ctx.model.chunk) as f64)
+                .sum::<f64>()
+                / n;
+            *m.entry("progress_len".into()).or_insert(0.0) +=
+                g.hypotheses.iter().map(|h| h.0.len() as f64).sum::<f64>() / n;
             *m.entry("samples".into()).or_insert(0.0) += 1.0;
             if g.advantages.iter().any(|a| a.abs() > 1e-6) {
                 groups.push(g);
@@ -574,7 +749,14 @@ impl Trainer {
         }
         m.insert("loss".into(), last_loss);
         m.insert("groups_used".into(), groups.len() as f64);
-        m.insert("clip_frac".into(), if count > 0 { clipped as f64 / count as f64 } else { 0.0 });
+        m.insert(
+            "clip_frac".into(),
+            if count > 0 {
+                clipped as f64 / count as f64
+            } else {
+                0.0
+            },
+        );
         Ok(m)
     }
 }

@@ -8,8 +8,12 @@ use crate::losses;
 use crate::prompt::{self, FrameBank};
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
-use pthink_runtime::decode::{log_softmax as lsm_vec, sample_progress, speculative_progress, Sampler};
-use pthink_runtime::{numeric_progress_text, Mode, ModelConfig, Piece, ProgressKind, Tokenizer, Vlm};
+use pthink_runtime::decode::{
+    log_softmax as lsm_vec, sample_progress, speculative_progress, Sampler,
+};
+use pthink_runtime::{
+    numeric_progress_text, Mode, ModelConfig, Piece, ProgressKind, Tokenizer, Vlm,
+};
 use std::collections::BTreeMap;
 
 pub type Metrics = BTreeMap<String, f64>;
@@ -22,7 +26,10 @@ pub struct Ctx<'a> {
 }
 
 fn needed(ctx: &Ctx, steps: &[usize]) -> Vec<Option<usize>> {
-    steps.iter().flat_map(|&t| prompt::history(ctx.model, t)).collect()
+    steps
+        .iter()
+        .flat_map(|&t| prompt::history(ctx.model, t))
+        .collect()
 }
 
 fn add(m: &mut Metrics, k: &str, v: f64) {
@@ -32,7 +39,13 @@ fn add(m: &mut Metrics, k: &str, v: f64) {
 /// SAPP over decision points `steps` of one trajectory: the sum over samples of L_prefix (or
 /// the final-step anchor CE_L, or the start anchor), plus L_mono over the pairs, plus the
 /// time prior when enabled. Returns (loss, metrics summed over samples).
-pub fn sapp(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx, mono: bool) -> Result<(Tensor, Metrics)> {
+pub fn sapp(
+    prm: &Vlm,
+    traj: &Trajectory,
+    steps: &[usize],
+    ctx: &Ctx,
+    mono: bool,
+) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
     let pre = prompt::prefix(sp.bos, &traj.instruction);
@@ -86,7 +99,12 @@ pub fn sapp(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx, mono: bool
 
 /// The numeric-progress variant's stage 1: the PRM's scalar head regresses t / (T - 1) at
 /// the progress marker (squared error).
-pub fn numeric(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(Tensor, Metrics)> {
+pub fn numeric(
+    prm: &Vlm,
+    traj: &Trajectory,
+    steps: &[usize],
+    ctx: &Ctx,
+) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
     let pre = prompt::prefix(sp.bos, &traj.instruction);
@@ -94,9 +112,20 @@ pub fn numeric(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Resu
     let mut m = Metrics::new();
     for &t in steps {
         let hist = prompt::history(ctx.model, t);
-        let h = prompt::forward(prm, &bank, &pre, sp.image, &hist, &[sp.progress], Mode::Train)?;
+        let h = prompt::forward(
+            prm,
+            &bank,
+            &pre,
+            sp.image,
+            &hist,
+            &[sp.progress],
+            Mode::Train,
+        )?;
         let n = h.dim(1)?;
-        let f = prm.progress_fraction(&h.narrow(1, n - 1, 1)?)?.flatten_all()?.squeeze(0)?;
+        let f = prm
+            .progress_fraction(&h.narrow(1, n - 1, 1)?)?
+            .flatten_all()?
+            .squeeze(0)?;
         let target = traj.fraction(t);
         let err = (f - target)?.sqr()?;
         add(&mut m, "mse", err.to_scalar::<f32>()? as f64);
@@ -109,7 +138,11 @@ pub fn numeric(prm: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Resu
 /// The frozen PRM's progress at decision points `steps`, computed as the runtime computes it
 /// (speculative = greedy decoding, or the numeric head), stored in the trajectory.
 pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &Ctx) -> Result<()> {
-    let todo: Vec<usize> = steps.iter().copied().filter(|&t| traj.progress[t].is_none()).collect();
+    let todo: Vec<usize> = steps
+        .iter()
+        .copied()
+        .filter(|&t| traj.progress[t].is_none())
+        .collect();
     if todo.is_empty() {
         return Ok(());
     }
@@ -136,9 +169,14 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
                 ctx.model.max_progress_tokens,
             )?,
             ProgressKind::Numeric => {
-                let h = prm.forward(&[Piece::Tokens(&[sp.progress])], Some(&mut cache), Mode::Infer)?;
+                let h = prm.forward(
+                    &[Piece::Tokens(&[sp.progress])],
+                    Some(&mut cache),
+                    Mode::Infer,
+                )?;
                 let f: Vec<f32> = prm.progress_fraction(&h)?.flatten_all()?.to_vec1()?;
-                ctx.tok.encode(&numeric_progress_text(f.last().copied().unwrap_or(0.0)))?
+                ctx.tok
+                    .encode(&numeric_progress_text(f.last().copied().unwrap_or(0.0)))?
             }
         };
         traj.progress[t] = Some(p);
@@ -177,8 +215,14 @@ pub fn pgpp(pg: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(
         let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
         let lp = losses::sequence_logprob(&rows, &targets)?;
         let first: Vec<f32> = rows.get(0)?.to_vec1()?;
-        let best = (0..10).max_by(|&a, &b| first[sp.action[a] as usize].total_cmp(&first[sp.action[b] as usize])).unwrap_or(0);
-        add(&mut m, "acc_first", (best == traj.labels[t][0]) as u8 as f64);
+        let best = (0..10)
+            .max_by(|&a, &b| first[sp.action[a] as usize].total_cmp(&first[sp.action[b] as usize]))
+            .unwrap_or(0);
+        add(
+            &mut m,
+            "acc_first",
+            (best == traj.labels[t][0]) as u8 as f64,
+        );
         let nll = lp.neg()?;
         add(&mut m, "nll", nll.to_scalar::<f32>()? as f64);
         add(&mut m, "samples", 1.0);
@@ -195,7 +239,13 @@ pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(
     let n = traj.len();
     let w = ctx.model.window.min(n);
     let hist: Vec<Option<usize>> = (0..w)
-        .map(|i| Some(if w <= 1 { n - 1 } else { (i * (n - 1) + (w - 1) / 2) / (w - 1) }))
+        .map(|i| {
+            Some(if w <= 1 {
+                n - 1
+            } else {
+                (i * (n - 1) + (w - 1) / 2) / (w - 1)
+            })
+        })
         .collect();
     let bank = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
     let mut suffix = vec![sp.progress];
@@ -222,7 +272,10 @@ pub struct Group {
 
 fn last_logits(vlm: &Vlm, h: &Tensor) -> Result<Vec<f32>> {
     let n = h.dim(1)?;
-    Ok(vlm.logits(&h.narrow(1, n - 1, 1)?)?.flatten_all()?.to_vec1()?)
+    Ok(vlm
+        .logits(&h.narrow(1, n - 1, 1)?)?
+        .flatten_all()?
+        .to_vec1()?)
 }
 
 /// Samples a GRPO group at decision point `t` with frozen copies of both modules; rewards
@@ -255,7 +308,14 @@ pub fn ppcf_sample(
         advantages: Vec::new(),
     };
     for _ in 0..ctx.cfg.group {
-        let (hyp, _, ended) = sample_progress(prm, &mut cp, sp.progress, sp.eos, ctx.model.max_progress_tokens, sampler)?;
+        let (hyp, _, ended) = sample_progress(
+            prm,
+            &mut cp,
+            sp.progress,
+            sp.eos,
+            ctx.model.max_progress_tokens,
+            sampler,
+        )?;
         cp.truncate(ckp);
         // Unconstrained chunk: K tokens from the whole vocabulary (r_fmt scores the format).
         let suffix = policy_suffix(ctx, &hyp);
@@ -286,7 +346,13 @@ pub fn ppcf_sample(
 
 /// Sequence log-probs (`[N]`) of a group's hypotheses under the PRM plus its chunks under the
 /// PG-VLA, with gradients (train mode).
-pub fn ppcf_logprobs(prm: &Vlm, pg: &Vlm, traj: &Trajectory, g: &Group, ctx: &Ctx) -> Result<Tensor> {
+pub fn ppcf_logprobs(
+    prm: &Vlm,
+    pg: &Vlm,
+    traj: &Trajectory,
+    g: &Group,
+    ctx: &Ctx,
+) -> Result<Tensor> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let hist = prompt::history(ctx.model, g.t);
@@ -305,7 +371,11 @@ pub fn ppcf_logprobs(prm: &Vlm, pg: &Vlm, traj: &Trajectory, g: &Group, ctx: &Ct
         let lp_f = if targets.is_empty() {
             Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?
         } else {
-            let rows = prompt::last_rows_logsoftmax(prm, &h, hyp.len() + 1)?.narrow(0, 0, targets.len())?;
+            let rows = prompt::last_rows_logsoftmax(prm, &h, hyp.len() + 1)?.narrow(
+                0,
+                0,
+                targets.len(),
+            )?;
             losses::sequence_logprob(&rows, &targets)?
         };
         let mut suffix = policy_suffix(ctx, hyp);

@@ -27,7 +27,8 @@ fn setup() -> Setup {
     let mut dc = DatasetConfig::default();
     dc.set_episodes(Split::Train, 4);
     let ds = Dataset::generate(Split::Train, &dc).unwrap();
-    let tok = Tokenizer::word_level(ds.episodes.iter().map(|e| e.instruction_text.as_str())).unwrap();
+    let tok =
+        Tokenizer::word_level(ds.episodes.iter().map(|e| e.instruction_text.as_str())).unwrap();
     let model = preset("tiny", tok.vocab_size()).unwrap();
     let cfg = TrainConfig::new("tiny", Variant::Full, 0).unwrap();
     let mut runner = Runner::new(&ds, data::camera(model.prm.vision.image_size));
@@ -36,12 +37,20 @@ fn setup() -> Setup {
         .iter()
         .map(|e| data::rollout(&mut runner, e, &tok, 3, 3, 12, Driver::Expert).unwrap())
         .collect();
-    Setup { tok, model, cfg, trajs }
+    Setup {
+        tok,
+        model,
+        cfg,
+        trajs,
+    }
 }
 
 fn modules(s: &Setup) -> (TrainModule, TrainModule) {
     let max = s.model.max_sequence(&s.model.prm) + 64;
-    (TrainModule::new(&s.model.prm, 1, max).unwrap(), TrainModule::new(&s.model.pgvla, 2, max).unwrap())
+    (
+        TrainModule::new(&s.model.prm, 1, max).unwrap(),
+        TrainModule::new(&s.model.pgvla, 2, max).unwrap(),
+    )
 }
 
 fn assert_all_grads(name: &str, m: &TrainModule, g: &candle_core::backprop::GradStore) {
@@ -49,19 +58,34 @@ fn assert_all_grads(name: &str, m: &TrainModule, g: &candle_core::backprop::Grad
         .vars()
         .into_iter()
         .filter(|(_, v)| match g.get(v.as_tensor()) {
-            Some(t) => t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0,
+            Some(t) => {
+                t.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    == 0.0
+            }
             None => true,
         })
         .map(|(n, _)| n)
         .collect();
-    assert!(missing.is_empty(), "{name}: variables without gradient: {missing:?}");
+    assert!(
+        missing.is_empty(),
+        "{name}: variables without gradient: {missing:?}"
+    );
 }
 
 #[test]
 fn every_trainable_variable_receives_a_gradient() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx { model: &s.model, tok: &s.tok, cfg: &s.cfg };
+    let ctx = Ctx {
+        model: &s.model,
+        tok: &s.tok,
+        cfg: &s.cfg,
+    };
     let mut t = s.trajs[0].clone();
     let steps: Vec<usize> = (0..t.len().min(3)).collect();
     let (loss, _) = stages::sapp(&prm.vlm, &t, &steps, &ctx, true).unwrap();
@@ -70,7 +94,16 @@ fn every_trainable_variable_receives_a_gradient() {
     let (loss, _) = stages::pgpp(&pg.vlm, &t, &steps, &ctx).unwrap();
     assert_all_grads("PGPP (PG-VLA)", &pg, &loss.backward().unwrap());
     let mut sampler = Sampler::new(3, 1.0, 1.0);
-    let g = stages::ppcf_sample(&prm.snapshot().unwrap(), &pg.snapshot().unwrap(), &t, 0, &ctx, &mut sampler, true).unwrap();
+    let g = stages::ppcf_sample(
+        &prm.snapshot().unwrap(),
+        &pg.snapshot().unwrap(),
+        &t,
+        0,
+        &ctx,
+        &mut sampler,
+        true,
+    )
+    .unwrap();
     let lp = stages::ppcf_logprobs(&prm.vlm, &pg.vlm, &t, &g, &ctx).unwrap();
     let grads = lp.sum_all().unwrap().backward().unwrap();
     assert_all_grads("PPCF (PRM)", &prm, &grads);
@@ -94,22 +127,44 @@ fn descend(m: &[&TrainModule], steps: usize, mut f: impl FnMut() -> Tensor) -> (
 fn each_stage_lowers_its_loss_on_a_fixed_batch() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx { model: &s.model, tok: &s.tok, cfg: &s.cfg };
+    let ctx = Ctx {
+        model: &s.model,
+        tok: &s.tok,
+        cfg: &s.cfg,
+    };
     let mut t = s.trajs[1].clone();
     let steps: Vec<usize> = (0..t.len().min(3)).collect();
-    let (a, b) = descend(&[&prm], 8, || stages::sapp(&prm.vlm, &t, &steps, &ctx, true).unwrap().0);
+    let (a, b) = descend(&[&prm], 8, || {
+        stages::sapp(&prm.vlm, &t, &steps, &ctx, true).unwrap().0
+    });
     assert!(b < a, "SAPP loss {a} -> {b}");
     stages::label_progress(&prm.snapshot().unwrap(), &mut t, &steps, &ctx).unwrap();
-    let (a, b) = descend(&[&pg], 8, || stages::pgpp(&pg.vlm, &t, &steps, &ctx).unwrap().0);
+    let (a, b) = descend(&[&pg], 8, || {
+        stages::pgpp(&pg.vlm, &t, &steps, &ctx).unwrap().0
+    });
     assert!(b < a, "PGPP loss {a} -> {b}");
     // PPCF: find a group with distinct rewards, then the surrogate on it must go below 0 (its
     // value at rho = 1, since advantages have mean 0).
     let mut sampler = Sampler::new(11, 1.0, 1.0);
     let g = (0..50)
-        .map(|_| stages::ppcf_sample(&prm.snapshot().unwrap(), &pg.snapshot().unwrap(), &t, 0, &ctx, &mut sampler, true).unwrap())
+        .map(|_| {
+            stages::ppcf_sample(
+                &prm.snapshot().unwrap(),
+                &pg.snapshot().unwrap(),
+                &t,
+                0,
+                &ctx,
+                &mut sampler,
+                true,
+            )
+            .unwrap()
+        })
         .find(|g| g.advantages.iter().any(|a| a.abs() > 1e-3))
         .expect("a group with distinct rewards");
-    let old: Vec<f32> = stages::ppcf_logprobs(&prm.vlm, &pg.vlm, &t, &g, &ctx).unwrap().to_vec1().unwrap();
+    let old: Vec<f32> = stages::ppcf_logprobs(&prm.vlm, &pg.vlm, &t, &g, &ctx)
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     let old = Tensor::from_vec(old.clone(), old.len(), &candle_core::Device::Cpu).unwrap();
     let (a, b) = descend(&[&prm, &pg], 4, || {
         let lp = stages::ppcf_logprobs(&prm.vlm, &pg.vlm, &t, &g, &ctx).unwrap();
@@ -123,7 +178,11 @@ fn each_stage_lowers_its_loss_on_a_fixed_batch() {
 fn training_prompts_equal_the_runtime_agents() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx { model: &s.model, tok: &s.tok, cfg: &s.cfg };
+    let ctx = Ctx {
+        model: &s.model,
+        tok: &s.tok,
+        cfg: &s.cfg,
+    };
     let agent = module::agent(&s.model, &s.tok, &prm, &pg).unwrap();
     let mut t = s.trajs[2].clone();
     let steps: Vec<usize> = (0..t.len()).collect();
@@ -132,18 +191,52 @@ fn training_prompts_equal_the_runtime_agents() {
     let sp = &s.tok.special;
     for (i, f) in t.frames.iter().enumerate() {
         let out = ep.step(f, t.frame_size.0, t.frame_size.1).unwrap();
-        assert_eq!(out.progress.ids, t.progress[i].clone().unwrap(), "progress at decision point {i}");
+        assert_eq!(
+            out.progress.ids,
+            t.progress[i].clone().unwrap(),
+            "progress at decision point {i}"
+        );
         // The trainer's teacher-forced first-action distribution over the 10 actions.
-        let bank = pthink_trainer::prompt::FrameBank::encode(&pg.vlm, &t, pthink_trainer::prompt::history(&s.model, i), pthink_runtime::Mode::Train).unwrap();
+        let bank = pthink_trainer::prompt::FrameBank::encode(
+            &pg.vlm,
+            &t,
+            pthink_trainer::prompt::history(&s.model, i),
+            pthink_runtime::Mode::Train,
+        )
+        .unwrap();
         let pre = pthink_trainer::prompt::prefix(sp.bos, &t.instruction);
         let suffix = stages::policy_suffix(&ctx, &out.progress.ids);
-        let h = pthink_trainer::prompt::forward(&pg.vlm, &bank, &pre, sp.image, &pthink_trainer::prompt::history(&s.model, i), &suffix, pthink_runtime::Mode::Train).unwrap();
-        let logits: Vec<f32> = pg.vlm.logits(&h.narrow(1, h.dim(1).unwrap() - 1, 1).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let h = pthink_trainer::prompt::forward(
+            &pg.vlm,
+            &bank,
+            &pre,
+            sp.image,
+            &pthink_trainer::prompt::history(&s.model, i),
+            &suffix,
+            pthink_runtime::Mode::Train,
+        )
+        .unwrap();
+        let logits: Vec<f32> = pg
+            .vlm
+            .logits(&h.narrow(1, h.dim(1).unwrap() - 1, 1).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let r: Vec<f32> = sp.action.iter().map(|&a| logits[a as usize]).collect();
         let lp = pthink_runtime::decode::log_softmax(&r, 1.0);
         let best = pthink_runtime::decode::argmax(&r);
-        assert_eq!(best, out.chunk[0].index, "first action at decision point {i}");
-        assert!((lp[best].exp() - out.chunk[0].prob).abs() < 1e-4, "prob {} vs {}", lp[best].exp(), out.chunk[0].prob);
+        assert_eq!(
+            best, out.chunk[0].index,
+            "first action at decision point {i}"
+        );
+        assert!(
+            (lp[best].exp() - out.chunk[0].prob).abs() < 1e-4,
+            "prob {} vs {}",
+            lp[best].exp(),
+            out.chunk[0].prob
+        );
     }
 }
 
@@ -151,7 +244,12 @@ fn tiny_spec(dir_cfg: impl FnOnce(&mut TrainConfig)) -> RunSpec {
     let mut c = TrainConfig::new("tiny", Variant::Full, 7).unwrap();
     c.eval_episodes = 0;
     dir_cfg(&mut c);
-    RunSpec { train: c, stages: vec![Stage::Sapp, Stage::Pgpp, Stage::Ppcf], offline: None, init: None }
+    RunSpec {
+        train: c,
+        stages: vec![Stage::Sapp, Stage::Pgpp, Stage::Ppcf],
+        offline: None,
+        init: None,
+    }
 }
 
 #[test]
@@ -165,14 +263,20 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     let mut t = Trainer::create(b.path(), tiny_spec(|_| {})).unwrap();
     t.stop_after = Some(11);
     t.run(&mut Quiet).unwrap();
-    assert!(!b.path().join("model").exists(), "the interrupted run must not have finished");
+    assert!(
+        !b.path().join("model").exists(),
+        "the interrupted run must not have finished"
+    );
     drop(t);
     let mut t = Trainer::resume(b.path()).unwrap();
     t.run(&mut Quiet).unwrap();
     for f in ["prm.f32.safetensors", "pgvla.f32.safetensors"] {
         let x = std::fs::read(a.path().join("model").join(f)).unwrap();
         let y = std::fs::read(b.path().join("model").join(f)).unwrap();
-        assert!(x == y, "{f} differs between the uninterrupted and the resumed run");
+        assert!(
+            x == y,
+            "{f} differs between the uninterrupted and the resumed run"
+        );
     }
     // And a different seed gives different parameters (the check above can fail).
     let c = tempfile::tempdir().unwrap();
@@ -182,7 +286,10 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     let z = std::fs::read(c.path().join("model/prm.f32.safetensors")).unwrap();
     assert!(x != z);
     // A second create in the same directory is refused with a clear message.
-    let e = Trainer::create(a.path(), tiny_spec(|_| {})).err().unwrap().to_string();
+    let e = Trainer::create(a.path(), tiny_spec(|_| {}))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("--resume"), "{e}");
 }
 
@@ -199,10 +306,17 @@ fn offline_layout_round_trips_and_names_bad_fields() {
         assert_eq!(a.instruction, b.instruction);
     }
     let p = d.path().join("episodes.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
     v[1]["labels"][2][1] = "jump".into();
     std::fs::write(&p, v.to_string()).unwrap();
-    let e = data::read_offline(d.path(), &s.tok, 3).err().unwrap().to_string();
-    assert!(e.contains("episodes.json") && e.contains("labels[2][1]") && e.contains("jump"), "{e}");
+    let e = data::read_offline(d.path(), &s.tok, 3)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("episodes.json") && e.contains("labels[2][1]") && e.contains("jump"),
+        "{e}"
+    );
     let _ = Arc::new(());
 }
