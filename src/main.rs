@@ -176,6 +176,24 @@ enum SimCommand {
         #[command(flatten)]
         data: DataArgs,
     },
+    /// Writes expert trajectories at the agent's decision points in the trainer's offline
+    /// layout (episodes.json + PNG frames; see `pthink train --offline`).
+    Trajectories {
+        #[arg(long, default_value = "train")]
+        split: Split,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long)]
+        out: PathBuf,
+        /// Frame size in pixels (square; the small preset reads 64).
+        #[arg(long, default_value_t = 64)]
+        resolution: u32,
+        /// Actions per decision point (executed and labelled).
+        #[arg(long, default_value_t = 3)]
+        chunk: usize,
+        #[command(flatten)]
+        data: DataArgs,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -298,6 +316,45 @@ fn main() -> Result<()> {
                 for f in files {
                     println!("{}", f.display());
                 }
+                Ok(())
+            }
+            SimCommand::Trajectories {
+                split,
+                episodes,
+                out,
+                resolution,
+                chunk,
+                data,
+            } => {
+                if !(1..=8).contains(&chunk) {
+                    bail!("--chunk must be 1..=8, got {chunk}");
+                }
+                let ds = dataset(split, &data, Some(episodes))?;
+                let texts = pthink_trainer::data::tokenizer_texts()?;
+                let tok = Tokenizer::word_level(texts.iter().map(String::as_str))?;
+                let mut runner = Runner::new(&ds, Camera::square(resolution));
+                let bar = progress(ds.episodes.len().min(episodes), "expert trajectories");
+                let mut trajs = Vec::new();
+                for ep in ds.episodes.iter().take(episodes) {
+                    trajs.push(pthink_trainer::data::rollout(
+                        &mut runner,
+                        ep,
+                        &tok,
+                        chunk,
+                        chunk,
+                        500,
+                        pthink_trainer::data::Driver::Expert,
+                    )?);
+                    bar.inc(1);
+                }
+                bar.finish_and_clear();
+                pthink_trainer::data::write_offline(&out, &trajs)?;
+                println!(
+                    "{} trajectories ({} frames) in {}",
+                    trajs.len(),
+                    trajs.iter().map(|t| t.len()).sum::<usize>(),
+                    out.join("episodes.json").display()
+                );
                 Ok(())
             }
         },
@@ -568,7 +625,7 @@ fn render_episode(
 
 /// The bundled trained model, found next to the working directory or the executable.
 fn bundled_model() -> Option<PathBuf> {
-    let mut c = vec![PathBuf::from("models/small")];
+    let mut c = vec![PathBuf::from(BUNDLED_MODEL)];
     if let Ok(exe) = std::env::current_exe() {
         for a in exe.ancestors().skip(1).take(4) {
             c.push(a.join("models/small"));
@@ -1047,10 +1104,11 @@ fn serve(args: ServeArgs) -> Result<()> {
     let dir = args
         .model
         .clone()
+        .or_else(bundled_model)
         .unwrap_or_else(|| PathBuf::from(BUNDLED_MODEL));
     if !dir.join("config.json").exists() {
         bail!(
-            "no model at {} (the bundled model ships with the trainer; pass --model DIR, e.g. one made by `pthink init`)",
+            "no model at {} (pass --model DIR: a directory from `pthink export` or `pthink init`)",
             dir.display()
         );
     }

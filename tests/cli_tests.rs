@@ -292,3 +292,82 @@ fn train_export_demo_on_the_tiny_preset() {
     ]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown variant `nope`"));
 }
+
+#[test]
+fn trains_on_trajectories_in_the_offline_layout() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("offline");
+    let out = pthink(&[
+        "sim",
+        "trajectories",
+        "--episodes",
+        "3",
+        "--resolution",
+        "48",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(data.join("episodes.json").exists());
+    let run = d.path().join("run");
+    let out = pthink(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--variant",
+        "sapp-prefix",
+        "--offline",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--max-steps",
+        "2",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(run.join("model/prm.f32.safetensors").exists());
+}
+
+/// The README's main job runs the shipped model (models/small) with nothing else.
+#[test]
+fn demo_runs_the_bundled_trained_model() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    for f in [
+        "config.json",
+        "tokenizer.json",
+        "prm.int8.safetensors",
+        "pgvla.int8.safetensors",
+    ] {
+        assert!(
+            root.join("models/small").join(f).exists(),
+            "models/small/{f} is not in the repository"
+        );
+    }
+    let d = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_pthink"))
+        .current_dir(root)
+        .args([
+            "demo",
+            "--episodes",
+            "2",
+            "--json",
+            "--out",
+            d.path().to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let v = json(&out);
+    assert_eq!(v["summary"]["episodes"], 2, "{v}");
+    for k in ["NE", "OSR", "SR", "SPL", "seconds_per_episode"] {
+        assert!(v["summary"].get(k).is_some(), "no {k} in {v}");
+    }
+    let html = std::fs::read_to_string(d.path().join("index.html")).unwrap();
+    assert!(html.contains("progress (PRM)") && html.contains("_map.png"));
+}

@@ -30,8 +30,17 @@ pub struct ExportReport {
     pub spl_int8: f64,
 }
 
-/// The model directory of a run: its final `model/`, else the latest `after_<stage>/`.
+/// The model directory of a run: its final `model/`, else the latest `after_<stage>/`; or
+/// `run` itself when it is an f32 model directory.
 pub fn run_model_dir(run: &Path) -> Result<PathBuf> {
+    if run.join("config.json").exists()
+        && run
+            .join(pthink_runtime::agent::weights_file("prm", Precision::F32))
+            .exists()
+    {
+        // A model directory itself (e.g. a run's after_pgpp/).
+        return Ok(run.to_path_buf());
+    }
     for d in ["model", "after_ppcf", "after_pgpp", "after_sapp"] {
         let p = run.join(d);
         if p.join("config.json").exists() {
