@@ -211,7 +211,11 @@ pub enum ProgressKind {
 /// The text a numeric progress becomes in the PG-VLA's prompt: the fraction rounded to
 /// tens of percent, e.g. "40 %".
 pub fn numeric_progress_text(fraction: f32) -> String {
-    let f = if fraction.is_finite() { fraction.clamp(0.0, 1.0) } else { 0.0 };
+    let f = if fraction.is_finite() {
+        fraction.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     format!("{} %", ((f * 10.0).round() as u32) * 10)
 }
 

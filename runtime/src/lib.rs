@@ -16,7 +16,9 @@ pub mod tokenizer;
 pub mod weights;
 
 pub use agent::{Agent, AgentOptions, ChosenAction, Episode, Progress, StepOutput, Timings};
-pub use config::{numeric_progress_text, preset, HistoryMode, ModelConfig, ProgressKind, VlmConfig};
+pub use config::{
+    numeric_progress_text, preset, HistoryMode, ModelConfig, ProgressKind, VlmConfig,
+};
 pub use error::{Result, RuntimeError};
 pub use model::{Mode, Piece, Vlm};
 pub use tokenizer::{Tokenizer, ACTION_NAMES};

@@ -40,7 +40,13 @@ impl Vlm {
             )?,
             llm: Decoder::load(&cfg.llm, &lw.push("llm"), max_positions)?,
             head: if cfg.progress_head {
-                Some(Linear::load(lw, "progress_head", 1, cfg.llm.hidden_size, true)?)
+                Some(Linear::load(
+                    lw,
+                    "progress_head",
+                    1,
+                    cfg.llm.hidden_size,
+                    true,
+                )?)
             } else {
                 None
             },
