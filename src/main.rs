@@ -83,6 +83,13 @@ enum Command {
     /// Evaluates trained runs on val_unseen and rxr_val_unseen, with progress alignment and
     /// plots; prints the results table.
     Report(train::ReportArgs),
+    /// Loss curves of a run (one PNG per stage) from its log.jsonl.
+    Plot {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -381,6 +388,12 @@ fn main() -> Result<()> {
         Command::Train(args) => train::train(args),
         Command::Export(args) => train::export(args),
         Command::Report(args) => train::report(args),
+        Command::Plot { run, out } => {
+            for f in pthink_trainer::plots::loss_curves(&run, &out)? {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Command::Bench {
             command:
                 BenchCommand::Episodes {
