@@ -337,8 +337,7 @@ fn main() -> Result<()> {
                     bail!("--chunk must be 1..=8, got {chunk}");
                 }
                 let ds = dataset(split, &data, Some(episodes))?;
-                let texts = pthink_trainer::data::tokenizer_texts()?;
-                let tok = Tokenizer::word_level(texts.iter().map(String::as_str))?;
+                let tok = pthink_trainer::run::sim_tokenizer()?;
                 let mut runner = Runner::new(&ds, Camera::square(resolution));
                 let bar = progress(ds.episodes.len().min(episodes), "expert trajectories");
                 let mut trajs = Vec::new();
@@ -620,14 +619,7 @@ fn render_episode(
         .map(|&i| Image::from_frame(&renderer.render(&world, &poses[i])))
         .collect();
     let strip = Image::hstack(&imgs, 4);
-    let overlay = MapOverlay {
-        reference_path: ep.reference_path.clone(),
-        agent_path: env.positions().to_vec(),
-        start: Some(ep.start),
-        agent: Some(env.pose()),
-        goal: Some(ep.goal),
-        goal_radius: ep.goal_radius,
-    };
+    let overlay = episode_overlay(ep, &env);
     let map = top_down(&world, &overlay);
     let f1 = out.join(format!("{}_{}_frames.png", ds.split, ep.episode_id));
     let f2 = out.join(format!("{}_{}_map.png", ds.split, ep.episode_id));
@@ -636,15 +628,28 @@ fn render_episode(
     Ok(vec![f1, f2])
 }
 
+/// The map overlay of an episode played in `env`: reference and agent paths, start, agent,
+/// goal and its success radius.
+fn episode_overlay(ep: &Episode, env: &pthink_sim::Env) -> MapOverlay {
+    MapOverlay {
+        reference_path: ep.reference_path.clone(),
+        agent_path: env.positions().to_vec(),
+        start: Some(ep.start),
+        agent: Some(env.pose()),
+        goal: Some(ep.goal),
+        goal_radius: ep.goal_radius,
+    }
+}
+
 /// The bundled trained model, found next to the working directory or the executable.
 fn bundled_model() -> Option<PathBuf> {
     let mut c = vec![PathBuf::from(BUNDLED_MODEL)];
     if let Ok(exe) = std::env::current_exe() {
         for a in exe.ancestors().skip(1).take(4) {
-            c.push(a.join("models/small"));
+            c.push(a.join(BUNDLED_MODEL));
         }
     }
-    c.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/small"));
+    c.push(Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL));
     c.into_iter().find(|p| p.join("config.json").exists())
 }
 
@@ -689,14 +694,7 @@ fn demo_episode(
         }
     }
     let m = env.metrics();
-    let overlay = MapOverlay {
-        reference_path: ep.reference_path.clone(),
-        agent_path: env.positions().to_vec(),
-        start: Some(ep.start),
-        agent: Some(env.pose()),
-        goal: Some(ep.goal),
-        goal_radius: ep.goal_radius,
-    };
+    let overlay = episode_overlay(ep, &env);
     let map = format!("{}_{}_map.png", ds.split, ep.episode_id);
     std::fs::write(out.join(&map), top_down(&world, &overlay).to_png()?)
         .with_context(|| format!("writing {map}"))?;
@@ -891,25 +889,6 @@ impl Policy for ModelPolicy {
     }
 }
 
-/// Words of the simulator's instructions (R2R and RxR styles), for word-level tokenizers.
-fn sim_texts() -> Result<Vec<String>> {
-    let cfg = DatasetConfig {
-        train_episodes: 600,
-        rxr_val_unseen_episodes: 300,
-        ..DatasetConfig::default()
-    };
-    let mut texts = Vec::new();
-    for split in [Split::Train, Split::RxrValUnseen] {
-        texts.extend(
-            Dataset::generate(split, &cfg)?
-                .episodes
-                .into_iter()
-                .map(|e| e.instruction_text),
-        );
-    }
-    Ok(texts)
-}
-
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
@@ -927,7 +906,7 @@ fn write_model_dir(out: &Path, cfg: &ModelConfig, tok: &Tokenizer) -> Result<()>
 
 fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()> {
     let bar = spinner("building the tokenizer from the simulator's instructions");
-    let texts = sim_texts()?;
+    let texts = pthink_trainer::data::sim_instruction_texts()?;
     let tok = Tokenizer::word_level(texts.iter().map(|s| s.as_str()))?;
     let cfg = pthink_runtime::preset(preset, tok.vocab_size())?;
     write_model_dir(out, &cfg, &tok)?;

@@ -348,9 +348,9 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
     Ok(out)
 }
 
-/// The texts pthink's word-level tokenizers are built from: the simulator's instructions of
-/// both styles, and the numeric-progress words ("0 %" .. "100 %").
-pub fn tokenizer_texts() -> Result<Vec<String>> {
+/// The simulator's instructions of both styles (600 train and 300 RxR episodes of the
+/// default data set): the words of pthink's word-level tokenizers.
+pub fn sim_instruction_texts() -> Result<Vec<String>> {
     use pthink_sim::{DatasetConfig, Split};
     let cfg = DatasetConfig {
         train_episodes: 600,
@@ -366,6 +366,13 @@ pub fn tokenizer_texts() -> Result<Vec<String>> {
                 .map(|e| e.instruction_text),
         );
     }
+    Ok(texts)
+}
+
+/// The texts the trainer's tokenizer is built from: [`sim_instruction_texts`] and the
+/// numeric-progress words ("0 %" .. "100 %").
+pub fn tokenizer_texts() -> Result<Vec<String>> {
+    let mut texts = sim_instruction_texts()?;
     texts.push(
         (0..=10)
             .map(|i| format!("{} %", i * 10))

@@ -94,11 +94,16 @@ pub fn agent(
     prm: &TrainModule,
     pgvla: &TrainModule,
 ) -> Result<Arc<Agent>> {
+    agent_of(cfg, tok, prm.snapshot()?, pgvla.snapshot()?)
+}
+
+/// The runtime's agent over frozen modules (f32).
+pub fn agent_of(cfg: &ModelConfig, tok: &Tokenizer, prm: Vlm, pgvla: Vlm) -> Result<Arc<Agent>> {
     Ok(Arc::new(Agent::new(
         cfg.clone(),
         tok.clone(),
-        prm.snapshot()?,
-        pgvla.snapshot()?,
+        prm,
+        pgvla,
         Precision::F32,
     )?))
 }

@@ -78,19 +78,7 @@ pub fn forward(
     suffix: &[u32],
     mode: Mode,
 ) -> Result<Tensor> {
-    let frames = history
-        .iter()
-        .map(|f| bank.get(*f))
-        .collect::<Result<Vec<_>>>()?;
-    let marker = [image];
-    let mut pieces = Vec::with_capacity(2 * frames.len() + 2);
-    pieces.push(Piece::Tokens(prefix));
-    for f in &frames {
-        pieces.push(Piece::Tokens(&marker));
-        pieces.push(Piece::Frame(f));
-    }
-    pieces.push(Piece::Tokens(suffix));
-    Ok(vlm.forward(&pieces, None, mode)?)
+    run(vlm, bank, prefix, image, history, suffix, None, mode)
 }
 
 /// Prefills a cache with prefix + history frames (inference), for sampling and greedy
@@ -104,19 +92,45 @@ pub fn prefill(
     cache: &mut KvCache,
 ) -> Result<usize> {
     cache.truncate(0);
+    run(
+        vlm,
+        bank,
+        prefix,
+        image,
+        history,
+        &[],
+        Some(&mut *cache),
+        Mode::Infer,
+    )?;
+    Ok(cache.len())
+}
+
+/// The one place the prompt's pieces are laid out: prefix, then `[image]` + frame tokens for
+/// each history frame, then `suffix` (an empty suffix adds nothing).
+#[allow(clippy::too_many_arguments)]
+fn run(
+    vlm: &Vlm,
+    bank: &FrameBank,
+    prefix: &[u32],
+    image: u32,
+    history: &[Option<usize>],
+    suffix: &[u32],
+    cache: Option<&mut KvCache>,
+    mode: Mode,
+) -> Result<Tensor> {
     let frames = history
         .iter()
         .map(|f| bank.get(*f))
         .collect::<Result<Vec<_>>>()?;
     let marker = [image];
-    let mut pieces = Vec::with_capacity(2 * frames.len() + 1);
+    let mut pieces = Vec::with_capacity(2 * frames.len() + 2);
     pieces.push(Piece::Tokens(prefix));
     for f in &frames {
         pieces.push(Piece::Tokens(&marker));
         pieces.push(Piece::Frame(f));
     }
-    vlm.forward(&pieces, Some(cache), Mode::Infer)?;
-    Ok(cache.len())
+    pieces.push(Piece::Tokens(suffix));
+    Ok(vlm.forward(&pieces, cache, mode)?)
 }
 
 /// Log-softmax rows of the last `rows` positions of `hidden` (`[rows, vocab]`).

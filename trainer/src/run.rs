@@ -18,7 +18,7 @@ use crate::optim::AdamW;
 use crate::stages::{self, Ctx, Metrics};
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
-use pthink_runtime::{preset, Agent, ModelConfig, Precision, ProgressKind, Tokenizer};
+use pthink_runtime::{preset, ModelConfig, Precision, ProgressKind, Tokenizer};
 use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
 use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
@@ -206,7 +206,7 @@ impl Trainer {
             t.state = read_json(&ck.join("state.json"))?;
             t.prm.load(&ck.join("prm.safetensors"))?;
             t.pg.load(&ck.join("pgvla.safetensors"))?;
-            let mut runner = Runner::new(&t.train, data::camera(t.model.prm.vision.image_size));
+            let mut runner = Runner::new(&t.train, t.camera());
             let mut pool = Vec::with_capacity(t.state.pool.len());
             for r in &t.state.pool {
                 pool.push(r.replay(&mut runner, &t.train, &t.tok)?);
@@ -253,6 +253,11 @@ impl Trainer {
         })
     }
 
+    /// The camera that renders frames at the models' input size.
+    fn camera(&self) -> pthink_sim::Camera {
+        data::camera(self.model.prm.vision.image_size)
+    }
+
     fn ctx(&self) -> Ctx<'_> {
         Ctx {
             model: &self.model,
@@ -281,12 +286,13 @@ impl Trainer {
 
     /// The expert (or offline) trajectory `i`, generated once.
     fn base(&mut self, i: usize) -> Result<&mut Trajectory> {
+        let camera = self.camera();
         if let Some(o) = &mut self.offline {
             return Ok(&mut o[i]);
         }
         if !self.experts.contains_key(&i) {
             let train = self.train.clone();
-            let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+            let mut runner = Runner::new(&train, camera);
             let ep = train.episodes[i].clone();
             let t = data::rollout(
                 &mut runner,
@@ -589,16 +595,15 @@ impl Trainer {
         obs.event(&Event::Info(format!(
             "DAgger round {r}: {n} rollouts, beta {beta:.3}"
         )));
-        let agent = Arc::new(Agent::new(
-            self.model.clone(),
-            self.tok.clone(),
+        let agent = module::agent_of(
+            &self.model,
+            &self.tok,
             frozen_prm.clone(),
             self.pg.snapshot()?,
-            Precision::F32,
-        )?);
+        )?;
         let mut rng = step_rng(c.seed ^ 0xDA66E5, Stage::Pgpp, r);
         let train = self.train.clone();
-        let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+        let mut runner = Runner::new(&train, self.camera());
         let t0 = Instant::now();
         let mut added = 0;
         for _ in 0..n {
@@ -644,18 +649,12 @@ impl Trainer {
             let i = rng.random_range(0..self.base_len());
             self.base(i)?.clone()
         } else {
-            let agent = Arc::new(Agent::new(
-                self.model.clone(),
-                self.tok.clone(),
-                prm_s.clone(),
-                pg_s.clone(),
-                Precision::F32,
-            )?);
+            let agent = module::agent_of(&self.model, &self.tok, prm_s.clone(), pg_s.clone())?;
             let i = rng.random_range(0..self.train.episodes.len());
             let ep = self.train.episodes[i].clone();
             let max = (2 * self.base(i)?.len()).max(10);
             let train = self.train.clone();
-            let mut runner = Runner::new(&train, data::camera(self.model.prm.vision.image_size));
+            let mut runner = Runner::new(&train, self.camera());
             let mut rr = ChaCha8Rng::seed_from_u64(rng.random());
             data::rollout(
                 &mut runner,
