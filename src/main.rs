@@ -6,7 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use pthink_runtime::weights::{self as weights, io as wio, nvila};
 use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
-use pthink_sim::map::{top_down, Image, MapOverlay};
+use pthink_sim::map::{top_down, Image};
 use pthink_sim::{
     Camera, Dataset, DatasetConfig, Episode, Evaluation, ExpertPolicy, ForwardPolicy, Policy,
     RandomPolicy, Runner, Split, Summary,
@@ -148,6 +148,10 @@ struct ServeArgs {
     /// Actions executed per call (E, 1..=3).
     #[arg(long, default_value_t = 3)]
     executed: usize,
+    /// Also serve this directory's static files, e.g. the browser demo: `--web wasm/web`
+    /// (build it first with `bash wasm/build.sh`).
+    #[arg(long)]
+    web: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -619,26 +623,13 @@ fn render_episode(
         .map(|&i| Image::from_frame(&renderer.render(&world, &poses[i])))
         .collect();
     let strip = Image::hstack(&imgs, 4);
-    let overlay = episode_overlay(ep, &env);
+    let overlay = env.overlay();
     let map = top_down(&world, &overlay);
     let f1 = out.join(format!("{}_{}_frames.png", ds.split, ep.episode_id));
     let f2 = out.join(format!("{}_{}_map.png", ds.split, ep.episode_id));
     std::fs::write(&f1, strip.to_png()?).with_context(|| format!("writing {}", f1.display()))?;
     std::fs::write(&f2, map.to_png()?).with_context(|| format!("writing {}", f2.display()))?;
     Ok(vec![f1, f2])
-}
-
-/// The map overlay of an episode played in `env`: reference and agent paths, start, agent,
-/// goal and its success radius.
-fn episode_overlay(ep: &Episode, env: &pthink_sim::Env) -> MapOverlay {
-    MapOverlay {
-        reference_path: ep.reference_path.clone(),
-        agent_path: env.positions().to_vec(),
-        start: Some(ep.start),
-        agent: Some(env.pose()),
-        goal: Some(ep.goal),
-        goal_radius: ep.goal_radius,
-    }
 }
 
 /// The bundled trained model, found next to the working directory or the executable.
@@ -694,7 +685,7 @@ fn demo_episode(
         }
     }
     let m = env.metrics();
-    let overlay = episode_overlay(ep, &env);
+    let overlay = env.overlay();
     let map = format!("{}_{}_map.png", ds.split, ep.episode_id);
     std::fs::write(out.join(&map), top_down(&world, &overlay).to_png()?)
         .with_context(|| format!("writing {map}"))?;
@@ -1116,7 +1107,19 @@ fn serve(args: ServeArgs) -> Result<()> {
         request_timeout: std::time::Duration::from_secs(args.timeout_secs),
         body_limit: args.body_limit_mib << 20,
     };
-    let state = pthink_server::AppState::new(Arc::new(agent), limits, args.api_key.clone());
+    let mut state = pthink_server::AppState::new(Arc::new(agent), limits, args.api_key.clone());
+    if let Some(web) = &args.web {
+        if !web.join("index.html").exists() {
+            bail!("--web {}: no index.html there", web.display());
+        }
+        if !web.join("pkg").exists() {
+            bail!(
+                "--web {}: no pkg/ (the wasm build); run `bash wasm/build.sh` first",
+                web.display()
+            );
+        }
+        state = state.with_web(web);
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
@@ -1135,6 +1138,13 @@ fn serve(args: ServeArgs) -> Result<()> {
                 ""
             }
         );
+        if let Some(web) = &args.web {
+            eprintln!(
+                "browser demo: http://{}/ (static files of {})",
+                listener.local_addr()?,
+                web.display()
+            );
+        }
         let shutdown = async {
             #[cfg(unix)]
             match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {

@@ -65,22 +65,37 @@ impl std::fmt::Debug for Tokenizer {
 /// Splits text the way our word-level tokenizers pre-tokenize it: lower case, whitespace,
 /// each punctuation character on its own.
 pub fn pre_tokenize(text: &str) -> Vec<String> {
+    pre_tokenize_spans(text)
+        .into_iter()
+        .map(|(t, _)| t)
+        .collect()
+}
+
+/// [`pre_tokenize`] with the byte range of each token in `text` (for highlighting a progress
+/// prefix in the original instruction).
+pub fn pre_tokenize_spans(text: &str) -> Vec<(String, std::ops::Range<usize>)> {
     let mut out = Vec::new();
-    for chunk in text.to_lowercase().split_whitespace() {
-        let mut word = String::new();
-        for c in chunk.chars() {
-            if c.is_ascii_punctuation() || (!c.is_alphanumeric() && !c.is_whitespace()) {
-                if !word.is_empty() {
-                    out.push(std::mem::take(&mut word));
-                }
-                out.push(c.to_string());
-            } else {
-                word.push(c);
+    let mut word: Option<usize> = None;
+    let push_word = |out: &mut Vec<(String, std::ops::Range<usize>)>, from: usize, to: usize| {
+        out.push((text[from..to].to_lowercase(), from..to));
+    };
+    for (i, c) in text.char_indices() {
+        let end = i + c.len_utf8();
+        if c.is_whitespace() {
+            if let Some(w) = word.take() {
+                push_word(&mut out, w, i);
             }
+        } else if c.is_ascii_punctuation() || !c.is_alphanumeric() {
+            if let Some(w) = word.take() {
+                push_word(&mut out, w, i);
+            }
+            push_word(&mut out, i, end);
+        } else if word.is_none() {
+            word = Some(i);
         }
-        if !word.is_empty() {
-            out.push(word);
-        }
+    }
+    if let Some(w) = word {
+        push_word(&mut out, w, text.len());
     }
     out
 }
@@ -211,4 +226,27 @@ fn find_special(t: &tokenizers::Tokenizer) -> std::result::Result<Special, Strin
         actions: id("<actions>")?,
         action,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pre_tokenize_splits_words_and_punctuation_with_their_spans() {
+        let text = "Walk out,  turn LEFT.Stop by the café's door";
+        let spans = pre_tokenize_spans(text);
+        let tokens: Vec<&str> = spans.iter().map(|(t, _)| t.as_str()).collect();
+        assert_eq!(
+            tokens,
+            [
+                "walk", "out", ",", "turn", "left", ".", "stop", "by", "the", "café", "'", "s",
+                "door"
+            ]
+        );
+        for (t, r) in &spans {
+            assert_eq!(&text[r.clone()].to_lowercase(), t);
+        }
+        assert_eq!(pre_tokenize(text), tokens);
+    }
 }

@@ -29,8 +29,12 @@ pub const OPENAPI: &str = include_str!("../openapi.json");
 #[derive(Clone)]
 pub struct AppState {
     pub engine: Arc<Engine>,
-    /// Bearer token required on every route but `/healthz` and `/openapi.json`.
+    /// Bearer token required on every route but `/healthz` and `/openapi.json` (and the
+    /// static files of `web`).
     pub api_key: Option<String>,
+    /// A directory of static files served on every path the API does not use (the browser
+    /// demo, `pthink serve --web wasm/web`).
+    pub web: Option<std::path::PathBuf>,
 }
 
 impl AppState {
@@ -42,13 +46,20 @@ impl AppState {
         AppState {
             engine: Arc::new(Engine::new(agent, limits)),
             api_key,
+            web: None,
         }
+    }
+
+    /// Also serves the static files under `dir` (GET and HEAD, on paths no API route uses).
+    pub fn with_web(mut self, dir: impl Into<std::path::PathBuf>) -> AppState {
+        self.web = Some(dir.into());
+        self
     }
 }
 
 /// The service's routes, ready for `axum::serve` or for in-process tests.
 pub fn app(state: AppState) -> Router {
-    Router::new()
+    let api = Router::new()
         .route("/act", post(act))
         .route("/v1/episodes", post(create_episode))
         .route("/v1/episodes/{id}", delete(delete_episode))
@@ -58,20 +69,27 @@ pub fn app(state: AppState) -> Router {
         .route(
             "/openapi.json",
             get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }),
+        );
+    let api = match &state.web {
+        Some(dir) => api.fallback_service(
+            tower_http::services::ServeDir::new(dir).append_index_html_on_directories(true),
+        ),
+        None => api.fallback(|| async {
+            ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route")
+        }),
+    };
+    api.method_not_allowed_fallback(|| async {
+        ApiError::new(
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method_not_allowed",
+            "method not allowed on this route",
         )
-        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
-        .method_not_allowed_fallback(|| async {
-            ApiError::new(
-                StatusCode::METHOD_NOT_ALLOWED,
-                "method_not_allowed",
-                "method not allowed on this route",
-            )
-        })
-        .layer(middleware::from_fn_with_state(state.clone(), auth))
-        .layer(middleware::from_fn_with_state(state.clone(), observe))
-        .layer(axum::extract::DefaultBodyLimit::disable())
-        .layer(tower_http::cors::CorsLayer::permissive())
-        .with_state(state)
+    })
+    .layer(middleware::from_fn_with_state(state.clone(), auth))
+    .layer(middleware::from_fn_with_state(state.clone(), observe))
+    .layer(axum::extract::DefaultBodyLimit::disable())
+    .layer(tower_http::cors::CorsLayer::permissive())
+    .with_state(state)
 }
 
 async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Response {
@@ -89,8 +107,11 @@ async fn observe(State(st): State<AppState>, req: Request, next: Next) -> Respon
 }
 
 async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    // Static files (no API route matched) are public: the demo page runs without the API.
+    let static_file = st.web.is_some() && req.extensions().get::<MatchedPath>().is_none();
     let open = matches!(req.uri().path(), "/healthz" | "/openapi.json")
-        || req.method() == axum::http::Method::OPTIONS;
+        || req.method() == axum::http::Method::OPTIONS
+        || static_file;
     if let (Some(key), false) = (&st.api_key, open) {
         let given = req
             .headers()

@@ -339,3 +339,32 @@ async fn cors_preflight_is_answered() {
     assert!(resp.status().is_success());
     assert!(resp.headers().contains_key("access-control-allow-origin"));
 }
+
+#[tokio::test]
+async fn web_directory_is_served_without_a_token_and_the_api_still_needs_one() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("index.html"), "<h1>demo</h1>").unwrap();
+    std::fs::create_dir(dir.path().join("pkg")).unwrap();
+    std::fs::write(dir.path().join("pkg/x_bg.wasm"), b"\0asm").unwrap();
+    let st = state(Limits::default(), Some("k")).with_web(dir.path());
+    let (s, v, _) = call(&st, "GET", "/", None, vec![], None).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(v, Value::String("<h1>demo</h1>".into()));
+    let (s, _, h) = call(&st, "GET", "/pkg/x_bg.wasm", None, vec![], None).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(
+        h["content-type"], "application/wasm",
+        "browsers need it to stream-compile"
+    );
+    let (s, _, _) = call(&st, "GET", "/nothing.js", None, vec![], None).await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    let (s, _, _) = call(&st, "GET", "/../Cargo.toml", None, vec![], None).await;
+    assert!(
+        s.is_client_error(),
+        "no path outside the web directory: {s}"
+    );
+    let (s, _, _) = call(&st, "GET", "/metrics", None, vec![], None).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED, "API routes keep their token");
+    let (s, _, _) = call(&st, "GET", "/v1/model", None, vec![], Some("k")).await;
+    assert_eq!(s, StatusCode::OK);
+}

@@ -3,6 +3,7 @@
 use crate::action::{Action, Pose};
 use crate::episode::{Dataset, Episode, MAX_STEPS};
 use crate::expert::expert_action;
+use crate::map::MapOverlay;
 use crate::metrics::{episode_metrics, EpisodeMetrics, Summary};
 use crate::render::{Camera, Frame, Renderer};
 use crate::world::{DistanceField, World};
@@ -112,6 +113,20 @@ impl Env {
             self.called_stop = true;
         }
         self.done()
+    }
+
+    /// The top-down map overlay of the episode so far: reference and agent paths, start,
+    /// agent, goal and its success radius.
+    pub fn overlay(&self) -> MapOverlay {
+        let ep = &self.episode;
+        MapOverlay {
+            reference_path: ep.reference_path.clone(),
+            agent_path: self.positions.clone(),
+            start: Some(ep.start),
+            agent: Some(self.pose),
+            goal: Some(ep.goal),
+            goal_radius: ep.goal_radius,
+        }
     }
 
     pub fn metrics(&self) -> EpisodeMetrics {

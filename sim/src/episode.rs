@@ -225,6 +225,15 @@ impl Dataset {
         })
     }
 
+    /// The default data set's `split` with only its first `episodes` episodes (at least 1, at
+    /// most the default count): what `pthink demo`, the trainer's evaluation and the browser
+    /// demo all play, so that their numbers are comparable.
+    pub fn standard(split: Split, episodes: usize) -> Result<Dataset, SimError> {
+        let mut c = DatasetConfig::default();
+        c.set_episodes(split, episodes.min(c.episodes(split)).max(1));
+        Dataset::generate(split, &c)
+    }
+
     pub fn episode(&self, episode_id: u64) -> Result<&Episode, SimError> {
         self.episodes
             .iter()

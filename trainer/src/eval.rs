@@ -5,9 +5,7 @@
 use crate::data::{self, Driver};
 use crate::error::Result;
 use pthink_runtime::Agent;
-use pthink_sim::{
-    BoxError, Dataset, DatasetConfig, Episode, Observation, Policy, Runner, Split, Summary,
-};
+use pthink_sim::{BoxError, Dataset, Episode, Observation, Policy, Runner, Split, Summary};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
@@ -106,9 +104,7 @@ pub struct EvalReport {
 
 /// A split's data set with its first `n` episodes (the sim's default generator).
 pub fn dataset(split: Split, n: usize) -> Result<Dataset> {
-    let mut c = DatasetConfig::default();
-    c.set_episodes(split, n.min(c.episodes(split)).max(1));
-    Ok(Dataset::generate(split, &c)?)
+    Ok(Dataset::standard(split, n)?)
 }
 
 /// Plays `n` episodes of `split` with the agent; `on_episode` is called after each.
