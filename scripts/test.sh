@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The project's test command (README): formatting, lints, the test suites, the benches in
-# test mode (each runs once, no timing), and the wasm32 build of the crates that must run in a
-# browser. Installs the rustup pieces it needs; safe to run again.
+# test mode (each runs once, no timing), the wasm build, its bindings under Node and the browser
+# demo in headless Chromium. Installs what it needs first (scripts/setup.sh); safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-rustup component add rustfmt clippy >/dev/null 2>&1 || true
-rustup target add wasm32-unknown-unknown >/dev/null
-
 step() { printf '\n==> %s\n' "$*"; }
+
+step "setup (scripts/setup.sh)"
+bash scripts/setup.sh
 
 step "cargo fmt --check"
 cargo fmt --all -- --check
@@ -22,7 +22,15 @@ cargo test --workspace --all-features --release
 step "benches in test mode"
 cargo test --workspace --all-features --release --benches
 
-step "wasm32 build of pthink-sim and pthink-runtime (simd128; flags in .cargo/config.toml)"
-cargo build -p pthink-sim -p pthink-runtime --target wasm32-unknown-unknown --release
+step "wasm build of the browser demo (wasm/build.sh: simd128, wasm-bindgen, wasm-opt)"
+bash wasm/build.sh
+
+step "wasm bindings under Node (wasm-bindgen-test)"
+CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUNNER=wasm-bindgen-test-runner \
+  cargo test -p pthink-wasm --target wasm32-unknown-unknown --release --test node
+
+step "the browser demo in headless Chromium (wasm/tests/browser.mjs)"
+cargo build --release -p pthink
+node wasm/tests/browser.mjs
 
 printf '\nall checks passed\n'

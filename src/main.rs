@@ -69,10 +69,14 @@ enum Command {
         #[arg(long, default_value = "f16")]
         precision: Precision,
     },
-    /// Shows a model directory: configuration, parameter counts, bytes per precision.
+    /// Shows a model directory or a preset: configuration, parameter counts, bytes per
+    /// precision, KV-cache memory, and whether it fits a browser's 4 GiB wasm32 memory.
     Info {
+        #[arg(long, required_unless_present = "preset", conflicts_with = "preset")]
+        model: Option<PathBuf>,
+        /// A preset instead of a directory: tiny, small, nvila-2b (sim vocabulary).
         #[arg(long)]
-        model: PathBuf,
+        preset: Option<String>,
     },
     /// The HTTP service: POST /act for simulators and robots.
     Serve(ServeArgs),
@@ -386,7 +390,7 @@ fn main() -> Result<()> {
             out,
             precision,
         } => import_nvila(&from, &out, precision),
-        Command::Info { model } => info(&model),
+        Command::Info { model, preset } => info(model.as_deref(), preset.as_deref()),
         Command::Serve(args) => serve(args),
         Command::Train(args) => train::train(args),
         Command::Export(args) => train::export(args),
@@ -996,9 +1000,21 @@ fn import_nvila(from: &Path, out: &Path, precision: Precision) -> Result<()> {
     Ok(())
 }
 
-fn info(model: &Path) -> Result<()> {
-    let (cfg, _) = read_config(model)?;
-    println!("model: {}  (preset {})", model.display(), cfg.preset);
+fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
+    let cfg = match (model, preset) {
+        (Some(m), _) => {
+            let (cfg, _) = read_config(m)?;
+            println!("model: {}  (preset {})", m.display(), cfg.preset);
+            cfg
+        }
+        (None, Some(p)) => {
+            let vocab = pthink_trainer::run::sim_tokenizer()?.vocab_size();
+            let cfg = pthink_runtime::preset(p, vocab)?;
+            println!("preset: {p} (vocabulary of the sim's tokenizer where the preset allows)");
+            cfg
+        }
+        (None, None) => bail!("pass --model DIR or --preset NAME"),
+    };
     println!(
         "chunk K = {}, history {:?}, window W = {} frames, progress <= {} tokens, progress in PG-VLA prompt: {}",
         cfg.chunk, cfg.history, cfg.window, cfg.max_progress_tokens, cfg.use_progress
@@ -1053,14 +1069,70 @@ fn info(model: &Path) -> Result<()> {
             .map(|&p| format!("{} {}", p, bytes_h(weights::module_size(v, p))))
             .collect();
         println!("  bytes: {}", sizes.join(", "));
+        println!(
+            "  KV cache of one episode (f32, {} positions): {}",
+            cfg.max_sequence(v),
+            bytes_h(kv_cache_bytes(&cfg, v))
+        );
         for p in Precision::ALL {
+            let Some(model) = model else { break };
             let f = model.join(pthink_runtime::agent::weights_file(module, p));
             if let Ok(m) = std::fs::metadata(&f) {
                 println!("  file: {} ({})", f.display(), bytes_h(m.len() as usize));
             }
         }
     }
+    // The browser: int8 weights with f32 activations in one 4 GiB wasm32 address space.
+    let file: usize = [&cfg.prm, &cfg.pgvla]
+        .iter()
+        .map(|v| weights::module_size(v, Precision::Int8))
+        .sum();
+    let resident: usize = [&cfg.prm, &cfg.pgvla]
+        .iter()
+        .map(|v| int8_resident_bytes(v))
+        .sum();
+    let kv: usize = [&cfg.prm, &cfg.pgvla]
+        .iter()
+        .map(|v| kv_cache_bytes(&cfg, v))
+        .sum();
+    let (load, run) = (file + resident, resident + kv);
+    let limit = 4usize << 30;
+    println!(
+        "\nwasm32 at int8 (estimate from the shapes): loading needs {} (the fetched files copied into \
+         wasm memory + the tensors), an episode {} (tensors {} + KV caches {}); {} the 4 GiB limit",
+        bytes_h(load),
+        bytes_h(run),
+        bytes_h(resident),
+        bytes_h(kv),
+        if load.max(run) < limit {
+            "fits in"
+        } else {
+            "does NOT fit in"
+        }
+    );
     Ok(())
+}
+
+/// Bytes a module's tensors take once loaded at int8: Q8_0 blocks for the matrices, f32 for
+/// the rest (norms, biases, patch embedding are upcast on load).
+fn int8_resident_bytes(v: &pthink_runtime::VlmConfig) -> usize {
+    weights::specs(v)
+        .iter()
+        .map(|s| {
+            if s.quantizable() {
+                s.numel() / 32 * 34
+            } else {
+                4 * s.numel()
+            }
+        })
+        .sum()
+}
+
+/// f32 keys and values of every decoder layer for a module's longest prompt.
+fn kv_cache_bytes(cfg: &ModelConfig, v: &pthink_runtime::VlmConfig) -> usize {
+    let l = &v.llm;
+    let head_dim = l.hidden_size / l.num_attention_heads;
+    2 * l.num_hidden_layers * l.num_key_value_heads * head_dim * cfg.max_sequence(v) * 4
 }
 
 fn human(n: usize) -> String {

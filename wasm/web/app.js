@@ -125,7 +125,7 @@ async function runEpisode() {
     const seconds = (performance.now() - t0) / 1000;
     $("outcome").textContent = state.stop ? "stopped" : m.success ? "success" : "failure";
     showMetrics($("metrics"), m);
-    window.pthink.lastEpisode = { split, index, calls, seconds, ms_per_call: callMs / Math.max(calls, 1), metrics: m, stopped: state.stop };
+    window.pthink.lastEpisode = { split, index, calls, seconds, ms_per_call: callMs / Math.max(calls, 1), metrics: m, stopped: state.stop, wasm_memory_bytes: state.memory() };
     nav.free();
   } catch (e) {
     setStatus(`episode failed: ${e.message || e}`, true);
@@ -176,7 +176,7 @@ async function benchmark() {
 async function main() {
   try {
     const t0 = performance.now();
-    await init();
+    const wasm = await init();
     $("version").textContent = `pthink-wasm ${version()}`;
     setStatus("fetching the model…");
     const [config, tokenizer, prm, pgvla] = await Promise.all(
@@ -187,7 +187,8 @@ async function main() {
     fillEpisodes();
     const d = JSON.parse(state.agent.describe());
     const mb = ((prm.length + pgvla.length) / 1e6).toFixed(1);
-    setStatus(`ready: ${d.preset} model, ${d.precision} (${mb} MB of weights), ${d.image_size}×${d.image_size} frames, ${d.executed} of ${d.chunk} actions executed per call; loaded in ${fmt((performance.now() - t0) / 1000)} s`);
+    state.memory = () => wasm.memory.buffer.byteLength;
+    setStatus(`ready: ${d.preset} model, ${d.precision} (${mb} MB of weights), ${d.image_size}×${d.image_size} frames, ${d.executed} of ${d.chunk} actions executed per call; loaded in ${fmt((performance.now() - t0) / 1000)} s; wasm memory ${(state.memory() / 1048576).toFixed(1)} MiB`);
     $("split").addEventListener("change", fillEpisodes);
     $("run").addEventListener("click", runEpisode);
     $("bench").addEventListener("click", benchmark);
