@@ -29,8 +29,9 @@ step "wasm bindings under Node (wasm-bindgen-test)"
 CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUNNER=wasm-bindgen-test-runner \
   cargo test -p pthink-wasm --target wasm32-unknown-unknown --release --test node
 
+# `pthink serve --web` from target/release/pthink, which the cargo test step above built
+# (a separate `cargo build -p pthink` would resolve other features and rebuild the tree).
 step "the browser demo in headless Chromium (wasm/tests/browser.mjs)"
-cargo build --release -p pthink
 node wasm/tests/browser.mjs
 
 printf '\nall checks passed\n'

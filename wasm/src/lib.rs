@@ -212,12 +212,12 @@ impl Navigation {
     /// The current egocentric view as RGBA (`frameSize` x `frameSize`).
     #[wasm_bindgen(js_name = frameRgba)]
     pub fn frame_rgba(&self) -> Vec<u8> {
-        rgba(&self.inner.frame().data)
+        rgba(&self.inner.view().data)
     }
 
     #[wasm_bindgen(js_name = frameSize)]
     pub fn frame_size(&self) -> u32 {
-        self.inner.frame().width
+        self.inner.view().width
     }
 
     /// The top-down map as RGBA; its size is `mapWidth` x `mapHeight` afterwards.

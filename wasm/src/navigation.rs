@@ -7,6 +7,7 @@ use pthink_runtime::{Agent, ChosenAction, Timings};
 use pthink_sim::map::{top_down, Image};
 use pthink_sim::{Action, Camera, Dataset, Env, EpisodeMetrics, Frame};
 use serde::Serialize;
+use std::cell::OnceCell;
 use std::sync::Arc;
 
 /// What one agent call did, as the demo shows it.
@@ -40,6 +41,9 @@ pub struct Navigator {
     env: Env,
     episode: pthink_runtime::Episode,
     calls: usize,
+    /// The view at the current pose, rendered once whether the page draws it, the agent
+    /// takes it, or both.
+    view: OnceCell<Frame>,
 }
 
 impl Navigator {
@@ -60,6 +64,7 @@ impl Navigator {
             env,
             episode,
             calls: 0,
+            view: OnceCell::new(),
         })
     }
 
@@ -79,7 +84,7 @@ impl Navigator {
                 "the episode is over; start a new Navigation".into(),
             ));
         }
-        let f = self.env.observe();
+        let f = self.view.take().unwrap_or_else(|| self.env.observe());
         let out = self
             .episode
             .step(&f.data, f.width as usize, f.height as usize)?;
@@ -108,8 +113,8 @@ impl Navigator {
     }
 
     /// The egocentric view at the current pose (what the agent sees next).
-    pub fn frame(&self) -> Frame {
-        self.env.observe()
+    pub fn view(&self) -> &Frame {
+        self.view.get_or_init(|| self.env.observe())
     }
 
     /// The top-down map with the reference path, the agent's path so far, start and goal.

@@ -16,7 +16,8 @@ fn errors_name_what_was_wrong() {
 
     let ds = load_split("val_unseen", 1).unwrap();
     let tok = Tokenizer::word_level([ds.episodes[0].instruction_text.as_str()]).unwrap();
-    let cfg = preset("tiny", tok.vocab_size()).unwrap();
+    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
+    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
     let config = serde_json::to_vec(&cfg).unwrap();
     let prm = random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap();
     let pg = random_module_bytes(&cfg.pgvla, 2, Precision::Int8).unwrap();
@@ -46,7 +47,8 @@ fn errors_name_what_was_wrong() {
 fn a_navigator_plays_to_the_end_and_refuses_more() {
     let ds = load_split("val_unseen", 1).unwrap();
     let tok = Tokenizer::word_level([ds.episodes[0].instruction_text.as_str()]).unwrap();
-    let cfg = preset("tiny", tok.vocab_size()).unwrap();
+    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
+    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
     let agent = Arc::new(
         load_agent(
             &serde_json::to_vec(&cfg).unwrap(),

@@ -18,7 +18,8 @@ struct Files {
 
 fn tiny_model(sim_texts: &[String]) -> Files {
     let tok = Tokenizer::word_level(sim_texts.iter().map(|s| s.as_str())).unwrap();
-    let cfg = preset("tiny", tok.vocab_size()).unwrap();
+    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
+    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
     Files {
         config: serde_json::to_vec(&cfg).unwrap(),
         tokenizer: tok.to_json().as_bytes().to_vec(),
