@@ -15,6 +15,8 @@ cargo fmt --all -- --check
 
 step "cargo clippy (all targets, -D warnings)"
 cargo clippy --workspace --all-targets --all-features -- -D warnings
+# wasm/tests/node.rs only exists on wasm32.
+cargo clippy -p pthink-wasm --target wasm32-unknown-unknown --all-targets --release -- -D warnings
 
 step "cargo test --release"
 cargo test --workspace --all-features --release
