@@ -4,6 +4,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use pthink_runtime::cache::KvCache;
 use pthink_runtime::weights::{self as weights, io as wio, nvila};
 use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
 use pthink_sim::map::{top_down, Image};
@@ -711,13 +712,7 @@ fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
         Agent::load(dir, args.precision)
             .with_context(|| format!("loading the model in {}", dir.display()))?,
     );
-    let data = DataArgs {
-        data: None,
-        seed: 0,
-        train_houses: None,
-        unseen_houses: None,
-    };
-    let ds = dataset(split, &data, Some(args.episodes))?;
+    let ds = Dataset::standard(split, args.episodes)?;
     let t0 = std::time::Instant::now();
     let ev = evaluate_with(
         &ds,
@@ -774,13 +769,7 @@ fn demo(args: DemoArgs) -> Result<()> {
     }
     eprintln!("no trained model found (models/small); showing the expert and a random agent");
     let split = Split::ValUnseen;
-    let data = DataArgs {
-        data: None,
-        seed: 0,
-        train_houses: None,
-        unseen_houses: None,
-    };
-    let ds = dataset(split, &data, Some(args.episodes))?;
+    let ds = Dataset::standard(split, args.episodes)?;
     let mut rows = Vec::new();
     for kind in [AgentKind::Expert, AgentKind::Random] {
         let name = match kind {
@@ -1019,6 +1008,8 @@ fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
         "chunk K = {}, history {:?}, window W = {} frames, progress <= {} tokens, progress in PG-VLA prompt: {}",
         cfg.chunk, cfg.history, cfg.window, cfg.max_progress_tokens, cfg.use_progress
     );
+    // Both modules' int8 files, their tensors once loaded, and their KV caches.
+    let (mut file, mut resident, mut kv) = (0, 0, 0);
     for (module, v) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
         let specs = weights::specs(v);
         let count = |p: &str| {
@@ -1069,32 +1060,25 @@ fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
             .map(|&p| format!("{} {}", p, bytes_h(weights::module_size(v, p))))
             .collect();
         println!("  bytes: {}", sizes.join(", "));
+        let module_kv = KvCache::bytes_for(&v.llm, cfg.max_sequence(v));
         println!(
             "  KV cache of one episode (f32, {} positions): {}",
             cfg.max_sequence(v),
-            bytes_h(kv_cache_bytes(&cfg, v))
+            bytes_h(module_kv)
         );
-        for p in Precision::ALL {
-            let Some(model) = model else { break };
-            let f = model.join(pthink_runtime::agent::weights_file(module, p));
-            if let Ok(m) = std::fs::metadata(&f) {
-                println!("  file: {} ({})", f.display(), bytes_h(m.len() as usize));
+        file += weights::module_size(v, Precision::Int8);
+        resident += int8_resident_bytes(v);
+        kv += module_kv;
+        if let Some(model) = model {
+            for p in Precision::ALL {
+                let f = model.join(pthink_runtime::agent::weights_file(module, p));
+                if let Ok(m) = std::fs::metadata(&f) {
+                    println!("  file: {} ({})", f.display(), bytes_h(m.len() as usize));
+                }
             }
         }
     }
     // The browser: int8 weights with f32 activations in one 4 GiB wasm32 address space.
-    let file: usize = [&cfg.prm, &cfg.pgvla]
-        .iter()
-        .map(|v| weights::module_size(v, Precision::Int8))
-        .sum();
-    let resident: usize = [&cfg.prm, &cfg.pgvla]
-        .iter()
-        .map(|v| int8_resident_bytes(v))
-        .sum();
-    let kv: usize = [&cfg.prm, &cfg.pgvla]
-        .iter()
-        .map(|v| kv_cache_bytes(&cfg, v))
-        .sum();
     let (load, run) = (file + resident, resident + kv);
     let limit = 4usize << 30;
     println!(
@@ -1126,13 +1110,6 @@ fn int8_resident_bytes(v: &pthink_runtime::VlmConfig) -> usize {
             }
         })
         .sum()
-}
-
-/// f32 keys and values of every decoder layer for a module's longest prompt.
-fn kv_cache_bytes(cfg: &ModelConfig, v: &pthink_runtime::VlmConfig) -> usize {
-    let l = &v.llm;
-    let head_dim = l.hidden_size / l.num_attention_heads;
-    2 * l.num_hidden_layers * l.num_key_value_heads * head_dim * cfg.max_sequence(v) * 4
 }
 
 fn human(n: usize) -> String {

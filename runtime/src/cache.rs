@@ -58,7 +58,17 @@ impl KvCache {
 
     /// Bytes held by the buffers.
     pub fn bytes(&self) -> usize {
-        2 * self.k.len() * self.kv_heads * self.cap * self.head_dim * 4
+        buffer_bytes(self.k.len(), self.kv_heads, self.cap, self.head_dim)
+    }
+
+    /// Bytes [`KvCache::new`] allocates for `capacity` tokens of a decoder.
+    pub fn bytes_for(cfg: &DecoderConfig, capacity: usize) -> usize {
+        buffer_bytes(
+            cfg.num_hidden_layers,
+            cfg.num_key_value_heads,
+            capacity.max(1),
+            cfg.hidden_size / cfg.num_attention_heads,
+        )
     }
 
     /// Writes layer `layer`'s new K/V (`[1, kv_heads, t, head_dim]`) after the cached tokens
@@ -127,4 +137,9 @@ impl FrameCache {
     pub fn is_empty(&self) -> bool {
         self.frames.is_empty()
     }
+}
+
+/// f32 keys and values of every layer.
+fn buffer_bytes(layers: usize, kv_heads: usize, cap: usize, head_dim: usize) -> usize {
+    2 * layers * kv_heads * cap * head_dim * 4
 }

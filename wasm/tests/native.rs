@@ -1,7 +1,8 @@
 //! The same episode logic natively, with the error messages the browser shows.
 
-use pthink_runtime::weights::random_module_bytes;
-use pthink_runtime::{preset, Precision, Tokenizer};
+mod common;
+
+use common::tiny_model;
 use pthink_wasm::{load_agent, load_split, summary_of, Navigator};
 use std::sync::Arc;
 
@@ -15,30 +16,25 @@ fn errors_name_what_was_wrong() {
     assert!(e.contains("metrics"), "{e}");
 
     let ds = load_split("val_unseen", 1).unwrap();
-    let tok = Tokenizer::word_level([ds.episodes[0].instruction_text.as_str()]).unwrap();
-    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
-    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
-    let config = serde_json::to_vec(&cfg).unwrap();
-    let prm = random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap();
-    let pg = random_module_bytes(&cfg.pgvla, 2, Precision::Int8).unwrap();
-    let t = tok.to_json().as_bytes();
-    let e = load_agent(&config, t, b"garbage", &pg, "int8")
+    let f = tiny_model([ds.episodes[0].instruction_text.as_str()], 1);
+    let (config, t, prm, pg) = (&f.config, &f.tokenizer, &f.prm, &f.pgvla);
+    let e = load_agent(config, t, b"garbage", pg, "int8")
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("prm.int8.safetensors"), "{e}");
-    let e = load_agent(b"{}", t, &prm, &pg, "int8")
+    let e = load_agent(b"{}", t, prm, pg, "int8")
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("config.json"), "{e}");
-    let e = load_agent(&config, t, &prm, &pg, "int4")
+    let e = load_agent(config, t, prm, pg, "int4")
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("int4"), "{e}");
 
-    let agent = Arc::new(load_agent(&config, t, &prm, &pg, "int8").unwrap());
+    let agent = Arc::new(load_agent(config, t, prm, pg, "int8").unwrap());
     let e = Navigator::new(&agent, &ds, 3).err().unwrap().to_string();
     assert!(e.contains("index 3") && e.contains("1 episodes"), "{e}");
 }
@@ -46,19 +42,8 @@ fn errors_name_what_was_wrong() {
 #[test]
 fn a_navigator_plays_to_the_end_and_refuses_more() {
     let ds = load_split("val_unseen", 1).unwrap();
-    let tok = Tokenizer::word_level([ds.episodes[0].instruction_text.as_str()]).unwrap();
-    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
-    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
-    let agent = Arc::new(
-        load_agent(
-            &serde_json::to_vec(&cfg).unwrap(),
-            tok.to_json().as_bytes(),
-            &random_module_bytes(&cfg.prm, 3, Precision::Int8).unwrap(),
-            &random_module_bytes(&cfg.pgvla, 4, Precision::Int8).unwrap(),
-            "int8",
-        )
-        .unwrap(),
-    );
+    let f = tiny_model([ds.episodes[0].instruction_text.as_str()], 3);
+    let agent = Arc::new(load_agent(&f.config, &f.tokenizer, &f.prm, &f.pgvla, "int8").unwrap());
     let mut nav = Navigator::new(&agent, &ds, 0).unwrap();
     let mut calls = 0;
     while !nav.done() {

@@ -3,30 +3,12 @@
 //! val_unseen episode to its end. Run with `bash wasm/test.sh`.
 #![cfg(target_arch = "wasm32")]
 
-use pthink_runtime::weights::random_module_bytes;
-use pthink_runtime::{preset, Precision, Tokenizer};
+mod common;
+
+use common::tiny_model;
 use pthink_wasm::{summarize, Navigation, WebAgent, WebSim};
 use serde_json::Value;
 use wasm_bindgen_test::wasm_bindgen_test;
-
-struct Files {
-    config: Vec<u8>,
-    tokenizer: Vec<u8>,
-    prm: Vec<u8>,
-    pgvla: Vec<u8>,
-}
-
-fn tiny_model(sim_texts: &[String]) -> Files {
-    let tok = Tokenizer::word_level(sim_texts.iter().map(|s| s.as_str())).unwrap();
-    let mut cfg = preset("tiny", tok.vocab_size()).unwrap();
-    cfg.max_progress_tokens = 12; // a random PRM talks until the cap: keep calls short
-    Files {
-        config: serde_json::to_vec(&cfg).unwrap(),
-        tokenizer: tok.to_json().as_bytes().to_vec(),
-        prm: random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap(),
-        pgvla: random_module_bytes(&cfg.pgvla, 2, Precision::Int8).unwrap(),
-    }
-}
 
 fn episodes(sim: &WebSim) -> Vec<Value> {
     serde_json::from_str::<Vec<Value>>(&sim.episodes().unwrap()).unwrap()
@@ -41,7 +23,7 @@ fn a_tiny_agent_loaded_from_bytes_plays_an_episode_to_its_end() {
         .iter()
         .map(|e| e["instruction"].as_str().unwrap().to_string())
         .collect();
-    let f = tiny_model(&texts);
+    let f = tiny_model(texts.iter().map(String::as_str), 1);
     let agent = WebAgent::new(&f.config, &f.tokenizer, &f.prm, &f.pgvla, "int8").unwrap();
     let info: Value = serde_json::from_str(&agent.describe()).unwrap();
     assert_eq!(info["precision"], "int8");
@@ -94,7 +76,7 @@ fn bad_bytes_and_bad_names_are_errors() {
         .iter()
         .map(|e| e["instruction"].as_str().unwrap().to_string())
         .collect();
-    let f = tiny_model(&texts);
+    let f = tiny_model(texts.iter().map(String::as_str), 1);
     assert!(WebAgent::new(b"{", &f.tokenizer, &f.prm, &f.pgvla, "int8").is_err());
     assert!(WebAgent::new(
         &f.config,
