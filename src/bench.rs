@@ -19,9 +19,15 @@ use std::time::Instant;
 #[derive(Clone, Debug, Serialize)]
 pub struct Row {
     pub name: String,
+    /// Measured, over the replayed actions (all of each episode unless `--max-actions`).
     pub s_per_episode: f64,
     pub calls_per_episode: f64,
     pub ms_per_call: f64,
+    /// ms per call x the calls a whole episode takes: equal to `s_per_episode` when whole
+    /// episodes are replayed; a projection when `--max-actions` cut them.
+    pub projected_s_per_episode: f64,
+    /// Calls a whole episode takes.
+    pub whole_calls_per_episode: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -42,9 +48,14 @@ pub struct Report {
     pub preset: String,
     pub precision: String,
     pub episodes: usize,
+    /// Actions replayed per episode (None: whole episodes).
+    pub max_actions: Option<usize>,
+    /// Expert actions in a whole episode, mean over the episodes.
+    pub actions_per_episode: f64,
     pub cpu: String,
     pub ours_params_per_module: usize,
     pub baseline_params: usize,
+    /// Per whole episode (projected when `max_actions` is set).
     pub ours_s_per_episode: f64,
     pub baseline_s_per_episode: f64,
     pub ratio: f64,
@@ -68,11 +79,13 @@ fn cpu_name() -> String {
 
 struct Replay {
     instruction: String,
-    /// The frame before each expert action.
+    /// The frame before each expert action (the first `max_actions` when cut).
     frames: Vec<Vec<u8>>,
+    /// Expert actions in the whole episode.
+    actions: usize,
 }
 
-fn replays(n: usize, size: u32) -> Result<Vec<Replay>> {
+fn replays(n: usize, size: u32, max_actions: Option<usize>) -> Result<Vec<Replay>> {
     let cfg = DatasetConfig {
         val_unseen_episodes: n,
         ..DatasetConfig::default()
@@ -82,13 +95,15 @@ fn replays(n: usize, size: u32) -> Result<Vec<Replay>> {
     for ep in &ds.episodes {
         let mut env = Env::new(ds.world(ep)?, ep, Camera::square(size));
         let mut frames = Vec::new();
-        for &a in &ds.ground_truth[&ep.episode_id].actions {
+        let actions = &ds.ground_truth[&ep.episode_id].actions;
+        for &a in actions.iter().take(max_actions.unwrap_or(usize::MAX)) {
             frames.push(env.observe().data);
             env.step(a);
         }
         out.push(Replay {
             instruction: ep.instruction_text.clone(),
             frames,
+            actions: actions.len(),
         });
     }
     Ok(out)
@@ -144,13 +159,23 @@ fn run_ours(agent: &Arc<Agent>, reps: &[Replay], name: &str) -> Result<Row> {
             calls += 1;
         }
     }
+    Ok(row(name, secs, calls, reps, e))
+}
+
+/// A row from the measured seconds and calls, projected to whole episodes of `executed`
+/// actions a call.
+fn row(name: &str, secs: f64, calls: usize, reps: &[Replay], executed: usize) -> Row {
     let n = reps.len().max(1) as f64;
-    Ok(Row {
+    let ms_per_call = secs * 1e3 / calls.max(1) as f64;
+    let whole_calls: usize = reps.iter().map(|r| r.actions.div_ceil(executed)).sum();
+    Row {
         name: name.into(),
         s_per_episode: secs / n,
         calls_per_episode: calls as f64 / n,
-        ms_per_call: secs * 1e3 / calls.max(1) as f64,
-    })
+        ms_per_call,
+        projected_s_per_episode: ms_per_call * whole_calls as f64 / 1e3 / n,
+        whole_calls_per_episode: whole_calls as f64 / n,
+    }
 }
 
 fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
@@ -165,13 +190,7 @@ fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
             calls += 1;
         }
     }
-    let n = reps.len().max(1) as f64;
-    Ok(Row {
-        name: "navila-style baseline".into(),
-        s_per_episode: secs / n,
-        calls_per_episode: calls as f64 / n,
-        ms_per_call: secs * 1e3 / calls.max(1) as f64,
-    })
+    Ok(row("navila-style baseline", secs, calls, reps, 1))
 }
 
 /// Bandwidth of a large copy and the matmul peaks.
@@ -260,16 +279,25 @@ pub fn run(
     preset_name: &str,
     precision: Precision,
     episodes: usize,
+    max_actions: Option<usize>,
     mut progress: impl FnMut(&str),
 ) -> Result<Report> {
+    if max_actions == Some(0) {
+        anyhow::bail!("--max-actions 0 replays nothing (leave it out for whole episodes)");
+    }
     progress("building models");
     let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
-    let base = agent(&tok, preset_name, precision, 1)?;
-    let size = base.image_size();
-    let cfg = base.config.clone();
+    // Only its shapes are needed here; each row below builds its own (at nvila-2b an agent
+    // holds 4 GB, so none is kept alive beside another).
+    let (size, cfg) = {
+        let base = agent(&tok, preset_name, precision, 1)?;
+        (base.image_size(), base.config.clone())
+    };
     let bcfg = baseline_config(&cfg.prm, preset_name);
-    let bbytes = random_module_bytes(&bcfg, 9, precision)?;
-    let bstore = io::deserialize("baseline", &bbytes, precision == Precision::Int8)?;
+    let bstore = {
+        let bbytes = random_module_bytes(&bcfg, 9, precision)?;
+        io::deserialize("baseline", &bbytes, precision == Precision::Int8)?
+    };
     let bvlm = Vlm::load(
         &bcfg,
         &Loader::new(&bstore),
@@ -277,7 +305,7 @@ pub fn run(
     )?;
     let baseline = Baseline::new(bvlm, tok.clone(), bcfg.clone())?;
     progress("rendering the expert trajectories");
-    let reps = replays(episodes, size as u32).context("replays")?;
+    let reps = replays(episodes, size as u32, max_actions).context("replays")?;
 
     let mut rows = Vec::new();
     let variants: [(&str, bool, bool, usize, pthink_runtime::HistoryMode); 5] = [
@@ -363,12 +391,15 @@ pub fn run(
         preset: preset_name.into(),
         precision: precision.name().into(),
         episodes: reps.len(),
+        max_actions,
+        actions_per_episode: reps.iter().map(|r| r.actions).sum::<usize>() as f64
+            / reps.len().max(1) as f64,
         cpu: cpu_name(),
         ours_params_per_module: weights::parameter_count(&cfg.prm),
         baseline_params: weights::parameter_count(&bcfg),
-        ours_s_per_episode: ours.s_per_episode,
-        baseline_s_per_episode: brow.s_per_episode,
-        ratio: brow.s_per_episode / ours.s_per_episode.max(1e-12),
+        ours_s_per_episode: ours.projected_s_per_episode,
+        baseline_s_per_episode: brow.projected_s_per_episode,
+        ratio: brow.projected_s_per_episode / ours.projected_s_per_episode.max(1e-12),
         floor: Floor {
             bandwidth_gbs: bw,
             f32_matmul_gflops: f32_peak,

@@ -113,6 +113,10 @@ enum BenchCommand {
         precision: Precision,
         #[arg(long, default_value_t = 5)]
         episodes: usize,
+        /// Replay only the first N expert actions of each episode and project time per episode
+        /// from time per call (for presets where a whole episode takes hours)
+        #[arg(long)]
+        max_actions: Option<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -408,9 +412,10 @@ fn main() -> Result<()> {
                     preset,
                     precision,
                     episodes,
+                    max_actions,
                     json,
                 },
-        } => bench_episodes(&preset, precision, episodes, json),
+        } => bench_episodes(&preset, precision, episodes, max_actions, json),
     }
 }
 
@@ -1305,9 +1310,15 @@ impl Policy for RemotePolicy {
     }
 }
 
-fn bench_episodes(preset: &str, precision: Precision, episodes: usize, json: bool) -> Result<()> {
+fn bench_episodes(
+    preset: &str,
+    precision: Precision,
+    episodes: usize,
+    max_actions: Option<usize>,
+    json: bool,
+) -> Result<()> {
     let bar = spinner("bench");
-    let r = pthink::bench::run(preset, precision, episodes, |m| {
+    let r = pthink::bench::run(preset, precision, episodes, max_actions, |m| {
         bar.set_message(m.to_string())
     })?;
     bar.finish_and_clear();
@@ -1319,6 +1330,13 @@ fn bench_episodes(preset: &str, precision: Precision, episodes: usize, json: boo
         "bench episodes: preset {} ({}), {} val_unseen episodes (expert trajectories replayed), CPU: {}",
         r.preset, r.precision, r.episodes, r.cpu
     );
+    if let Some(n) = r.max_actions {
+        println!(
+            "only the first {n} of each episode's actions replayed ({:.1} in a whole episode): \
+             s/episode is projected as ms/call x the calls of the whole episode",
+            r.actions_per_episode
+        );
+    }
     println!(
         "ours: PRM + PG-VLA, {} parameters each; baseline: one VLA of {} parameters ({:.2}x ours together)\n",
         human(r.ours_params_per_module),
@@ -1337,10 +1355,10 @@ fn bench_episodes(preset: &str, precision: Precision, episodes: usize, json: boo
         println!(
             "{:<38} {:>12.3} {:>12.1} {:>12.2} {:>9.2}x",
             row.name,
-            row.s_per_episode,
-            row.calls_per_episode,
+            row.projected_s_per_episode,
+            row.whole_calls_per_episode,
             row.ms_per_call,
-            row.s_per_episode / r.ours_s_per_episode
+            row.projected_s_per_episode / r.ours_s_per_episode
         );
     }
     println!("\nbaseline / ours time per episode: {:.2}x", r.ratio);

@@ -78,9 +78,13 @@ pub struct ReportArgs {
     /// Episodes of rxr_val_unseen (0: skip).
     #[arg(long, default_value_t = 100)]
     rxr_episodes: usize,
-    /// val_unseen episodes whose expert trajectories score progress alignment.
+    /// val_unseen episodes whose expert trajectories score progress alignment and the policy
+    /// probe (the PG-VLA's NLL with real and with black frames; 0: skip both).
     #[arg(long, default_value_t = 30)]
     alignment_episodes: usize,
+    /// Train episodes the policy probe's blind priors are fitted on.
+    #[arg(long, default_value_t = 2000)]
+    prior_episodes: usize,
     #[arg(long, default_value = "int8")]
     precision: Precision,
     /// Where the JSON reports and plots go.
@@ -316,6 +320,14 @@ pub fn report(a: ReportArgs) -> Result<()> {
             }
             val.alignment = Some(al);
         }
+        if a.alignment_episodes > 0 {
+            val.policy = Some(eval::policy_probe(
+                &agent,
+                Split::ValUnseen,
+                a.alignment_episodes,
+                a.prior_episodes,
+            )?);
+        }
         let j = a.out.join(format!("{name}.json"));
         std::fs::write(
             &j,
@@ -330,9 +342,11 @@ pub fn report(a: ReportArgs) -> Result<()> {
         rows.push((name.clone(), val.clone(), rxr));
         for_plot.push((name, val));
     }
-    plots::granularity(&for_plot, &a.out)?;
-    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | s/episode |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    if a.episodes > 0 {
+        plots::granularity(&for_plot, &a.out)?;
+    }
+    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | policy NLL: frames / black / prior / step prior | s/episode |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for (n, v, r) in &rows {
         let s = &v.summary;
         let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| {
@@ -347,9 +361,20 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 format!("{:.1}", al.inside_share),
             )
         });
+        let probe = v.policy.as_ref().map_or("-".into(), |p| {
+            format!(
+                "{:.2} / {:.2} / {:.2} / {:.2}",
+                p.nll, p.nll_black_frames, p.prior_nll, p.prior_step_nll
+            )
+        });
+        let closed = if s.episodes == 0 {
+            "- | - | - | - ".to_string()
+        } else {
+            format!("{:.2} | {:.1} | {:.1} | {:.1} ", s.ne, s.osr, s.sr, s.spl)
+        };
         println!(
-            "| {n} | {:.2} | {:.1} | {:.1} | {:.1} | {rs} | {rp} | {ae} | {ins} | {:.2} |",
-            s.ne, s.osr, s.sr, s.spl, v.seconds_per_episode
+            "| {n} | {closed}| {rs} | {rp} | {ae} | {ins} | {probe} | {:.2} |",
+            v.seconds_per_episode
         );
     }
     println!("reports and plots: {}", a.out.display());

@@ -193,6 +193,62 @@ fn bench_episodes_smoke() {
     }
     assert_eq!(v["episodes"], 2);
     assert_eq!(v["ablations"].as_array().unwrap().len(), 4);
+    // Whole episodes: the projection is the measurement.
+    let o = &v["ours"];
+    let (m, p) = (
+        o["s_per_episode"].as_f64(),
+        o["projected_s_per_episode"].as_f64(),
+    );
+    assert!(
+        (m.unwrap() - p.unwrap()).abs() < 1e-9 * m.unwrap().max(1.0),
+        "{o}"
+    );
+    assert_eq!(o["calls_per_episode"], o["whole_calls_per_episode"], "{o}");
+}
+
+#[test]
+fn bench_episodes_cut_to_the_first_actions() {
+    let v = json(&pthink(&[
+        "bench",
+        "episodes",
+        "--preset",
+        "tiny",
+        "--episodes",
+        "1",
+        "--max-actions",
+        "4",
+        "--json",
+    ]));
+    assert_eq!(v["max_actions"], 4);
+    let whole = v["actions_per_episode"].as_f64().unwrap();
+    assert!(whole > 4.0, "{v}");
+    // One action a call for the baseline, 3 for ours: 4 actions are 4 and 2 calls.
+    assert_eq!(v["baseline"]["calls_per_episode"].as_f64(), Some(4.0));
+    assert_eq!(v["ours"]["calls_per_episode"].as_f64(), Some(2.0));
+    assert_eq!(
+        v["baseline"]["whole_calls_per_episode"].as_f64(),
+        Some(whole)
+    );
+    assert_eq!(
+        v["ours"]["whole_calls_per_episode"].as_f64(),
+        Some((whole / 3.0).ceil())
+    );
+    let b = &v["baseline"];
+    let projected = b["ms_per_call"].as_f64().unwrap() * whole / 1e3;
+    assert!((b["projected_s_per_episode"].as_f64().unwrap() - projected).abs() < 1e-9);
+    let out = pthink(&[
+        "bench",
+        "episodes",
+        "--preset",
+        "tiny",
+        "--max-actions",
+        "0",
+    ]);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("--max-actions 0"),
+        "{e}"
+    );
 }
 
 #[test]

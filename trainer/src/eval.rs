@@ -4,9 +4,12 @@
 
 use crate::data::{self, Driver};
 use crate::error::Result;
+use crate::stages::{self, Ctx};
+use crate::{TrainConfig, Variant};
 use pthink_runtime::Agent;
 use pthink_sim::{BoxError, Dataset, Episode, Observation, Policy, Runner, Split, Summary};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -100,6 +103,35 @@ pub struct EvalReport {
     pub seconds_per_episode: f64,
     pub episodes: Vec<EpisodeResult>,
     pub alignment: Option<Alignment>,
+    #[serde(default)]
+    pub policy: Option<PolicyProbe>,
+}
+
+/// Does the PG-VLA use what it sees? Its teacher-forced NLL of the expert's 3-action chunks
+/// on expert trajectories, with the real frames and with every frame black, next to priors
+/// that see nothing (fitted on the train split's expert chunks). A policy whose NLL with
+/// frames is no lower than with black frames, or than the prior, navigates blind.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct PolicyProbe {
+    /// Decision points scored.
+    pub samples: usize,
+    /// Mean -log pi(chunk), nats per decision point (3 actions), with the real frames.
+    pub nll: f64,
+    /// The same with every frame replaced by a black one (progress unchanged).
+    pub nll_black_frames: f64,
+    /// Cross-entropy of the chunks under the train split's chunk frequencies (add-0.1
+    /// smoothing over all 10^K chunks): a policy that sees nothing.
+    pub prior_nll: f64,
+    /// The same prior conditioned on the decision point's index (capped at 8): a policy that
+    /// sees only how far into the episode it is.
+    pub prior_step_nll: f64,
+    /// First-action accuracy (argmax), percent: real frames, black frames, and always
+    /// predicting the train split's most frequent first action.
+    pub acc_first: f64,
+    pub acc_first_black_frames: f64,
+    pub acc_first_majority: f64,
+    /// Train-split episodes the priors were fitted on.
+    pub prior_episodes: usize,
 }
 
 /// A split's data set with its first `n` episodes (the sim's default generator).
@@ -143,6 +175,7 @@ pub fn evaluate(
         seconds_per_episode: t0.elapsed().as_secs_f64() / results.len().max(1) as f64,
         episodes: results,
         alignment: None,
+        policy: None,
     })
 }
 
@@ -222,6 +255,157 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     Ok(a)
 }
 
+/// The expert's chunks at the decision points of `n` train episodes (labels only, nothing
+/// rendered), with each decision point's index.
+fn expert_chunks(n: usize, k: usize) -> Result<Vec<(usize, Vec<usize>)>> {
+    let ds = dataset(Split::Train, n)?;
+    let mut runner = Runner::new(&ds, data::camera(16));
+    let mut out = Vec::new();
+    for ep in ds.episodes.iter().take(n) {
+        let mut env = runner.env(ep)?;
+        let mut t = 0;
+        while !env.done() && t < 200 {
+            let labels = data::expert_labels(&env, k);
+            for &i in &labels {
+                let Some(a) = pthink_sim::Action::from_index(i) else {
+                    break;
+                };
+                if env.step(a) {
+                    break;
+                }
+            }
+            out.push((t, labels));
+            t += 1;
+        }
+    }
+    Ok(out)
+}
+
+/// Add-alpha smoothed chunk log-probabilities, optionally per decision-point bucket.
+struct ChunkPrior {
+    counts: BTreeMap<(usize, Vec<usize>), f64>,
+    totals: BTreeMap<usize, f64>,
+    space: f64,
+    by_step: bool,
+}
+
+const PRIOR_ALPHA: f64 = 0.1;
+const PRIOR_STEP_CAP: usize = 8;
+
+impl ChunkPrior {
+    fn fit(chunks: &[(usize, Vec<usize>)], by_step: bool, k: usize) -> ChunkPrior {
+        let mut p = ChunkPrior {
+            counts: BTreeMap::new(),
+            totals: BTreeMap::new(),
+            space: (pthink_sim::Action::ALL.len() as f64).powi(k as i32),
+            by_step,
+        };
+        for (t, c) in chunks {
+            let b = p.bucket(*t);
+            *p.counts.entry((b, c.clone())).or_insert(0.0) += 1.0;
+            *p.totals.entry(b).or_insert(0.0) += 1.0;
+        }
+        p
+    }
+
+    fn bucket(&self, t: usize) -> usize {
+        if self.by_step {
+            t.min(PRIOR_STEP_CAP)
+        } else {
+            0
+        }
+    }
+
+    /// -log P(c); a bucket never seen in training gets the uniform distribution.
+    fn nll(&self, t: usize, c: &[usize]) -> f64 {
+        let b = self.bucket(t);
+        let n = self.counts.get(&(b, c.to_vec())).copied().unwrap_or(0.0);
+        let total = self.totals.get(&b).copied().unwrap_or(0.0);
+        -((n + PRIOR_ALPHA) / (total + PRIOR_ALPHA * self.space)).ln()
+    }
+}
+
+/// The policy probe (see [`PolicyProbe`]) on the expert trajectories of `n` episodes of
+/// `split`, with priors fitted on `prior_episodes` train episodes. Progress in the prompt is
+/// the agent's own PRM output along the expert's path, as in PGPP.
+pub fn policy_probe(
+    agent: &Arc<Agent>,
+    split: Split,
+    n: usize,
+    prior_episodes: usize,
+) -> Result<PolicyProbe> {
+    let k = agent.config.chunk;
+    let train = expert_chunks(prior_episodes, k)?;
+    let prior = ChunkPrior::fit(&train, false, k);
+    let step_prior = ChunkPrior::fit(&train, true, k);
+    let mut first_counts = [0usize; 10];
+    for (_, c) in &train {
+        if let Some(&a) = c.first() {
+            first_counts[a.min(9)] += 1;
+        }
+    }
+    let majority = (0..10).max_by_key(|&a| first_counts[a]).unwrap_or(0);
+    let tcfg = TrainConfig::new("small", Variant::Full, 0)?;
+    let ctx = Ctx {
+        model: &agent.config,
+        tok: &agent.tokenizer,
+        cfg: &tcfg,
+    };
+    let ds = dataset(split, n)?;
+    let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let mut p = PolicyProbe {
+        prior_episodes,
+        ..PolicyProbe::default()
+    };
+    let (mut nll, mut nll_black, mut acc, mut acc_black, mut acc_major) = (0.0, 0.0, 0.0, 0.0, 0);
+    for ep in ds.episodes.iter().take(n) {
+        let traj = data::rollout(
+            &mut runner,
+            ep,
+            &agent.tokenizer,
+            k,
+            k,
+            200,
+            Driver::Mixed {
+                agent,
+                beta: 1.0,
+                rng: &mut rng,
+            },
+        )?;
+        if traj.is_empty() {
+            continue;
+        }
+        let steps: Vec<usize> = (0..traj.len()).collect();
+        let (_, m) = stages::pgpp(&agent.pgvla, &traj, &steps, &ctx)?;
+        let mut black = traj.clone();
+        for f in &mut black.frames {
+            f.iter_mut().for_each(|v| *v = 0);
+        }
+        let (_, mb) = stages::pgpp(&agent.pgvla, &black, &steps, &ctx)?;
+        let get = |m: &stages::Metrics, key: &str| m.get(key).copied().unwrap_or(0.0);
+        nll += get(&m, "nll");
+        acc += get(&m, "acc_first");
+        nll_black += get(&mb, "nll");
+        acc_black += get(&mb, "acc_first");
+        for (t, c) in traj.labels.iter().enumerate() {
+            p.prior_nll += prior.nll(t, c);
+            p.prior_step_nll += step_prior.nll(t, c);
+            acc_major += (c.first() == Some(&majority)) as usize;
+        }
+        p.samples += traj.len();
+    }
+    let s = p.samples.max(1) as f64;
+    p.nll = nll / s;
+    p.nll_black_frames = nll_black / s;
+    p.prior_nll /= s;
+    p.prior_step_nll /= s;
+    p.acc_first = 100.0 * acc / s;
+    p.acc_first_black_frames = 100.0 * acc_black / s;
+    p.acc_first_majority = 100.0 * acc_major as f64 / s;
+    Ok(p)
+}
+
 fn pearson(v: &[(f64, f64)]) -> f64 {
     let n = v.len() as f64;
     if n < 2.0 {
@@ -241,5 +425,31 @@ fn pearson(v: &[(f64, f64)]) -> f64 {
         0.0
     } else {
         sxy / (sxx * syy).sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunk_priors_match_hand_counts() {
+        let chunks = vec![(0, vec![0, 0, 0]), (0, vec![0, 0, 0]), (1, vec![1, 1, 1])];
+        let p = ChunkPrior::fit(&chunks, false, 3);
+        // 2 of 3 chunks, add-0.1 over 1000 possible chunks.
+        let want = -((2.0 + 0.1) / (3.0 + 100.0f64)).ln();
+        assert!((p.nll(5, &[0, 0, 0]) - want).abs() < 1e-12);
+        let unseen = -(0.1 / 103.0f64).ln();
+        assert!((p.nll(0, &[2, 2, 2]) - unseen).abs() < 1e-12);
+        let s = ChunkPrior::fit(&chunks, true, 3);
+        let at1 = -((1.0 + 0.1) / (1.0 + 100.0f64)).ln();
+        assert!((s.nll(1, &[1, 1, 1]) - at1).abs() < 1e-12);
+        // Step 0 never saw [1, 1, 1]; a step bucket never seen is uniform.
+        assert!((s.nll(0, &[1, 1, 1]) + (0.1 / 102.0f64).ln()).abs() < 1e-12);
+        assert!((s.nll(7, &[1, 1, 1]) - 1000f64.ln()).abs() < 1e-12);
+        // Steps past the cap share the last bucket.
+        let late = vec![(PRIOR_STEP_CAP, vec![3, 3, 3]), (20, vec![3, 3, 3])];
+        let l = ChunkPrior::fit(&late, true, 3);
+        assert!((l.nll(50, &[3, 3, 3]) + (2.1 / 102.0f64).ln()).abs() < 1e-12);
     }
 }

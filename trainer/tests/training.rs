@@ -320,3 +320,35 @@ fn offline_layout_round_trips_and_names_bad_fields() {
     );
     let _ = Arc::new(());
 }
+
+#[test]
+fn policy_probe_scores_every_expert_decision_point() {
+    let tok = pthink_trainer::run::sim_tokenizer().unwrap();
+    let model = preset("tiny", tok.vocab_size()).unwrap();
+    let max = model.max_sequence(&model.prm) + 64;
+    let prm = TrainModule::new(&model.prm, 1, max).unwrap();
+    let pg = TrainModule::new(&model.pgvla, 2, max).unwrap();
+    let agent = module::agent(&model, &tok, &prm, &pg).unwrap();
+    let p = pthink_trainer::eval::policy_probe(&agent, Split::ValUnseen, 2, 10).unwrap();
+    // The same expert trajectories, counted independently.
+    let ds = Dataset::standard(Split::ValUnseen, 2).unwrap();
+    let mut runner = Runner::new(&ds, data::camera(model.pgvla.vision.image_size));
+    let points: usize = ds
+        .episodes
+        .iter()
+        .take(2)
+        .map(|e| {
+            data::rollout(&mut runner, e, &tok, 3, 3, 200, Driver::Expert)
+                .unwrap()
+                .len()
+        })
+        .sum();
+    assert_eq!(p.samples, points);
+    // A random policy is near uniform over the vocabulary at each of the 3 actions (the NLL is
+    // over the whole vocabulary, as trained); the fitted prior is far better.
+    let uniform = 3.0 * (tok.vocab_size() as f64).ln();
+    assert!((p.nll - uniform).abs() < 0.5, "{p:?} vs {uniform}");
+    assert!(p.prior_nll < p.nll - 1.0, "{p:?}");
+    assert!(p.nll_black_frames.is_finite() && p.prior_step_nll.is_finite());
+    assert!((0.0..=100.0).contains(&p.acc_first_majority));
+}
