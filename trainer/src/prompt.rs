@@ -133,6 +133,80 @@ fn run(
     Ok(vlm.forward(&pieces, cache, mode)?)
 }
 
+/// Whether decision point `t`'s history is frames `0..=t` (no frame dropped yet), so that its
+/// prompt is a prefix of every later such prompt and can be packed with them.
+pub fn packable(cfg: &ModelConfig, t: usize) -> bool {
+    history(cfg, t)
+        .iter()
+        .enumerate()
+        .all(|(j, f)| *f == Some(j))
+}
+
+/// Hidden states of several decision points' prompts in one pass: prefix, then each frame
+/// `[image] tokens` in order, each suffix right after the frame of its decision point. Every
+/// suffix attends only to the prefix, the frames up to its own and itself, at the positions
+/// it has alone, so its hidden states are those of `forward` on its own prompt. `suffixes`:
+/// (decision point, suffix), points packable and strictly increasing. Returns the hidden
+/// states `[1, n, hidden]` and, per suffix, the index of its last token.
+pub fn forward_packed(
+    vlm: &Vlm,
+    bank: &FrameBank,
+    prefix: &[u32],
+    image: u32,
+    suffixes: &[(usize, Vec<u32>)],
+    mode: Mode,
+) -> Result<(Tensor, Vec<usize>)> {
+    let Some(&(last, _)) = suffixes.last() else {
+        return Err(crate::TrainError::Invalid(
+            "no decision point to pack".into(),
+        ));
+    };
+    if suffixes.windows(2).any(|w| w[0].0 >= w[1].0) {
+        return Err(crate::TrainError::Invalid(
+            "packed decision points must be strictly increasing".into(),
+        ));
+    }
+    let frames = (0..=last)
+        .map(|j| bank.get(Some(j)))
+        .collect::<Result<Vec<_>>>()?;
+    let tpf = frames[0].dim(0)?;
+    let marker = [image];
+    let p = prefix.len();
+    let mut pieces = vec![Piece::Tokens(prefix)];
+    let mut positions: Vec<u32> = (0..p as u32).collect();
+    // Which suffix each token belongs to (None: prefix and frames, visible to all later).
+    let mut owner: Vec<Option<usize>> = vec![None; p];
+    let mut ends = Vec::with_capacity(suffixes.len());
+    let mut next = suffixes.iter().enumerate().peekable();
+    for (j, f) in frames.iter().enumerate() {
+        pieces.push(Piece::Tokens(&marker));
+        pieces.push(Piece::Frame(f));
+        let at = (p + j * (tpf + 1)) as u32;
+        positions.extend(at..at + (tpf + 1) as u32);
+        owner.extend(std::iter::repeat_n(None, tpf + 1));
+        while let Some((i, (t, sfx))) = next.next_if(|(_, (t, _))| *t == j) {
+            debug_assert_eq!(*t, j);
+            pieces.push(Piece::Tokens(sfx));
+            let at = (p + (j + 1) * (tpf + 1)) as u32;
+            positions.extend(at..at + sfx.len() as u32);
+            owner.extend(std::iter::repeat_n(Some(i), sfx.len()));
+            ends.push(owner.len() - 1);
+        }
+    }
+    let n = owner.len();
+    let mut mask = vec![f32::NEG_INFINITY; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            if owner[j].is_none() || owner[j] == owner[i] {
+                mask[i * n + j] = 0.0;
+            }
+        }
+    }
+    let mask = Tensor::from_vec(mask, (n, n), &Device::Cpu)?;
+    let h = vlm.forward_packed(&pieces, &positions, &mask, mode)?;
+    Ok((h, ends))
+}
+
 /// Log-softmax rows of the last `rows` positions of `hidden` (`[rows, vocab]`).
 pub fn last_rows_logsoftmax(vlm: &Vlm, hidden: &Tensor, rows: usize) -> Result<Tensor> {
     let n = hidden.dim(1)?;

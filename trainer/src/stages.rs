@@ -198,22 +198,44 @@ pub fn policy_suffix(ctx: &Ctx, progress: &[u32]) -> Vec<u32> {
 
 /// PGPP: -log pi(a*_t..a*_{t+K-1} | history, instruction, progress), summed over the samples
 /// (progress must be labelled). Metrics: nll, first-action accuracy (argmax over the 10).
+/// Decision points whose history still starts at frame 0 share one packed pass (the same
+/// prompts, each masked to its own; `pgpp_unpacked` is the one-pass-per-sample reference).
 pub fn pgpp(pg: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(Tensor, Metrics)> {
+    pgpp_with(pg, traj, steps, ctx, true)
+}
+
+/// PGPP with one forward pass per decision point (the reference for the packed pass).
+pub fn pgpp_unpacked(
+    pg: &Vlm,
+    traj: &Trajectory,
+    steps: &[usize],
+    ctx: &Ctx,
+) -> Result<(Tensor, Metrics)> {
+    pgpp_with(pg, traj, steps, ctx, false)
+}
+
+fn pgpp_with(
+    pg: &Vlm,
+    traj: &Trajectory,
+    steps: &[usize],
+    ctx: &Ctx,
+    pack: bool,
+) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let bank = FrameBank::encode(pg, traj, needed(ctx, steps), Mode::Train)?;
     let pre = prompt::prefix(sp.bos, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
-    for &t in steps {
+    let suffix_of = |t: usize| -> (Vec<u32>, Vec<u32>) {
         let progress = traj.progress[t].clone().unwrap_or_default();
         let targets: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
         let mut suffix = policy_suffix(ctx, &progress);
         suffix.extend_from_slice(&targets[..k - 1]);
-        let hist = prompt::history(ctx.model, t);
-        let h = prompt::forward(pg, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
-        let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
-        let lp = losses::sequence_logprob(&rows, &targets)?;
+        (suffix, targets)
+    };
+    let mut score = |t: usize, rows: Tensor, targets: &[u32]| -> Result<()> {
+        let lp = losses::sequence_logprob(&rows, targets)?;
         let first: Vec<f32> = rows.get(0)?.to_vec1()?;
         let best = (0..10)
             .max_by(|&a, &b| first[sp.action[a] as usize].total_cmp(&first[sp.action[b] as usize]))
@@ -227,6 +249,50 @@ pub fn pgpp(pg: &Vlm, traj: &Trajectory, steps: &[usize], ctx: &Ctx) -> Result<(
         add(&mut m, "nll", nll.to_scalar::<f32>()? as f64);
         add(&mut m, "samples", 1.0);
         total.push(nll);
+        Ok(())
+    };
+    let mut sorted = steps.to_vec();
+    sorted.sort_unstable();
+    sorted.dedup();
+    let (packed, single): (Vec<usize>, Vec<usize>) = if pack {
+        sorted
+            .iter()
+            .partition(|&&t| prompt::packable(ctx.model, t))
+    } else {
+        (Vec::new(), sorted)
+    };
+    if packed.len() > 1 {
+        let parts: Vec<(usize, (Vec<u32>, Vec<u32>))> =
+            packed.iter().map(|&t| (t, suffix_of(t))).collect();
+        let suffixes: Vec<(usize, Vec<u32>)> =
+            parts.iter().map(|(t, (s, _))| (*t, s.clone())).collect();
+        let (h, ends) = prompt::forward_packed(pg, &bank, &pre, sp.image, &suffixes, Mode::Train)?;
+        // The K rows of every suffix in one logits pass.
+        let idx: Vec<u32> = ends
+            .iter()
+            .flat_map(|&e| (e + 1 - k..=e).map(|r| r as u32))
+            .collect();
+        let rows = h
+            .squeeze(0)?
+            .index_select(&Tensor::new(idx.as_slice(), h.device())?, 0)?;
+        let lsm = losses::log_softmax(&pg.logits(&rows)?)?;
+        for (i, (t, (_, targets))) in parts.iter().enumerate() {
+            score(*t, lsm.narrow(0, i * k, k)?, targets)?;
+        }
+    }
+    let rest = if packed.len() > 1 {
+        single
+    } else {
+        let mut r = single;
+        r.extend(packed);
+        r
+    };
+    for t in rest {
+        let (suffix, targets) = suffix_of(t);
+        let hist = prompt::history(ctx.model, t);
+        let h = prompt::forward(pg, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
+        score(t, rows, &targets)?;
     }
     Ok((Tensor::stack(&total, 0)?.sum_all()?, m))
 }

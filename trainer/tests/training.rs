@@ -352,3 +352,54 @@ fn policy_probe_scores_every_expert_decision_point() {
     assert!(p.nll_black_frames.is_finite() && p.prior_step_nll.is_finite());
     assert!((0.0..=100.0).contains(&p.acc_first_majority));
 }
+
+#[test]
+fn packed_pgpp_equals_one_pass_per_decision_point() {
+    let s = setup();
+    let (prm, pg) = modules(&s);
+    let ctx = Ctx {
+        model: &s.model,
+        tok: &s.tok,
+        cfg: &s.cfg,
+    };
+    let frozen = prm.snapshot().unwrap();
+    let mut packed_points = 0;
+    for traj in &s.trajs {
+        let mut t = traj.clone();
+        let steps: Vec<usize> = (0..t.len()).collect();
+        stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
+        packed_points += steps
+            .iter()
+            .filter(|&&i| pthink_trainer::prompt::packable(&s.model, i))
+            .count();
+        let (a, ma) = stages::pgpp(&pg.vlm, &t, &steps, &ctx).unwrap();
+        let (b, mb) = stages::pgpp_unpacked(&pg.vlm, &t, &steps, &ctx).unwrap();
+        let (a_v, b_v) = (a.to_scalar::<f32>().unwrap(), b.to_scalar::<f32>().unwrap());
+        assert!((a_v - b_v).abs() <= 1e-4 * b_v.abs(), "{a_v} vs {b_v}");
+        assert_eq!(ma["acc_first"], mb["acc_first"]);
+        assert_eq!(ma["samples"], mb["samples"]);
+        let (ga, gb) = (a.backward().unwrap(), b.backward().unwrap());
+        for (name, v) in pg.vars() {
+            let (x, y) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
+            let (Some(x), Some(y)) = (x, y) else {
+                assert!(
+                    x.is_none() && y.is_none(),
+                    "{name}: gradient in one pass only"
+                );
+                continue;
+            };
+            let d: f32 = (x - y)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            let scale: f32 = y.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+            assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
+        }
+    }
+    // The packed path was taken (and, past the window, the unpacked one alongside it).
+    assert!(packed_points > 4, "{packed_points}");
+}

@@ -85,12 +85,7 @@ impl Decoder {
     /// Runs `x` (`[1, t, hidden]`) through the layers. With a cache, the new tokens take the
     /// positions after the cached ones and their K/V are appended; without, positions start
     /// at 0. Returns the final-norm hidden states `[1, t, hidden]`.
-    pub fn forward(
-        &self,
-        x: &Tensor,
-        mut cache: Option<&mut KvCache>,
-        mode: Mode,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
         let (_, t, _) = x.dims3()?;
         let start = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         if start + t > self.cos.dim(0)? {
@@ -102,16 +97,54 @@ impl Decoder {
         }
         let cos = self.cos.narrow(0, start, t)?;
         let sin = self.sin.narrow(0, start, t)?;
-        let heads = self.cfg.num_attention_heads;
-        let kvh = self.cfg.num_key_value_heads;
-        let hd = self.cfg.hidden_size / heads;
-        let rep = heads / kvh;
-        let scale = 1.0 / (hd as f64).sqrt();
         let mask = if t > 1 {
             Some(causal_mask(t, start, x.device())?)
         } else {
             None
         };
+        self.run(x, &cos, &sin, mask.as_ref(), cache, mode)
+    }
+
+    /// Runs `x` (`[1, t, hidden]`, no cache) with explicit RoPE positions (`t` of them) and an
+    /// additive attention mask `[t, t]` (0 or -inf): several prompts that share a prefix packed
+    /// into one sequence, each attending only to its own tokens, at the positions it would have
+    /// alone. Returns the final-norm hidden states.
+    pub fn forward_packed(
+        &self,
+        x: &Tensor,
+        positions: &[u32],
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let max = self.cos.dim(0)?;
+        if positions.len() != t {
+            candle_core::bail!("{} positions for {t} tokens", positions.len());
+        }
+        if let Some(&p) = positions.iter().find(|&&p| p as usize >= max) {
+            candle_core::bail!("position {p} exceeds the {max} positions of this model");
+        }
+        let idx = Tensor::new(positions, x.device())?;
+        let cos = self.cos.index_select(&idx, 0)?;
+        let sin = self.sin.index_select(&idx, 0)?;
+        self.run(x, &cos, &sin, Some(mask), None, mode)
+    }
+
+    fn run(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: Option<&Tensor>,
+        mut cache: Option<&mut KvCache>,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let heads = self.cfg.num_attention_heads;
+        let kvh = self.cfg.num_key_value_heads;
+        let hd = self.cfg.hidden_size / heads;
+        let rep = heads / kvh;
+        let scale = 1.0 / (hd as f64).sqrt();
         let mut x = x.clone();
         for (li, l) in self.layers.iter().enumerate() {
             let h = l.ln1.forward(&x, mode)?;
@@ -132,12 +165,12 @@ impl Decoder {
                     .contiguous()?;
             let (q, k) = match mode {
                 Mode::Train => (
-                    candle_nn::rotary_emb::rope_slow(&q, &cos, &sin)?,
-                    candle_nn::rotary_emb::rope_slow(&k, &cos, &sin)?,
+                    candle_nn::rotary_emb::rope_slow(&q, cos, sin)?,
+                    candle_nn::rotary_emb::rope_slow(&k, cos, sin)?,
                 ),
                 Mode::Infer => (
-                    candle_nn::rotary_emb::rope(&q, &cos, &sin)?,
-                    candle_nn::rotary_emb::rope(&k, &cos, &sin)?,
+                    candle_nn::rotary_emb::rope(&q, cos, sin)?,
+                    candle_nn::rotary_emb::rope(&k, cos, sin)?,
                 ),
             };
             let (k, v) = match cache.as_deref_mut() {
@@ -149,7 +182,7 @@ impl Decoder {
             // KV head into the row dimension.
             let qg = q.reshape((1, kvh, rep * t, hd))?;
             let scores = (qg.matmul(&k.t()?)? * scale)?;
-            let scores = match &mask {
+            let scores = match mask {
                 Some(m) => scores
                     .reshape((1, kvh, rep, t, total))?
                     .broadcast_add(m)?

@@ -68,12 +68,21 @@ impl Linear {
                 } else {
                     x.to_dtype(w.dtype())?
                 };
-                let wt = match xw.dims() {
-                    [b1, b2, _, _] => w.broadcast_left((*b1, *b2))?.t()?,
-                    [b, _, _] => w.broadcast_left(*b)?.t()?,
-                    _ => w.t()?,
+                // Rows of any leading shape as one 2-D matmul: one gemm, and in training a
+                // weight gradient from one matmul instead of a per-batch product summed over
+                // a broadcast (candle's strided sum was a fifth of a training step).
+                let y = match xw.dims() {
+                    [_, _] => xw.matmul(&w.t()?)?,
+                    dims => {
+                        let (lead, inp) = dims.split_at(dims.len() - 1);
+                        let rows: usize = lead.iter().product();
+                        let mut shape = lead.to_vec();
+                        shape.push(w.dim(0)?);
+                        xw.reshape((rows, inp[0]))?
+                            .matmul(&w.t()?)?
+                            .reshape(shape)?
+                    }
                 };
-                let y = xw.matmul(&wt)?;
                 if y.dtype() == DType::F32 {
                     y
                 } else {

@@ -91,6 +91,20 @@ impl Vlm {
         self.llm.forward(&x, cache, mode)
     }
 
+    /// Decoder pass over several prompts packed into one sequence (no cache): explicit RoPE
+    /// positions, one per token, and an additive mask `[t, t]` (see
+    /// [`Decoder::forward_packed`]).
+    pub fn forward_packed(
+        &self,
+        pieces: &[Piece],
+        positions: &[u32],
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let x = self.embed(pieces)?;
+        self.llm.forward_packed(&x, positions, mask, mode)
+    }
+
     /// The completed fraction in [0, 1] that the scalar head reads from hidden states
     /// `[..., hidden]` (`[..., 1]`); an error when this module has no head.
     pub fn progress_fraction(&self, hidden: &Tensor) -> Result<Tensor> {
