@@ -10,7 +10,7 @@ use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{Device, Module, Tensor};
 use pthink_runtime::baseline::{baseline_config, Baseline, ANSWER_WORDS};
 use pthink_runtime::weights::{self, io, random_module_bytes, Loader};
-use pthink_runtime::{preset, Agent, Precision, Tokenizer, Vlm};
+use pthink_runtime::{preset, Agent, ModelConfig, Precision, Tokenizer, Vlm};
 use pthink_sim::{Camera, Dataset, DatasetConfig, Env, Split};
 use serde::Serialize;
 use std::sync::Arc;
@@ -129,13 +129,11 @@ fn texts() -> Result<Vec<String>> {
     Ok(t)
 }
 
-fn agent(tok: &Tokenizer, name: &str, precision: Precision, seed: u64) -> Result<Agent> {
-    let mut cfg = preset(name, tok.vocab_size())?;
-    // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
-    cfg.max_progress_tokens = 24;
+/// A preset with seeded random weights.
+fn agent(tok: &Tokenizer, cfg: &ModelConfig, precision: Precision, seed: u64) -> Result<Agent> {
     let prm = random_module_bytes(&cfg.prm, seed, precision)?;
     let pg = random_module_bytes(&cfg.pgvla, seed + 1, precision)?;
-    let c = serde_json::to_vec(&cfg)?;
+    let c = serde_json::to_vec(cfg)?;
     Ok(Agent::from_bytes(
         ("config.json", &c),
         ("tokenizer.json", tok.to_json().as_bytes()),
@@ -287,23 +285,26 @@ pub fn run(
     }
     progress("building models");
     let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
-    // Only its shapes are needed here; each row below builds its own (at nvila-2b an agent
-    // holds 4 GB, so none is kept alive beside another).
-    let (size, cfg) = {
-        let base = agent(&tok, preset_name, precision, 1)?;
-        (base.image_size(), base.config.clone())
-    };
+    let mut cfg = preset(preset_name, tok.vocab_size())?;
+    // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
+    cfg.max_progress_tokens = 24;
+    // The baseline first, its file bytes and store dropped once loaded, so that at nvila-2b
+    // (an 8B decoder) the peak stays well under two copies of everything.
     let bcfg = baseline_config(&cfg.prm, preset_name);
-    let bstore = {
+    let bvlm = {
         let bbytes = random_module_bytes(&bcfg, 9, precision)?;
-        io::deserialize("baseline", &bbytes, precision == Precision::Int8)?
+        let bstore = io::deserialize("baseline", &bbytes, precision == Precision::Int8)?;
+        drop(bbytes);
+        Vlm::load(
+            &bcfg,
+            &Loader::new(&bstore),
+            8 * (bcfg.tokens_per_frame() + 1) + 512,
+        )?
     };
-    let bvlm = Vlm::load(
-        &bcfg,
-        &Loader::new(&bstore),
-        8 * (bcfg.tokens_per_frame() + 1) + 512,
-    )?;
     let baseline = Baseline::new(bvlm, tok.clone(), bcfg.clone())?;
+    // One set of our weights; each row below runs a clone (shared weights) with its options.
+    let base = agent(&tok, &cfg, precision, 1)?;
+    let size = base.image_size();
     progress("rendering the expert trajectories");
     let reps = replays(episodes, size as u32, max_actions).context("replays")?;
 
@@ -347,7 +348,7 @@ pub fn run(
     ];
     for (name, cache, spec, e, hist) in variants {
         progress(name);
-        let mut a = agent(&tok, preset_name, precision, 1)?;
+        let mut a = base.clone();
         a.options.cache = cache;
         a.options.speculative = spec;
         a.options.executed = e;

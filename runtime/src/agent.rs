@@ -76,8 +76,8 @@ pub struct StepOutput {
     pub timings: Timings,
 }
 
-/// Both modules and their tokenizer.
-#[derive(Debug)]
+/// Both modules and their tokenizer. Cloning is cheap: the weights are shared.
+#[derive(Clone, Debug)]
 pub struct Agent {
     pub config: ModelConfig,
     pub tokenizer: Tokenizer,
