@@ -262,10 +262,13 @@ fn pgpp_with(
         (Vec::new(), sorted)
     };
     if packed.len() > 1 {
-        let parts: Vec<(usize, (Vec<u32>, Vec<u32>))> =
-            packed.iter().map(|&t| (t, suffix_of(t))).collect();
-        let suffixes: Vec<(usize, Vec<u32>)> =
-            parts.iter().map(|(t, (s, _))| (*t, s.clone())).collect();
+        let mut suffixes = Vec::with_capacity(packed.len());
+        let mut targets = Vec::with_capacity(packed.len());
+        for &t in &packed {
+            let (s, a) = suffix_of(t);
+            suffixes.push((t, s));
+            targets.push(a);
+        }
         let (h, ends) = prompt::forward_packed(pg, &bank, &pre, sp.image, &suffixes, Mode::Train)?;
         // The K rows of every suffix in one logits pass.
         let idx: Vec<u32> = ends
@@ -276,8 +279,8 @@ fn pgpp_with(
             .squeeze(0)?
             .index_select(&Tensor::new(idx.as_slice(), h.device())?, 0)?;
         let lsm = losses::log_softmax(&pg.logits(&rows)?)?;
-        for (i, (t, (_, targets))) in parts.iter().enumerate() {
-            score(*t, lsm.narrow(0, i * k, k)?, targets)?;
+        for (i, ((t, _), a)) in suffixes.iter().zip(&targets).enumerate() {
+            score(*t, lsm.narrow(0, i * k, k)?, a)?;
         }
     }
     let rest = if packed.len() > 1 {
