@@ -179,11 +179,34 @@ pub fn evaluate(
     })
 }
 
+/// The expert's trajectory of `ep` at the agent's decision points, with the agent's own
+/// progress (and chunk, unused) computed at each one along the expert's path.
+fn expert_with_progress(
+    runner: &mut Runner,
+    ep: &Episode,
+    agent: &Arc<Agent>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<data::Trajectory> {
+    let k = agent.config.chunk;
+    data::rollout(
+        runner,
+        ep,
+        &agent.tokenizer,
+        k,
+        k,
+        200,
+        Driver::Mixed {
+            agent,
+            beta: 1.0,
+            rng,
+        },
+    )
+}
+
 /// The PRM's alignment on the expert trajectories of `n` episodes of `split`.
 pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment> {
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
-    let k = agent.config.chunk;
     let mut a = Alignment::default();
     let (mut err, mut inside, mut prefix, mut kh, mut kt) = (0.0, 0usize, 0usize, 0.0, 0.0);
     let mut pairs = Vec::new();
@@ -197,19 +220,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             a.skipped += 1;
             continue;
         }
-        let traj = data::rollout(
-            &mut runner,
-            ep,
-            &agent.tokenizer,
-            k,
-            k,
-            200,
-            Driver::Mixed {
-                agent,
-                beta: 1.0,
-                rng: &mut rng,
-            },
-        )?;
+        let traj = expert_with_progress(&mut runner, ep, agent, &mut rng)?;
         let l = ids.len();
         let mut curve = Vec::new();
         for (t, p) in traj.progress.iter().enumerate() {
@@ -360,19 +371,7 @@ pub fn policy_probe(
     };
     let (mut nll, mut nll_black, mut acc, mut acc_black, mut acc_major) = (0.0, 0.0, 0.0, 0.0, 0);
     for ep in ds.episodes.iter().take(n) {
-        let traj = data::rollout(
-            &mut runner,
-            ep,
-            &agent.tokenizer,
-            k,
-            k,
-            200,
-            Driver::Mixed {
-                agent,
-                beta: 1.0,
-                rng: &mut rng,
-            },
-        )?;
+        let traj = expert_with_progress(&mut runner, ep, agent, &mut rng)?;
         if traj.is_empty() {
             continue;
         }
