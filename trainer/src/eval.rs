@@ -266,28 +266,19 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     Ok(a)
 }
 
-/// The expert's chunks at the decision points of `n` train episodes (labels only, nothing
-/// rendered), with each decision point's index.
-fn expert_chunks(n: usize, k: usize) -> Result<Vec<(usize, Vec<usize>)>> {
+/// The expert's chunks at the decision points of `n` train episodes, with each decision
+/// point's index (the trainer's own expert rollouts, at a 16-pixel camera: frames unused).
+fn expert_chunks(
+    n: usize,
+    tok: &pthink_runtime::Tokenizer,
+    k: usize,
+) -> Result<Vec<(usize, Vec<usize>)>> {
     let ds = dataset(Split::Train, n)?;
     let mut runner = Runner::new(&ds, data::camera(16));
     let mut out = Vec::new();
     for ep in ds.episodes.iter().take(n) {
-        let mut env = runner.env(ep)?;
-        let mut t = 0;
-        while !env.done() && t < 200 {
-            let labels = data::expert_labels(&env, k);
-            for &i in &labels {
-                let Some(a) = pthink_sim::Action::from_index(i) else {
-                    break;
-                };
-                if env.step(a) {
-                    break;
-                }
-            }
-            out.push((t, labels));
-            t += 1;
-        }
+        let traj = data::rollout(&mut runner, ep, tok, k, k, 200, Driver::Expert)?;
+        out.extend(traj.labels.into_iter().enumerate());
     }
     Ok(out)
 }
@@ -346,7 +337,7 @@ pub fn policy_probe(
     prior_episodes: usize,
 ) -> Result<PolicyProbe> {
     let k = agent.config.chunk;
-    let train = expert_chunks(prior_episodes, k)?;
+    let train = expert_chunks(prior_episodes, &agent.tokenizer, k)?;
     let prior = ChunkPrior::fit(&train, false, k);
     let step_prior = ChunkPrior::fit(&train, true, k);
     let mut first_counts = [0usize; 10];

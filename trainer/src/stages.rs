@@ -254,14 +254,18 @@ fn pgpp_with(
     let mut sorted = steps.to_vec();
     sorted.sort_unstable();
     sorted.dedup();
-    let (packed, single): (Vec<usize>, Vec<usize>) = if pack {
+    let (mut packed, mut single): (Vec<usize>, Vec<usize>) = if pack {
         sorted
             .iter()
             .partition(|&&t| prompt::packable(ctx.model, t))
     } else {
         (Vec::new(), sorted)
     };
-    if packed.len() > 1 {
+    if packed.len() < 2 {
+        // One point gains nothing from packing.
+        single.append(&mut packed);
+    }
+    if !packed.is_empty() {
         let mut suffixes = Vec::with_capacity(packed.len());
         let mut targets = Vec::with_capacity(packed.len());
         for &t in &packed {
@@ -283,14 +287,7 @@ fn pgpp_with(
             score(*t, lsm.narrow(0, i * k, k)?, a)?;
         }
     }
-    let rest = if packed.len() > 1 {
-        single
-    } else {
-        let mut r = single;
-        r.extend(packed);
-        r
-    };
-    for t in rest {
+    for t in single {
         let (suffix, targets) = suffix_of(t);
         let hist = prompt::history(ctx.model, t);
         let h = prompt::forward(pg, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
