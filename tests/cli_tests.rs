@@ -9,6 +9,14 @@ fn pthink(args: &[&str]) -> std::process::Output {
         .expect("run pthink")
 }
 
+/// Runs a command that must fail; returns its stderr.
+fn pthink_err(args: &[&str]) -> String {
+    let out = pthink(args);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "pthink {args:?} succeeded: {err}");
+    err
+}
+
 fn json(out: &std::process::Output) -> serde_json::Value {
     assert!(
         out.status.success(),
@@ -137,14 +145,12 @@ fn render_writes_the_strip_and_the_map() {
 
 #[test]
 fn bad_arguments_give_clear_errors() {
-    let out = pthink(&["eval", "--agent", "expert", "--split", "val_unknown"]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = pthink_err(&["eval", "--agent", "expert", "--split", "val_unknown"]);
     assert!(
         err.contains("val_unknown") && err.contains("val_unseen"),
         "{err}"
     );
-    let out = pthink(&[
+    let err = pthink_err(&[
         "sim",
         "render",
         "--split",
@@ -154,10 +160,8 @@ fn bad_arguments_give_clear_errors() {
         "--out",
         "/tmp/pthink-none",
     ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("99999"), "{err}");
-    let out = pthink(&[
+    let err = pthink_err(&[
         "eval",
         "--agent",
         "expert",
@@ -166,9 +170,8 @@ fn bad_arguments_give_clear_errors() {
         "--data",
         "/nonexistent/dir",
     ]);
-    let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("/nonexistent/dir/train/train.json.gz"),
+        err.contains("/nonexistent/dir/train/train.json.gz"),
         "{err}"
     );
 }
@@ -236,7 +239,7 @@ fn bench_episodes_cut_to_the_first_actions() {
     let b = &v["baseline"];
     let projected = b["ms_per_call"].as_f64().unwrap() * whole / 1e3;
     assert!((b["projected_s_per_episode"].as_f64().unwrap() - projected).abs() < 1e-9);
-    let out = pthink(&[
+    let e = pthink_err(&[
         "bench",
         "episodes",
         "--preset",
@@ -244,11 +247,7 @@ fn bench_episodes_cut_to_the_first_actions() {
         "--max-actions",
         "0",
     ]);
-    let e = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && e.contains("--max-actions 0"),
-        "{e}"
-    );
+    assert!(e.contains("--max-actions 0"), "{e}");
 }
 
 #[test]
@@ -285,9 +284,8 @@ fn train_export_demo_on_the_tiny_preset() {
     }
     // A second train into the same directory without --resume is refused; --resume finishes
     // at once (nothing left to do).
-    let again = pthink(&["train", "--preset", "tiny", "--out", run_s]);
-    assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    let again = pthink_err(&["train", "--preset", "tiny", "--out", run_s]);
+    assert!(again.contains("--resume"), "{again}");
     assert!(pthink(&["train", "--resume", "--out", run_s])
         .status
         .success());

@@ -45,6 +45,16 @@ fn setup() -> Setup {
     }
 }
 
+impl Setup {
+    fn ctx(&self) -> Ctx<'_> {
+        Ctx {
+            model: &self.model,
+            tok: &self.tok,
+            cfg: &self.cfg,
+        }
+    }
+}
+
 fn modules(s: &Setup) -> (TrainModule, TrainModule) {
     let max = s.model.max_sequence(&s.model.prm) + 64;
     (
@@ -81,11 +91,7 @@ fn assert_all_grads(name: &str, m: &TrainModule, g: &candle_core::backprop::Grad
 fn every_trainable_variable_receives_a_gradient() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx {
-        model: &s.model,
-        tok: &s.tok,
-        cfg: &s.cfg,
-    };
+    let ctx = s.ctx();
     let mut t = s.trajs[0].clone();
     let steps: Vec<usize> = (0..t.len().min(3)).collect();
     let (loss, _) = stages::sapp(&prm.vlm, &t, &steps, &ctx, true).unwrap();
@@ -127,11 +133,7 @@ fn descend(m: &[&TrainModule], steps: usize, mut f: impl FnMut() -> Tensor) -> (
 fn each_stage_lowers_its_loss_on_a_fixed_batch() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx {
-        model: &s.model,
-        tok: &s.tok,
-        cfg: &s.cfg,
-    };
+    let ctx = s.ctx();
     let mut t = s.trajs[1].clone();
     let steps: Vec<usize> = (0..t.len().min(3)).collect();
     let (a, b) = descend(&[&prm], 8, || {
@@ -178,11 +180,7 @@ fn each_stage_lowers_its_loss_on_a_fixed_batch() {
 fn training_prompts_equal_the_runtime_agents() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx {
-        model: &s.model,
-        tok: &s.tok,
-        cfg: &s.cfg,
-    };
+    let ctx = s.ctx();
     let agent = module::agent(&s.model, &s.tok, &prm, &pg).unwrap();
     let mut t = s.trajs[2].clone();
     let steps: Vec<usize> = (0..t.len()).collect();
@@ -357,11 +355,7 @@ fn policy_probe_scores_every_expert_decision_point() {
 fn packed_pgpp_equals_one_pass_per_decision_point() {
     let s = setup();
     let (prm, pg) = modules(&s);
-    let ctx = Ctx {
-        model: &s.model,
-        tok: &s.tok,
-        cfg: &s.cfg,
-    };
+    let ctx = s.ctx();
     let frozen = prm.snapshot().unwrap();
     let mut packed_points = 0;
     for traj in &s.trajs {
