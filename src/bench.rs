@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{Device, Module, Tensor};
 use pthink_runtime::baseline::{baseline_config, Baseline, ANSWER_WORDS};
-use pthink_runtime::weights::{self, io, random_module_bytes, Loader};
+use pthink_runtime::weights::{self, random_store, Loader};
 use pthink_runtime::{preset, Agent, ModelConfig, Precision, Tokenizer, Vlm};
 use pthink_sim::{Camera, Dataset, DatasetConfig, Env, Split};
 use serde::Serialize;
@@ -64,6 +64,23 @@ pub struct Report {
     /// Our agent with one optimisation turned off at a time.
     pub ablations: Vec<Row>,
     pub floor: Floor,
+    /// Peak resident memory (MB) of building and running every agent, before the floor is
+    /// measured; where the OS reports it (Linux).
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// A field of `/proc/self/status` in MB (`VmRSS`: resident now, `VmHWM`: peak); `None` where
+/// there is no procfs.
+pub fn memory_mb(field: &str) -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
+    let kb: f64 = line[field.len()..]
+        .trim_start_matches(':')
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
 }
 
 fn cpu_name() -> String {
@@ -131,14 +148,13 @@ fn texts() -> Result<Vec<String>> {
 
 /// A preset with seeded random weights.
 fn agent(tok: &Tokenizer, cfg: &ModelConfig, precision: Precision, seed: u64) -> Result<Agent> {
-    let prm = random_module_bytes(&cfg.prm, seed, precision)?;
-    let pg = random_module_bytes(&cfg.pgvla, seed + 1, precision)?;
-    let c = serde_json::to_vec(cfg)?;
-    Ok(Agent::from_bytes(
-        ("config.json", &c),
-        ("tokenizer.json", tok.to_json().as_bytes()),
-        ("prm", &prm),
-        ("pgvla", &pg),
+    let prm = random_store(&cfg.prm, seed, precision)?;
+    let pg = random_store(&cfg.pgvla, seed + 1, precision)?;
+    Ok(Agent::from_stores(
+        cfg.clone(),
+        tok.clone(),
+        &prm,
+        &pg,
         precision,
     )?)
 }
@@ -288,19 +304,14 @@ pub fn run(
     let mut cfg = preset(preset_name, tok.vocab_size())?;
     // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
     cfg.max_progress_tokens = 24;
-    // The baseline first, its file bytes and store dropped once loaded, so that at nvila-2b
-    // (an 8B decoder) the peak stays well under two copies of everything.
+    // Random weights go straight into the models (no file bytes in between), so that at
+    // nvila-2b (an 8B decoder) every weight exists once.
     let bcfg = baseline_config(&cfg.prm, preset_name);
-    let bvlm = {
-        let bbytes = random_module_bytes(&bcfg, 9, precision)?;
-        let bstore = io::deserialize("baseline", &bbytes, precision == Precision::Int8)?;
-        drop(bbytes);
-        Vlm::load(
-            &bcfg,
-            &Loader::new(&bstore),
-            8 * (bcfg.tokens_per_frame() + 1) + 512,
-        )?
-    };
+    let bvlm = Vlm::load(
+        &bcfg,
+        &Loader::new(&random_store(&bcfg, 9, precision)?),
+        8 * (bcfg.tokens_per_frame() + 1) + 512,
+    )?;
     let baseline = Baseline::new(bvlm, tok.clone(), bcfg.clone())?;
     // One set of our weights; each row below runs a clone (shared weights) with its options.
     let base = agent(&tok, &cfg, precision, 1)?;
@@ -357,6 +368,8 @@ pub fn run(
     }
     progress("navila-style baseline");
     let brow = run_baseline(&baseline, &reps)?;
+    // Before the floor's large buffers.
+    let peak_rss_mb = memory_mb("VmHWM");
     progress("measuring the machine's floor");
     let (bw, f32_peak, q_peak) = measure_machine()?;
     let peak = if precision == Precision::Int8 {
@@ -413,5 +426,6 @@ pub fn run(
         ours,
         baseline: brow,
         ablations: rows[1..].to_vec(),
+        peak_rss_mb,
     })
 }

@@ -1318,8 +1318,17 @@ fn bench_episodes(
     json: bool,
 ) -> Result<()> {
     let bar = spinner("bench");
+    let t0 = std::time::Instant::now();
     let r = pthink::bench::run(preset, precision, episodes, max_actions, |m| {
-        bar.set_message(m.to_string())
+        if bar.is_hidden() {
+            // Not a terminal (a log file): one line a phase, with the time and memory so far.
+            let rss = pthink::bench::memory_mb("VmRSS")
+                .map(|mb| format!(", {:.0} MB resident", mb))
+                .unwrap_or_default();
+            eprintln!("bench [{:.0} s{rss}] {m}", t0.elapsed().as_secs_f64());
+        } else {
+            bar.set_message(m.to_string())
+        }
     })?;
     bar.finish_and_clear();
     if json {
@@ -1371,5 +1380,8 @@ fn bench_episodes(
         "fastest possible decision: ours {:.2} ms (achieved {:.1}x of it), baseline {:.2} ms (achieved {:.1}x)",
         f.ours_ms_per_decision, f.ours_achieved_over_floor, f.baseline_ms_per_decision, f.baseline_achieved_over_floor
     );
+    if let Some(mb) = r.peak_rss_mb {
+        println!("peak resident memory: {mb:.0} MB (every model of the run built and run)");
+    }
     Ok(())
 }

@@ -207,6 +207,10 @@ fn bench_episodes_smoke() {
         "{o}"
     );
     assert_eq!(o["calls_per_episode"], o["whole_calls_per_episode"], "{o}");
+    // Linux reports the peak resident memory (the process holds at least its models).
+    if cfg!(target_os = "linux") {
+        assert!(v["peak_rss_mb"].as_f64().is_some_and(|mb| mb > 1.0), "{v}");
+    }
 }
 
 #[test]

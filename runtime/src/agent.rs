@@ -10,7 +10,7 @@ use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
 use crate::tokenizer::{Tokenizer, ACTION_NAMES};
-use crate::weights::{io, Loader, Precision};
+use crate::weights::{io, Loader, Precision, Store};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -138,14 +138,22 @@ impl Agent {
         let upcast = precision == Precision::Int8;
         let prm_store = io::deserialize(prm.0, prm.1, upcast)?;
         let pg_store = io::deserialize(pgvla.0, pgvla.1, upcast)?;
-        let prm = Vlm::load(
-            &cfg.prm,
-            &Loader::new(&prm_store),
-            cfg.max_sequence(&cfg.prm),
-        )?;
+        Agent::from_stores(cfg, tok, &prm_store, &pg_store, precision)
+    }
+
+    /// Builds an agent from weight stores already in memory (a benchmark's random weights).
+    pub fn from_stores(
+        cfg: ModelConfig,
+        tok: Tokenizer,
+        prm: &Store,
+        pgvla: &Store,
+        precision: Precision,
+    ) -> Result<Agent> {
+        cfg.validate()?;
+        let prm = Vlm::load(&cfg.prm, &Loader::new(prm), cfg.max_sequence(&cfg.prm))?;
         let pgvla = Vlm::load(
             &cfg.pgvla,
-            &Loader::new(&pg_store),
+            &Loader::new(pgvla),
             cfg.max_sequence(&cfg.pgvla),
         )?;
         Agent::new(cfg, tok, prm, pgvla, precision)

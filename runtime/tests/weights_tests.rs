@@ -2,7 +2,7 @@ mod common;
 
 use pthink_runtime::config::VlmConfig;
 use pthink_runtime::weights::{
-    io, module_bytes, nvila, random_module_bytes, specs, Loader, Store, Stored,
+    io, module_bytes, nvila, random_module_bytes, random_store, specs, Loader, Store, Stored,
 };
 use pthink_runtime::{Precision, RuntimeError, Vlm};
 use std::collections::BTreeMap;
@@ -74,6 +74,38 @@ fn widths_not_divisible_by_32_stay_f16_in_int8_files() {
     assert_eq!(st.tensor(fc1).unwrap().dtype(), safetensors::Dtype::I8);
     let store = io::deserialize("x", &bytes, true).unwrap();
     Vlm::load(&cfg.prm, &Loader::new(&store), 256).unwrap();
+}
+
+#[test]
+fn random_stores_equal_their_files_at_every_precision() {
+    // The benchmarks build random weights in memory; they must be the model the file gives.
+    let (_, cfg) = tiny();
+    for p in Precision::ALL {
+        let bytes = random_module_bytes(&cfg.prm, 5, p).unwrap();
+        let file = io::deserialize("x", &bytes, p == Precision::Int8).unwrap();
+        let direct = random_store(&cfg.prm, 5, p).unwrap();
+        let kinds = |s: &Store| -> Vec<(String, String)> {
+            match s {
+                Store::File { tensors, .. } => tensors
+                    .iter()
+                    .map(|(n, t)| {
+                        let k = match t {
+                            Stored::Dense(t) => format!("{:?}", t.dtype()),
+                            Stored::Q8(q) => format!("{:?}", q.dtype()),
+                        };
+                        (n.clone(), k)
+                    })
+                    .collect(),
+                Store::Vars(_) => panic!("a file store expected"),
+            }
+        };
+        assert_eq!(kinds(&file), kinds(&direct), "{p:?}");
+        assert_eq!(tensors(&file), tensors(&direct), "{p:?}");
+    }
+    // A different seed gives different weights.
+    let other = random_store(&cfg.prm, 6, Precision::F32).unwrap();
+    let same = random_store(&cfg.prm, 5, Precision::F32).unwrap();
+    assert_ne!(tensors(&other), tensors(&same));
 }
 
 #[test]

@@ -112,6 +112,37 @@ pub fn serialize(tensors: &[(String, Encoded)], precision: Precision) -> Result<
     safetensors::serialize(views, Some(meta)).map_err(bad)
 }
 
+/// A Q8_0 tensor from its int8 values and little-endian f16 block scales (the file layout).
+fn q8_stored(qs: &[u8], scales: &[u8], shape: &[usize]) -> Result<Stored> {
+    let blocks = shape[0] * shape[1] / 32;
+    let mut packed = Vec::with_capacity(blocks * Q8_BLOCK_BYTES);
+    for b in 0..blocks {
+        packed.extend_from_slice(&scales[2 * b..2 * b + 2]);
+        packed.extend_from_slice(&qs[32 * b..32 * b + 32]);
+    }
+    let q = qtensor_from_ggml(GgmlDType::Q8_0, &packed, shape.to_vec(), &Device::Cpu)?;
+    Ok(Stored::Q8(Arc::new(q)))
+}
+
+/// A dense tensor from little-endian bytes; bf16 becomes f32 (bf16 arithmetic is slow on CPUs).
+fn dense_stored(bytes: &[u8], dtype: DType, shape: &[usize]) -> Result<Stored> {
+    let t = Tensor::from_raw_buffer(bytes, dtype, shape, &Device::Cpu)?;
+    Ok(Stored::Dense(if dtype == DType::BF16 {
+        t.to_dtype(DType::F32)?
+    } else {
+        t
+    }))
+}
+
+/// What `deserialize` makes of an encoded tensor, without the bytes of a whole file in between.
+pub fn stored(enc: &Encoded) -> Result<Stored> {
+    match enc {
+        Encoded::F32(shape, b) => dense_stored(b, DType::F32, shape),
+        Encoded::F16(shape, b) => dense_stored(b, DType::F16, shape),
+        Encoded::Q8 { shape, qs, scales } => q8_stored(qs, scales, shape),
+    }
+}
+
 /// Parses safetensors bytes into a store; `file` names the source in errors.
 pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| RuntimeError::File {
@@ -154,15 +185,10 @@ pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
                     ),
                 ));
             }
-            let (qs, sc) = (view.data(), scale.data());
-            let blocks = shape[0] * shape[1] / 32;
-            let mut packed = Vec::with_capacity(blocks * Q8_BLOCK_BYTES);
-            for b in 0..blocks {
-                packed.extend_from_slice(&sc[2 * b..2 * b + 2]);
-                packed.extend_from_slice(&qs[32 * b..32 * b + 32]);
-            }
-            let q = qtensor_from_ggml(GgmlDType::Q8_0, &packed, shape.clone(), &Device::Cpu)?;
-            tensors.insert(base.to_string(), Stored::Q8(Arc::new(q)));
+            tensors.insert(
+                base.to_string(),
+                q8_stored(view.data(), scale.data(), &shape)?,
+            );
             continue;
         }
         let dtype = match view.dtype() {
@@ -176,14 +202,7 @@ pub fn deserialize(file: &str, bytes: &[u8], upcast: bool) -> Result<Store> {
                 ))
             }
         };
-        let t = Tensor::from_raw_buffer(view.data(), dtype, &shape, &Device::Cpu)?;
-        // bf16 arithmetic is slow on CPUs: keep f32.
-        let t = if dtype == DType::BF16 {
-            t.to_dtype(DType::F32)?
-        } else {
-            t
-        };
-        tensors.insert(name.clone(), Stored::Dense(t));
+        tensors.insert(name.clone(), dense_stored(view.data(), dtype, &shape)?);
     }
     Ok(Store::File {
         file: file.to_string(),

@@ -465,6 +465,21 @@ pub fn random_module_bytes(cfg: &VlmConfig, seed: u64, precision: Precision) -> 
     io::serialize(&enc, precision)
 }
 
+/// The store `io::deserialize(random_module_bytes(..))` gives, built tensor by tensor: an 8B
+/// model's weights exist once, not three times (encoded, file bytes, store).
+pub fn random_store(cfg: &VlmConfig, seed: u64, precision: Precision) -> Result<Store> {
+    let mut tensors = BTreeMap::new();
+    for s in specs(cfg) {
+        let enc = io::encode(&s, &random_tensor(&s, seed)?, precision)?;
+        tensors.insert(s.name.clone(), io::stored(&enc)?);
+    }
+    Ok(Store::File {
+        file: format!("random {} weights (seed {seed})", precision.name()),
+        tensors,
+        upcast: precision == Precision::Int8,
+    })
+}
+
 /// Safetensors bytes of a module's tensors (from a store: trained variables or a loaded file)
 /// at `precision`.
 pub fn module_bytes(cfg: &VlmConfig, store: &Store, precision: Precision) -> Result<Vec<u8>> {
