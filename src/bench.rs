@@ -299,21 +299,16 @@ pub fn run(
     if max_actions == Some(0) {
         anyhow::bail!("--max-actions 0 replays nothing (leave it out for whole episodes)");
     }
-    progress("building models");
+    progress("building our models");
     let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
     let mut cfg = preset(preset_name, tok.vocab_size())?;
     // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
     cfg.max_progress_tokens = 24;
-    // Random weights go straight into the models (no file bytes in between), so that at
-    // nvila-2b (an 8B decoder) every weight exists once.
-    let bcfg = baseline_config(&cfg.prm, preset_name);
-    let bvlm = Vlm::load(
-        &bcfg,
-        &Loader::new(&random_store(&bcfg, 9, precision)?),
-        8 * (bcfg.tokens_per_frame() + 1) + 512,
-    )?;
-    let baseline = Baseline::new(bvlm, tok.clone(), bcfg.clone())?;
     // One set of our weights; each row below runs a clone (shared weights) with its options.
+    // Ours and the baseline are never in memory together: on x86 with AVX-512 VNNI, candle
+    // keeps a repacked copy of every int8 weight it has multiplied with (k a multiple of
+    // 256), so after their first calls nvila-2b's models hold their int8 weights twice, and
+    // the 8B baseline alone then needs about 18 GB.
     let base = agent(&tok, &cfg, precision, 1)?;
     let size = base.image_size();
     progress("rendering the expert trajectories");
@@ -366,8 +361,24 @@ pub fn run(
         a.config.history = hist;
         rows.push(run_ours(&Arc::new(a), &reps, name)?);
     }
+    drop(base);
+    progress("building the navila-style baseline");
+    // Random weights go straight into the model (no file bytes in between), so that at
+    // nvila-2b (an 8B decoder) every weight exists once before candle's repacking.
+    let bcfg = baseline_config(&cfg.prm, preset_name);
+    let baseline = Baseline::new(
+        Vlm::load(
+            &bcfg,
+            &Loader::new(&random_store(&bcfg, 9, precision)?),
+            8 * (bcfg.tokens_per_frame() + 1) + 512,
+        )?,
+        tok.clone(),
+        bcfg.clone(),
+    )?;
     progress("navila-style baseline");
     let brow = run_baseline(&baseline, &reps)?;
+    let answer_tokens = baseline.answer_tokens;
+    drop(baseline);
     // Before the floor's large buffers.
     let peak_rss_mb = memory_mb("VmHWM");
     progress("measuring the machine's floor");
@@ -395,7 +406,7 @@ pub fn run(
     let btok = 40 + 8 * (bcfg.tokens_per_frame() + 1);
     let bpatches = 8 * (bcfg.vision.image_size / bcfg.vision.patch_size).pow(2);
     let mut b_passes = vec![pass_cost(&bcfg, precision, btok, btok, bpatches)];
-    for _ in 0..baseline.answer_tokens {
+    for _ in 0..answer_tokens {
         b_passes.push(pass_cost(&bcfg, precision, 1, btok, 0));
     }
     let ours_floor = floor_ms(&ours_passes, peak, bw);

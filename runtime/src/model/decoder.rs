@@ -181,13 +181,17 @@ impl Decoder {
             // Grouped-query attention without copying K/V: fold the query heads that share a
             // KV head into the row dimension.
             let qg = q.reshape((1, kvh, rep * t, hd))?;
-            let scores = (qg.matmul(&k.t()?)? * scale)?;
-            let scores = match mask {
-                Some(m) => scores
-                    .reshape((1, kvh, rep, t, total))?
-                    .broadcast_add(m)?
-                    .reshape((1, kvh, rep * t, total))?,
-                None => scores,
+            // One binding, so that the unmasked scores are freed as soon as the masked ones
+            // exist (at a 2,000-token prefill each is [heads, t, t] f32: 0.5 GB for an 8B).
+            let scores = {
+                let s = (qg.matmul(&k.t()?)? * scale)?;
+                match mask {
+                    Some(m) => s
+                        .reshape((1, kvh, rep, t, total))?
+                        .broadcast_add(m)?
+                        .reshape((1, kvh, rep * t, total))?,
+                    None => s,
+                }
             };
             let att = softmax(&scores, mode)?;
             let o = att
