@@ -308,7 +308,7 @@ pub fn run(
     // Ours and the baseline are never in memory together: on x86 with AVX-512 VNNI, candle
     // keeps a repacked copy of every int8 weight it has multiplied with (k a multiple of
     // 256), so after their first calls nvila-2b's models hold their int8 weights twice, and
-    // the 8B baseline alone then needs about 18 GB.
+    // the 8B baseline alone then needs about 17 GB.
     let base = agent(&tok, &cfg, precision, 1)?;
     let size = base.image_size();
     progress("rendering the expert trajectories");
