@@ -1,6 +1,8 @@
 //! The kernels that dominate an agent step: int8 (Q8_0) and f32 matmuls at the shapes of
 //! `small` and `nvila-2b` (one row: a decode step; 256 rows: a frame's prefill), attention of
-//! one query over a KV cache, and one ViT frame encode at `small`.
+//! one query over a KV cache, one ViT frame encode at `small`, and nvila-2b's SigLIP layers
+//! over one 448-px frame (1,024 patches) as int8 weights take them: as stored (input width
+//! 1152), padded to 1280 for candle's tiled kernel, and f32.
 
 use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{Device, Module, Tensor};
@@ -85,5 +87,45 @@ fn vit(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, matmuls, attention, vit);
+fn siglip_linear(c: &mut Criterion) {
+    use pthink_runtime::model::layers::{Linear, Weight};
+    use pthink_runtime::weights::{io, Stored};
+    use std::sync::Arc;
+    let dev = Device::Cpu;
+    let (rows, inp, width) = (1024usize, 1152usize, 1280usize);
+    let mut g = c.benchmark_group("siglip_linear");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_secs(3));
+    // (label, out): the attention projections and the FFN's up projection.
+    for (label, out) in [("q_1152x1152", 1152usize), ("fc1_4304x1152", 4304)] {
+        let w = Tensor::randn(0f32, 0.02, (out, inp), &dev).expect("w");
+        let q = QTensor::quantize(&w, GgmlDType::Q8_0).expect("quantize");
+        let Stored::Q8(p) = io::q8_pad_cols(&q, width).expect("pad") else {
+            unreachable!("padding keeps Q8_0")
+        };
+        let layers = [
+            (
+                "int8",
+                Weight::Q8(Arc::new(QMatMul::from_qtensor(q).expect("q"))),
+            ),
+            (
+                "int8_padded",
+                Weight::Q8Padded(Arc::new(QMatMul::from_arc(p).expect("q")), width - inp),
+            ),
+            ("f32", Weight::Dense(w)),
+        ];
+        let x = Tensor::randn(0f32, 1.0, (rows, inp), &dev).expect("x");
+        g.throughput(Throughput::Elements((2 * rows * out * inp) as u64));
+        for (kind, weight) in layers {
+            let layer = Linear::from_weight(weight, None);
+            g.bench_function(format!("{label}/rows{rows}/{kind}"), |b| {
+                b.iter(|| black_box(layer.forward(&x).expect("mm")))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, matmuls, attention, vit, siglip_linear);
 criterion_main!(benches);

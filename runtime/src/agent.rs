@@ -92,15 +92,46 @@ pub fn weights_file(module: &str, precision: Precision) -> String {
     format!("{module}.{}.safetensors", precision.name())
 }
 
+/// When `name` (one module's weights at `precision`) is missing from a model directory, says
+/// at which precisions that module is there, so the user knows what to load or export.
+fn missing_weights_hint(dir: &Path, name: &str, precision: Precision) -> String {
+    let Some(module) = ["prm", "pgvla"]
+        .into_iter()
+        .find(|m| name == weights_file(m, precision))
+    else {
+        return String::new();
+    };
+    let present: Vec<&str> = Precision::ALL
+        .into_iter()
+        .filter(|&p| p != precision && dir.join(weights_file(module, p)).is_file())
+        .map(Precision::name)
+        .collect();
+    if present.is_empty() {
+        format!(" (no {module} weights at any precision in this directory)")
+    } else {
+        format!(
+            " (this directory has {module} weights at {} only; load that precision, or export {})",
+            present.join(", "),
+            precision.name()
+        )
+    }
+}
+
 impl Agent {
     /// Loads `config.json`, `tokenizer.json`, `prm.<p>.safetensors` and
     /// `pgvla.<p>.safetensors` from a model directory.
     pub fn load(dir: &Path, precision: Precision) -> Result<Agent> {
         let read = |name: &str| {
             let p = dir.join(name);
-            std::fs::read(&p).map_err(|e| RuntimeError::File {
-                path: p.display().to_string(),
-                message: e.to_string(),
+            std::fs::read(&p).map_err(|e| {
+                let mut message = e.to_string();
+                if e.kind() == std::io::ErrorKind::NotFound {
+                    message.push_str(&missing_weights_hint(dir, name, precision));
+                }
+                RuntimeError::File {
+                    path: p.display().to_string(),
+                    message,
+                }
             })
         };
         let cfg = read("config.json")?;

@@ -131,6 +131,18 @@ fn model_directories_load_with_clear_errors() {
         .unwrap()
         .to_string();
     assert!(err.contains("prm.f16.safetensors"), "{err}");
+    assert!(err.contains("prm weights at int8 only"), "{err}");
+    std::fs::remove_file(dir.path().join("prm.int8.safetensors")).unwrap();
+    let err = Agent::load(dir.path(), Precision::Int8)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("no prm weights at any precision"), "{err}");
+    std::fs::write(
+        dir.path().join("prm.int8.safetensors"),
+        pthink_runtime::weights::random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap(),
+    )
+    .unwrap();
     let mut bad = serde_json::to_value(&cfg).unwrap();
     bad["prm"]["llm"]["num_key_value_heads"] = serde_json::json!(3);
     std::fs::write(dir.path().join("config.json"), bad.to_string()).unwrap();

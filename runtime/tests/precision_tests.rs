@@ -133,3 +133,74 @@ fn greedy_action_chunks_agree_across_precisions() {
         );
     }
 }
+
+/// Deterministic values in [-scale, scale] (no RNG needed).
+fn wave(n: usize, phase: f32, scale: f32) -> Vec<f32> {
+    (0..n)
+        .map(|i| scale * (i as f32 * 0.7361 + phase).sin())
+        .collect()
+}
+
+#[test]
+fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
+    use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+    use pthink_runtime::model::layers::{tile_width, Linear, Weight};
+    use pthink_runtime::weights::{io, Stored};
+    use std::sync::Arc;
+    // SigLIP's width: 36 blocks of 32, not a multiple of 256.
+    let (out, inp, width) = (64, 1152, 1280);
+    let w = Tensor::from_vec(wave(out * inp, 0.3, 0.05), (out, inp), &Device::Cpu).unwrap();
+    let q = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
+    let Stored::Q8(p) = io::q8_pad_cols(&q, width).unwrap() else {
+        panic!("padding must keep Q8_0")
+    };
+    assert_eq!(p.shape().dims(), &[out, width]);
+    let dequant = p.dequantize(&Device::Cpu).unwrap();
+    let kept = dequant.narrow(1, 0, inp).unwrap().flatten_all().unwrap();
+    let orig = q.dequantize(&Device::Cpu).unwrap().flatten_all().unwrap();
+    assert_eq!(
+        kept.to_vec1::<f32>().unwrap(),
+        orig.to_vec1::<f32>().unwrap()
+    );
+    let pad: Vec<f32> = dequant
+        .narrow(1, inp, width - inp)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(pad.iter().all(|&v| v == 0.0));
+    let plain = Linear::from_weight(
+        Weight::Q8(Arc::new(QMatMul::from_arc(Arc::new(q)).unwrap())),
+        None,
+    );
+    let padded = Linear::from_weight(
+        Weight::Q8Padded(Arc::new(QMatMul::from_arc(p).unwrap()), width - inp),
+        None,
+    );
+    for rows in [1, 5, 40] {
+        let x = Tensor::from_vec(wave(rows * inp, 1.1, 1.0), (rows, inp), &Device::Cpu).unwrap();
+        let reference = x
+            .matmul(&orig.reshape((out, inp)).unwrap().t().unwrap())
+            .unwrap();
+        let err = |y: &Tensor| {
+            let d = (y - &reference).unwrap().sqr().unwrap().sum_all().unwrap();
+            let r = reference.sqr().unwrap().sum_all().unwrap();
+            (d.to_scalar::<f32>().unwrap() / r.to_scalar::<f32>().unwrap()).sqrt()
+        };
+        let (a, b) = (plain.forward(&x).unwrap(), padded.forward(&x).unwrap());
+        let (ea, eb) = (err(&a), err(&b));
+        eprintln!("{rows} rows: relative L2 error against f32, plain {ea:.2e}, padded {eb:.2e}");
+        // Both quantise the activations to 8 bits (the tiled kernel in its own way) against
+        // the same weights: the padded layer must be as close to f32 as the plain one.
+        assert!(
+            eb <= 2.0 * ea + 1e-4 && eb < 0.01,
+            "{rows} rows: {eb} vs {ea}"
+        );
+    }
+    // Layers the tiled kernel takes as they are, or could not take, are never padded.
+    assert_eq!(tile_width(1536, 1536), None);
+    assert_eq!(tile_width(384, 128), None);
+    assert_eq!(tile_width(1150, 1152), None);
+    assert!(matches!(tile_width(1152, 1152), None | Some(1280)));
+}

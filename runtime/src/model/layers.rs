@@ -26,6 +26,45 @@ pub enum Weight {
     /// times slower than f32 on many rows at small widths (docs/BENCHMARKS.md, kernels), and
     /// the copy costs little there. Single rows (decode) keep the int8 kernel.
     Q8Narrow(Arc<QMatMul>, Tensor),
+    /// Q8_0 whose rows were widened with zero blocks (the `usize` extra columns) to a multiple
+    /// of 256, so that candle's tiled int8 kernel takes it (see [`tile_width`]); inputs get as
+    /// many zero columns.
+    Q8Padded(Arc<QMatMul>, usize),
+}
+
+/// Input width of candle's tiled Q8_0 kernel. On x86 CPUs with VNNI (AVX-512 or AVX-VNNI)
+/// candle 0.11 multiplies a Q8_0 weight through repacked 16-row tiles, several times faster
+/// than its generic dot-product path, but only when the input width is a multiple of 256 and
+/// the output width a multiple of 16 (`quantized/repack_x86.rs`). SigLIP's 1152 is not.
+const TILE_K: usize = 256;
+const TILE_N: usize = 16;
+
+/// The width to which an int8 layer `[out, inp]` is padded so the tiled kernel takes it, or
+/// `None` where padding would not reach it (no tiled kernel on this CPU, already aligned, an
+/// output width it cannot tile, or a narrow layer, which keeps an f32 copy instead).
+pub fn tile_width(out: usize, inp: usize) -> Option<usize> {
+    let aligned = inp % TILE_K == 0;
+    if aligned || inp <= NARROW_WIDTH || out % TILE_N != 0 || !q8_tiles() {
+        return None;
+    }
+    Some(inp.next_multiple_of(TILE_K))
+}
+
+/// Whether candle has its tiled Q8_0 kernel on this CPU (the feature test of candle's
+/// `repack_x86::level`, which also honours its `MISTRALRS_FORCE_AVX2=1` override).
+fn q8_tiles() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::env::var("MISTRALRS_FORCE_AVX2").as_deref() == Ok("1") {
+            return false;
+        }
+        (is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vnni"))
+            || (is_x86_feature_detected!("avxvnni") && is_x86_feature_detected!("avx2"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// Rows from which a narrow int8 layer multiplies its f32 copy instead.
@@ -90,6 +129,7 @@ impl Linear {
                 }
             }
             Weight::Q8(q) => q.forward(x)?,
+            Weight::Q8Padded(q, pad) => q.forward(&x.pad_with_zeros(D::Minus1, 0, *pad)?)?,
             Weight::Q8Narrow(q, w) => {
                 let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?;
                 if rows >= DENSE_ROWS {

@@ -124,6 +124,23 @@ fn q8_stored(qs: &[u8], scales: &[u8], shape: &[usize]) -> Result<Stored> {
     Ok(Stored::Q8(Arc::new(q)))
 }
 
+/// A Q8_0 `[rows, cols]` tensor widened to `[rows, width]` with zero blocks at the end of every
+/// row (a zero scale and zero values): exact, the extra columns multiply zeros.
+pub fn q8_pad_cols(q: &candle_core::quantized::QTensor, width: usize) -> Result<Stored> {
+    let (rows, cols) = q.shape().dims2()?;
+    debug_assert!(width >= cols && width % 32 == 0 && cols % 32 == 0);
+    let data = q.data()?;
+    let row_bytes = cols / 32 * Q8_BLOCK_BYTES;
+    let pad_bytes = (width - cols) / 32 * Q8_BLOCK_BYTES;
+    let mut packed = Vec::with_capacity(rows * (row_bytes + pad_bytes));
+    for row in data.chunks_exact(row_bytes) {
+        packed.extend_from_slice(row);
+        packed.resize(packed.len() + pad_bytes, 0);
+    }
+    let q = qtensor_from_ggml(GgmlDType::Q8_0, &packed, vec![rows, width], &Device::Cpu)?;
+    Ok(Stored::Q8(Arc::new(q)))
+}
+
 /// A dense tensor from little-endian bytes; bf16 becomes f32 (bf16 arithmetic is slow on CPUs).
 fn dense_stored(bytes: &[u8], dtype: DType, shape: &[usize]) -> Result<Stored> {
     let t = Tensor::from_raw_buffer(bytes, dtype, shape, &Device::Cpu)?;

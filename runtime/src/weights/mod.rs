@@ -428,7 +428,18 @@ impl<'a> Loader<'a> {
                 let dense = q.dequantize(&Device::Cpu)?;
                 Ok(Weight::Q8Narrow(Arc::new(QMatMul::from_arc(q)?), dense))
             }
-            Stored::Q8(q) => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(q)?))),
+            Stored::Q8(q) => match crate::model::layers::tile_width(out, inp) {
+                Some(width) => {
+                    let Stored::Q8(padded) = io::q8_pad_cols(&q, width)? else {
+                        unreachable!("q8_pad_cols returns a Q8 tensor")
+                    };
+                    Ok(Weight::Q8Padded(
+                        Arc::new(QMatMul::from_arc(padded)?),
+                        width - inp,
+                    ))
+                }
+                None => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(q)?))),
+            },
             Stored::Dense(t) => Ok(Weight::Dense(self.matmul_dtype(t)?)),
         }
     }
@@ -466,13 +477,18 @@ pub fn random_module_bytes(cfg: &VlmConfig, seed: u64, precision: Precision) -> 
 }
 
 /// The store `io::deserialize(random_module_bytes(..))` gives, built tensor by tensor: an 8B
-/// model's weights exist once, not three times (encoded, file bytes, store).
+/// model's weights exist once, not three times (encoded, file bytes, store). Tensors are
+/// generated and quantised in parallel; each has its own seeded stream, so the result does
+/// not depend on the thread count (single-threaded on wasm32).
 pub fn random_store(cfg: &VlmConfig, seed: u64, precision: Precision) -> Result<Store> {
-    let mut tensors = BTreeMap::new();
-    for s in specs(cfg) {
-        let enc = io::encode(&s, &random_tensor(&s, seed)?, precision)?;
-        tensors.insert(s.name.clone(), io::stored(&enc)?);
-    }
+    use rayon::prelude::*;
+    let tensors = specs(cfg)
+        .into_par_iter()
+        .map(|s| {
+            let enc = io::encode(&s, &random_tensor(&s, seed)?, precision)?;
+            Ok((s.name.clone(), io::stored(&enc)?))
+        })
+        .collect::<Result<BTreeMap<_, _>>>()?;
     Ok(Store::File {
         file: format!("random {} weights (seed {seed})", precision.name()),
         tensors,
