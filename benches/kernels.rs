@@ -89,7 +89,7 @@ fn vit(c: &mut Criterion) {
 
 fn siglip_linear(c: &mut Criterion) {
     use pthink_runtime::model::layers::{Linear, Weight};
-    use pthink_runtime::weights::{io, Stored};
+    use pthink_runtime::weights::io;
     use std::sync::Arc;
     let dev = Device::Cpu;
     let (rows, inp, width) = (1024usize, 1152usize, 1280usize);
@@ -101,9 +101,7 @@ fn siglip_linear(c: &mut Criterion) {
     for (label, out) in [("q_1152x1152", 1152usize), ("fc1_4304x1152", 4304)] {
         let w = Tensor::randn(0f32, 0.02, (out, inp), &dev).expect("w");
         let q = QTensor::quantize(&w, GgmlDType::Q8_0).expect("quantize");
-        let Stored::Q8(p) = io::q8_pad_cols(&q, width).expect("pad") else {
-            unreachable!("padding keeps Q8_0")
-        };
+        let p = io::q8_pad_cols(&q, width).expect("pad");
         let layers = [
             (
                 "int8",
@@ -111,7 +109,7 @@ fn siglip_linear(c: &mut Criterion) {
             ),
             (
                 "int8_padded",
-                Weight::Q8Padded(Arc::new(QMatMul::from_arc(p).expect("q")), width - inp),
+                Weight::Q8Padded(Arc::new(QMatMul::from_qtensor(p).expect("q")), width - inp),
             ),
             ("f32", Weight::Dense(w)),
         ];

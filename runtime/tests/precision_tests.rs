@@ -145,15 +145,13 @@ fn wave(n: usize, phase: f32, scale: f32) -> Vec<f32> {
 fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
     use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
     use pthink_runtime::model::layers::{tile_width, Linear, Weight};
-    use pthink_runtime::weights::{io, Stored};
+    use pthink_runtime::weights::io;
     use std::sync::Arc;
     // SigLIP's width: 36 blocks of 32, not a multiple of 256.
     let (out, inp, width) = (64, 1152, 1280);
     let w = Tensor::from_vec(wave(out * inp, 0.3, 0.05), (out, inp), &Device::Cpu).unwrap();
     let q = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
-    let Stored::Q8(p) = io::q8_pad_cols(&q, width).unwrap() else {
-        panic!("padding must keep Q8_0")
-    };
+    let p = io::q8_pad_cols(&q, width).unwrap();
     assert_eq!(p.shape().dims(), &[out, width]);
     let dequant = p.dequantize(&Device::Cpu).unwrap();
     let kept = dequant.narrow(1, 0, inp).unwrap().flatten_all().unwrap();
@@ -175,7 +173,7 @@ fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
         None,
     );
     let padded = Linear::from_weight(
-        Weight::Q8Padded(Arc::new(QMatMul::from_arc(p).unwrap()), width - inp),
+        Weight::Q8Padded(Arc::new(QMatMul::from_qtensor(p).unwrap()), width - inp),
         None,
     );
     for rows in [1, 5, 40] {
@@ -203,4 +201,35 @@ fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
     assert_eq!(tile_width(384, 128), None);
     assert_eq!(tile_width(1150, 1152), None);
     assert!(matches!(tile_width(1152, 1152), None | Some(1280)));
+}
+
+#[test]
+fn int8_vit_with_padded_widths_stays_close_to_f32() {
+    use pthink_runtime::model::layers::tile_width;
+    let tok = common::tokenizer();
+    let mut cfg = common::config(&tok);
+    // Widths like SigLIP's: wider than the narrow-layer limit, not multiples of 256, so on
+    // CPUs with candle's tiled kernel every ViT matmul is padded at load.
+    cfg.prm.vision.hidden_size = 576;
+    cfg.prm.vision.intermediate_size = 1152;
+    cfg.prm.vision.num_attention_heads = 8;
+    cfg.validate().unwrap();
+    eprintln!("padded to {:?}", tile_width(576, 576));
+    let size = cfg.prm.vision.image_size;
+    let px: Vec<f32> = common::frame(size, 7)
+        .iter()
+        .map(|&b| b as f32 / 127.5 - 1.0)
+        .collect();
+    let px = Tensor::from_vec(px, (1, 3, size, size), &Device::Cpu).unwrap();
+    let vars = common::vars(&cfg, 3);
+    let encode = |p: Precision| {
+        let vlm = common::vlm(&cfg, &common::at_precision(&cfg, &vars, p));
+        vlm.encode_frames(&px, Mode::Infer).unwrap()
+    };
+    // Measured on the AVX-512 VNNI VM: 1.9% padded, 1.5% with MISTRALRS_FORCE_AVX2=1 (no
+    // tiles, no padding): the tiled kernel quantises activations per 256 values (Q8_K), not
+    // per 32. Same bound as the logits above.
+    let e = common::rel_err(&encode(Precision::Int8), &encode(Precision::F32));
+    eprintln!("int8 ViT (width 576) relative error {e:.5}");
+    assert!(e < 3e-2, "int8 frame features: relative error {e}");
 }

@@ -5,7 +5,7 @@
 
 use super::{Precision, Spec, Store, Stored};
 use crate::error::{Result, RuntimeError};
-use candle_core::quantized::{ggml_file::qtensor_from_ggml, GgmlDType};
+use candle_core::quantized::{ggml_file::qtensor_from_ggml, GgmlDType, QTensor};
 use candle_core::{DType, Device, Tensor};
 use half::f16;
 use safetensors::tensor::{Dtype, TensorView};
@@ -126,7 +126,7 @@ fn q8_stored(qs: &[u8], scales: &[u8], shape: &[usize]) -> Result<Stored> {
 
 /// A Q8_0 `[rows, cols]` tensor widened to `[rows, width]` with zero blocks at the end of every
 /// row (a zero scale and zero values): exact, the extra columns multiply zeros.
-pub fn q8_pad_cols(q: &candle_core::quantized::QTensor, width: usize) -> Result<Stored> {
+pub fn q8_pad_cols(q: &QTensor, width: usize) -> Result<QTensor> {
     let (rows, cols) = q.shape().dims2()?;
     debug_assert!(width >= cols && width % 32 == 0 && cols % 32 == 0);
     let data = q.data()?;
@@ -137,8 +137,12 @@ pub fn q8_pad_cols(q: &candle_core::quantized::QTensor, width: usize) -> Result<
         packed.extend_from_slice(row);
         packed.resize(packed.len() + pad_bytes, 0);
     }
-    let q = qtensor_from_ggml(GgmlDType::Q8_0, &packed, vec![rows, width], &Device::Cpu)?;
-    Ok(Stored::Q8(Arc::new(q)))
+    Ok(qtensor_from_ggml(
+        GgmlDType::Q8_0,
+        &packed,
+        vec![rows, width],
+        &Device::Cpu,
+    )?)
 }
 
 /// A dense tensor from little-endian bytes; bf16 becomes f32 (bf16 arithmetic is slow on CPUs).

@@ -429,15 +429,10 @@ impl<'a> Loader<'a> {
                 Ok(Weight::Q8Narrow(Arc::new(QMatMul::from_arc(q)?), dense))
             }
             Stored::Q8(q) => match crate::model::layers::tile_width(out, inp) {
-                Some(width) => {
-                    let Stored::Q8(padded) = io::q8_pad_cols(&q, width)? else {
-                        unreachable!("q8_pad_cols returns a Q8 tensor")
-                    };
-                    Ok(Weight::Q8Padded(
-                        Arc::new(QMatMul::from_arc(padded)?),
-                        width - inp,
-                    ))
-                }
+                Some(width) => Ok(Weight::Q8Padded(
+                    Arc::new(QMatMul::from_qtensor(io::q8_pad_cols(&q, width)?)?),
+                    width - inp,
+                )),
                 None => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(q)?))),
             },
             Stored::Dense(t) => Ok(Weight::Dense(self.matmul_dtype(t)?)),
