@@ -110,10 +110,8 @@ fn model_directories_load_with_clear_errors() {
     let tok = common::tokenizer();
     let cfg = common::config(&tok);
     let dir = tempfile::tempdir().unwrap();
-    let err = Agent::load(dir.path(), Precision::Int8)
-        .err()
-        .unwrap()
-        .to_string();
+    let load_err = |p| Agent::load(dir.path(), p).err().unwrap().to_string();
+    let err = load_err(Precision::Int8);
     assert!(err.contains("config.json"), "{err}");
     std::fs::write(
         dir.path().join("config.json"),
@@ -121,34 +119,24 @@ fn model_directories_load_with_clear_errors() {
     )
     .unwrap();
     std::fs::write(dir.path().join("tokenizer.json"), tok.to_json()).unwrap();
-    for m in ["prm", "pgvla"] {
+    let write_int8 = |m: &str| {
         let b = pthink_runtime::weights::random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap();
         std::fs::write(dir.path().join(format!("{m}.int8.safetensors")), b).unwrap();
+    };
+    for m in ["prm", "pgvla"] {
+        write_int8(m);
     }
     Agent::load(dir.path(), Precision::Int8).unwrap();
-    let err = Agent::load(dir.path(), Precision::F16)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_err(Precision::F16);
     assert!(err.contains("prm.f16.safetensors"), "{err}");
     assert!(err.contains("prm weights at int8 only"), "{err}");
     std::fs::remove_file(dir.path().join("prm.int8.safetensors")).unwrap();
-    let err = Agent::load(dir.path(), Precision::Int8)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_err(Precision::Int8);
     assert!(err.contains("no prm weights at any precision"), "{err}");
-    std::fs::write(
-        dir.path().join("prm.int8.safetensors"),
-        pthink_runtime::weights::random_module_bytes(&cfg.prm, 1, Precision::Int8).unwrap(),
-    )
-    .unwrap();
+    write_int8("prm");
     let mut bad = serde_json::to_value(&cfg).unwrap();
     bad["prm"]["llm"]["num_key_value_heads"] = serde_json::json!(3);
     std::fs::write(dir.path().join("config.json"), bad.to_string()).unwrap();
-    let err = Agent::load(dir.path(), Precision::Int8)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_err(Precision::Int8);
     assert!(err.contains("num_key_value_heads"), "{err}");
 }
