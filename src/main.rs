@@ -81,6 +81,9 @@ enum Command {
     },
     /// The HTTP service: POST /act for simulators and robots.
     Serve(ServeArgs),
+    /// Stage 0: pretrains the base model (captions, inverse dynamics, text) that both modules
+    /// of every variant start from (`train --base DIR`).
+    Pretrain(train::PretrainArgs),
     /// Trains Progress-Think (SAPP, PGPP with DAgger, PPCF) or one of the paper's variants.
     Train(train::TrainArgs),
     /// Writes a run's model as the runtime's model directory (f16 and int8) and checks int8.
@@ -312,7 +315,22 @@ struct DemoArgs {
     out: PathBuf,
 }
 
+/// glibc returns every freed block above its mmap threshold to the kernel, which then zeroes
+/// fresh pages for the next one: candle's per-op buffers made that a third of a training
+/// step's time (sys time, `clear_page_erms`). Keeping them in the heap removes it.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; called before any other thread exists.
+    unsafe {
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        libc::mallopt(M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> Result<()> {
+    keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Sim { command } => match command {
@@ -397,6 +415,7 @@ fn main() -> Result<()> {
         } => import_nvila(&from, &out, precision),
         Command::Info { model, preset } => info(model.as_deref(), preset.as_deref()),
         Command::Serve(args) => serve(args),
+        Command::Pretrain(args) => train::pretrain(args),
         Command::Train(args) => train::train(args),
         Command::Export(args) => train::export(args),
         Command::Report(args) => train::report(args),

@@ -35,6 +35,13 @@ pub struct TrainArgs {
     max_steps: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Start both modules from a base model (stage 0): a `pthink pretrain` run directory or its
+    /// model/.
+    #[arg(long)]
+    base: Option<PathBuf>,
+    /// Train the vision tower too (default: frozen, its features computed once per frame).
+    #[arg(long)]
+    train_vision: bool,
     /// Start from the weights of a model directory (e.g. another run's after_pgpp/).
     #[arg(long)]
     init: Option<PathBuf>,
@@ -48,6 +55,35 @@ pub struct TrainArgs {
     #[arg(long)]
     time_prior: Option<f64>,
     /// Any other setting, as dotted-path=JSON (e.g. `pgpp.steps=800`, `dagger_rounds=0`).
+    #[arg(long = "set")]
+    sets: Vec<String>,
+    /// Measure stage-2 decision points per second, the old per-trajectory path (tower trained,
+    /// 8 points a step) against the batched one with the frozen, cached tower, then exit.
+    /// --out is a scratch directory.
+    #[arg(long)]
+    bench: bool,
+    /// Optimiser steps timed on each path by --bench.
+    #[arg(long, default_value_t = 20)]
+    bench_steps: usize,
+}
+
+#[derive(Args)]
+pub struct PretrainArgs {
+    /// tiny (tests, seconds) or small.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// Run directory (created; with --resume, continued).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Caps the run at N optimiser steps.
+    #[arg(long)]
+    max_steps: Option<usize>,
+    /// Any other setting, as dotted-path=JSON (e.g. `schedule.steps=2000`, `captions=16`).
     #[arg(long = "set")]
     sets: Vec<String>,
 }
@@ -124,20 +160,10 @@ impl Observer for Bars {
     fn event(&mut self, e: &Event) {
         match e {
             Event::StageStart { stage, steps, from } => {
-                let b = ProgressBar::new(*steps as u64);
-                b.set_style(
-                    ProgressStyle::with_template(
-                        "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
-                    )
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-                );
-                b.set_prefix(format!("{} {}", stage.number(), stage.name()));
-                b.set_position(*from as u64);
-                b.reset_eta();
-                self.bar = Some(b);
+                self.start(&format!("{} {}", stage.number(), stage.name()), *steps, *from)
             }
-            Event::Step { metrics, .. } => {
+            Event::BaseStart { steps, from } => self.start("0 base", *steps, *from),
+            Event::Step { metrics, .. } | Event::BaseStep { metrics, .. } => {
                 if let Some(b) = &self.bar {
                     b.inc(1);
                     let mut msg = String::new();
@@ -168,6 +194,69 @@ impl Observer for Bars {
     }
 }
 
+impl Bars {
+    fn start(&mut self, prefix: &str, steps: usize, from: usize) {
+                let b = ProgressBar::new(steps as u64);
+                b.set_style(
+                    ProgressStyle::with_template(
+                        "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
+                    )
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+                );
+                b.set_prefix(prefix.to_string());
+                b.set_position(from as u64);
+                b.reset_eta();
+                self.bar = Some(b);
+    }
+}
+
+fn apply_sets<T: serde::Serialize + serde::de::DeserializeOwned>(cfg: T, sets: &[String]) -> Result<T> {
+    if sets.is_empty() {
+        return Ok(cfg);
+    }
+    let mut v = serde_json::to_value(&cfg)?;
+    for s in sets {
+        let (k, val) = s
+            .split_once('=')
+            .with_context(|| format!("--set `{s}`: expected key=value"))?;
+        set_path(&mut v, k, val)?;
+    }
+    serde_json::from_value(v).context("--set gave a setting a value of the wrong type")
+}
+
+/// `pthink pretrain`: stage 0, the base model both modules start from.
+pub fn pretrain(a: PretrainArgs) -> Result<()> {
+    use pthink_trainer::base::{BaseConfig, Pretrainer};
+    let t0 = std::time::Instant::now();
+    let mut p = if a.resume {
+        Pretrainer::resume(&a.out)
+            .with_context(|| format!("resuming the base run in {}", a.out.display()))?
+    } else {
+        let mut cfg = apply_sets(BaseConfig::new(&a.preset, a.seed)?, &a.sets)?;
+        if let Some(n) = a.max_steps {
+            cfg.schedule.steps = cfg.schedule.steps.min(n);
+            cfg.schedule.warmup = cfg.schedule.warmup.min(n.max(1));
+        }
+        eprintln!(
+            "pretraining the {} base (seed {}, {} train houses, {} steps) -> {}",
+            cfg.preset,
+            cfg.seed,
+            cfg.train_houses,
+            cfg.schedule.steps,
+            a.out.display()
+        );
+        Pretrainer::create(&a.out, cfg)?
+    };
+    p.run(&mut Bars { bar: None })?;
+    eprintln!(
+        "done in {:.1} min; base model: {}",
+        t0.elapsed().as_secs_f64() / 60.0,
+        a.out.join("model").display()
+    );
+    Ok(())
+}
+
 pub fn train(a: TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let mut trainer = if a.resume {
@@ -177,20 +266,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
         let variant: Variant = a.variant.parse()?;
         let mut cfg = TrainConfig::new(&a.preset, variant, a.seed)?;
         cfg.start_anchor = a.start_anchor;
+        cfg.train_vision |= a.train_vision;
         if let Some(w) = a.time_prior {
             cfg.time_prior = w;
         }
-        if !a.sets.is_empty() {
-            let mut v = serde_json::to_value(&cfg)?;
-            for s in &a.sets {
-                let (k, val) = s
-                    .split_once('=')
-                    .with_context(|| format!("--set `{s}`: expected key=value"))?;
-                set_path(&mut v, k, val)?;
-            }
-            cfg = serde_json::from_value(v)
-                .context("--set gave a setting a value of the wrong type")?;
-        }
+        cfg = apply_sets(cfg, &a.sets)?;
         if let Some(n) = a.max_steps {
             cfg.cap_steps(n);
         }
@@ -216,9 +296,27 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 stages,
                 offline: a.offline.clone(),
                 init: a.init.clone(),
+                base: a.base.clone(),
             },
         )?
     };
+    if a.bench {
+        let b = trainer.bench_pgpp(a.bench_steps)?;
+        println!("{}", serde_json::to_string_pretty(&b)?);
+        eprintln!(
+            "stage-2 decision points per second ({} threads, {} steps each): before {:.1} ({:.0} points in {:.1} s), after {:.1} ({:.0} points in {:.1} s): {:.1}x",
+            b.threads,
+            b.steps,
+            b.before_points_per_second,
+            b.before_points,
+            b.before_seconds,
+            b.after_points_per_second,
+            b.after_points,
+            b.after_seconds,
+            b.speedup
+        );
+        return Ok(());
+    }
     trainer.run(&mut Bars { bar: None })?;
     eprintln!(
         "done in {:.1} min; model: {}",

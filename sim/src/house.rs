@@ -128,6 +128,29 @@ pub enum Category {
 }
 
 impl Category {
+    pub const ALL: [Category; 20] = [
+        Category::Sofa,
+        Category::Table,
+        Category::Bed,
+        Category::Plant,
+        Category::Fridge,
+        Category::Tv,
+        Category::Shelf,
+        Category::Stairs,
+        Category::Chair,
+        Category::Lamp,
+        Category::Toilet,
+        Category::Sink,
+        Category::Bathtub,
+        Category::Desk,
+        Category::Wardrobe,
+        Category::Oven,
+        Category::Piano,
+        Category::Armchair,
+        Category::Washer,
+        Category::Treadmill,
+    ];
+
     pub fn name(self) -> &'static str {
         self.synonyms()[0]
     }

@@ -206,6 +206,28 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Episodes of val_unseen scored after each stage (0: none).
     pub eval_episodes: usize,
+    /// Houses of the train split (the sim makes more for free; val_unseen's never change).
+    #[serde(default = "default_train_houses")]
+    pub train_houses: usize,
+    /// Train the vision tower in stages 1-3 (off: the tower is frozen, shared by both modules,
+    /// and each frame's features are computed once; docs/METHOD.md, "Frozen vision").
+    #[serde(default)]
+    pub train_vision: bool,
+    /// Stage 2 in batched passes of this many trajectories, all their decision points (0: the
+    /// per-trajectory path with `episodes_per_step` x `steps_per_episode` points).
+    #[serde(default)]
+    pub batch_trajectories: usize,
+    /// Loss weight of a decision point where the expert's action changes (VLN-CE: 3.2).
+    #[serde(default = "default_inflection")]
+    pub inflection_weight: f64,
+}
+
+fn default_train_houses() -> usize {
+    48
+}
+
+fn default_inflection() -> f64 {
+    1.0
 }
 
 impl TrainConfig {
@@ -223,7 +245,7 @@ impl TrainConfig {
             preset: preset.to_string(),
             variant,
             seed,
-            train_episodes: 2000,
+            train_episodes: 10_000,
             episodes_per_step: 2,
             steps_per_episode: 4,
             sapp: sched(300, 1e-3, 30),
@@ -246,6 +268,10 @@ impl TrainConfig {
             temperature: 1.0,
             checkpoint_every: 50,
             eval_episodes: 20,
+            train_houses: 240,
+            train_vision: false,
+            batch_trajectories: 16,
+            inflection_weight: 3.2,
         };
         match preset {
             "small" => {}
@@ -259,6 +285,8 @@ impl TrainConfig {
                 c.ppcf_states = 1;
                 c.checkpoint_every = 2;
                 c.eval_episodes = 2;
+                c.train_houses = 48;
+                c.batch_trajectories = 2;
             }
             other => {
                 return Err(TrainError::Config(format!(

@@ -39,6 +39,10 @@ pub struct Trajectory {
     pub actions: Vec<Action>,
     /// The frozen PRM's progress at each decision point, once known (PGPP).
     pub progress: Vec<Option<Vec<u32>>>,
+    /// A frozen vision tower's features of `frames` (`[T, patches, vision hidden]`, f16),
+    /// computed once and reused by every pass over this trajectory and by both modules
+    /// (docs/METHOD.md, "Frozen vision"). `None` while the tower trains or until computed.
+    pub features: Option<candle_core::Tensor>,
 }
 
 impl Trajectory {
@@ -48,6 +52,19 @@ impl Trajectory {
 
     pub fn is_empty(&self) -> bool {
         self.frames.is_empty()
+    }
+
+    /// Whether decision point `t` is an inflection: the expert's next action differs from the
+    /// action executed just before it (the first point counts as one), where VLN-CE weights
+    /// the imitation loss up.
+    pub fn inflection(&self, t: usize) -> bool {
+        match (t, self.decisions.get(t)) {
+            (0, _) | (_, None) | (_, Some(0)) => true,
+            (_, Some(&d)) => self
+                .actions
+                .get(d - 1)
+                .is_none_or(|a| a.index() != self.labels[t][0]),
+        }
     }
 
     /// The elapsed fraction t / (T - 1) at decision point t (what METHOD.md's time prior and
@@ -117,6 +134,7 @@ pub fn rollout(
         decisions: Vec::new(),
         actions: Vec::new(),
         progress: Vec::new(),
+        features: None,
     };
     while !env.done() && t.frames.len() < max_decisions {
         let f = env.observe();
@@ -221,6 +239,7 @@ impl TrajectoryRecord {
             decisions: self.decisions.clone(),
             actions,
             progress: self.progress.clone(),
+            features: None,
         })
     }
 }
@@ -343,6 +362,7 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
             decisions: (0..n_frames).collect(),
             actions: Vec::new(),
             progress: vec![None; n_frames],
+            features: None,
         });
     }
     Ok(out)
@@ -369,10 +389,11 @@ pub fn sim_instruction_texts() -> Result<Vec<String>> {
     Ok(texts)
 }
 
-/// The texts the trainer's tokenizer is built from: [`sim_instruction_texts`] and the
-/// numeric-progress words ("0 %" .. "100 %").
+/// The texts the trainer's tokenizer is built from: [`sim_instruction_texts`], the
+/// numeric-progress words ("0 %" .. "100 %") and the base model's caption words.
 pub fn tokenizer_texts() -> Result<Vec<String>> {
     let mut texts = sim_instruction_texts()?;
+    texts.push(crate::base::caption_vocabulary());
     texts.push(
         (0..=10)
             .map(|i| format!("{} %", i * 10))
@@ -380,6 +401,50 @@ pub fn tokenizer_texts() -> Result<Vec<String>> {
             .join(" "),
     );
     Ok(texts)
+}
+
+/// Computes the frozen tower's features of every trajectory that lacks them, in batches of
+/// frames (f16, `[T, patches, hidden]` per trajectory).
+pub fn compute_features(vlm: &pthink_runtime::Vlm, trajs: &mut [&mut Trajectory]) -> Result<()> {
+    use candle_core::{DType, Tensor};
+    let size = vlm.config().vision.image_size;
+    let todo: Vec<usize> = (0..trajs.len())
+        .filter(|&i| trajs[i].features.is_none() && !trajs[i].is_empty())
+        .collect();
+    const CHUNK: usize = 256;
+    let mut pixels = Vec::new();
+    let mut owners = Vec::new();
+    let mut done: Vec<Vec<Tensor>> = vec![Vec::new(); trajs.len()];
+    let flush = |pixels: &mut Vec<Tensor>, owners: &mut Vec<usize>, done: &mut Vec<Vec<Tensor>>| -> Result<()> {
+        if pixels.is_empty() {
+            return Ok(());
+        }
+        let f = vlm
+            .vision_features(&Tensor::cat(pixels, 0)?, pthink_runtime::Mode::Infer)?
+            .to_dtype(DType::F16)?
+            .detach();
+        for (r, &o) in owners.iter().enumerate() {
+            done[o].push(f.get(r)?);
+        }
+        pixels.clear();
+        owners.clear();
+        Ok(())
+    };
+    for &i in &todo {
+        let (w, h) = trajs[i].frame_size;
+        for fr in &trajs[i].frames {
+            pixels.push(pthink_runtime::agent::preprocess(fr, w, h, size)?);
+            owners.push(i);
+            if pixels.len() == CHUNK {
+                flush(&mut pixels, &mut owners, &mut done)?;
+            }
+        }
+    }
+    flush(&mut pixels, &mut owners, &mut done)?;
+    for i in todo {
+        trajs[i].features = Some(Tensor::stack(&done[i], 0)?);
+    }
+    Ok(())
 }
 
 /// The camera that renders frames at the model's input size.

@@ -146,27 +146,40 @@ pub fn evaluate(
     n: usize,
     on_episode: &mut dyn FnMut(&EpisodeResult),
 ) -> Result<EvalReport> {
+    use rayon::prelude::*;
     let ds = dataset(split, n)?;
-    let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
-    let mut policy = AgentPolicy::new(agent.clone());
+    let camera = data::camera(agent.image_size());
     let t0 = Instant::now();
     let mut results = Vec::new();
     let mut metrics = Vec::new();
-    for ep in ds.episodes.iter().take(n) {
-        let rec = runner.run_episode(ep, &mut policy)?;
-        let r = EpisodeResult {
-            episode_id: ep.episode_id,
-            success: rec.metrics.success,
-            oracle_success: rec.metrics.oracle_success,
-            spl: rec.metrics.spl,
-            ne: rec.metrics.ne,
-            steps: rec.metrics.steps,
-            instruction_words: pthink_sim::instruction::word_count(&ep.instruction_tokens),
-            geodesic_distance: ep.geodesic_distance,
-        };
-        on_episode(&r);
-        results.push(r);
-        metrics.push(rec.metrics);
+    // Episodes are independent: both cores play them, a few at a time so that `on_episode`
+    // (a progress bar) still moves, and in order, so the report is the same on any machine.
+    let eps: Vec<&Episode> = ds.episodes.iter().take(n).collect();
+    let per = rayon::current_num_threads().max(1) * 2;
+    for part in eps.chunks(per) {
+        let recs = part
+            .par_iter()
+            .map(|ep| {
+                let mut runner = Runner::new(&ds, camera);
+                let mut policy = AgentPolicy::new(agent.clone());
+                Ok(runner.run_episode(ep, &mut policy)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (ep, rec) in part.iter().zip(recs) {
+            let r = EpisodeResult {
+                episode_id: ep.episode_id,
+                success: rec.metrics.success,
+                oracle_success: rec.metrics.oracle_success,
+                spl: rec.metrics.spl,
+                ne: rec.metrics.ne,
+                steps: rec.metrics.steps,
+                instruction_words: pthink_sim::instruction::word_count(&ep.instruction_tokens),
+                geodesic_distance: ep.geodesic_distance,
+            };
+            on_episode(&r);
+            results.push(r);
+            metrics.push(rec.metrics);
+        }
     }
     let summary = Summary::of(metrics.iter());
     Ok(EvalReport {

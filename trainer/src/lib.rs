@@ -6,6 +6,8 @@
 //! `Mode::Train` (differentiable ops only); prompts are built with the runtime's history
 //! functions, so training and inference see the same token sequences (tested).
 
+pub mod base;
+pub mod batch;
 pub mod config;
 pub mod data;
 mod error;

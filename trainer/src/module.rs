@@ -68,6 +68,49 @@ impl TrainModule {
         Ok(())
     }
 
+    /// Overwrites the variables with those of a saved module of the same shapes, leaving the
+    /// ones whose names start with one of `optional` where the file lacks them (a base has no
+    /// numeric-progress head). Any other missing or mis-shaped tensor is an error.
+    pub fn load_matching(&self, path: &Path, optional: &[&str]) -> Result<()> {
+        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+        let name = path.display().to_string();
+        let store = io::deserialize(&name, &bytes, true)?;
+        let tensors = io::dense_tensors(&store)?;
+        for (n, var) in self.vars() {
+            let Some(t) = tensors.get(&n) else {
+                if optional.iter().any(|o| n.starts_with(o)) {
+                    continue;
+                }
+                return Err(file_err(path, format!("tensor `{n}` is missing")));
+            };
+            if t.dims() != var.as_tensor().dims() {
+                return Err(file_err(
+                    path,
+                    format!(
+                        "tensor `{n}` has shape {:?}, this model needs {:?}",
+                        t.dims(),
+                        var.as_tensor().dims()
+                    ),
+                ));
+            }
+            var.set(&t.to_dtype(candle_core::DType::F32)?)?;
+        }
+        Ok(())
+    }
+
+    /// Sets this module's vision tower to `other`'s (the frozen tower both modules share).
+    pub fn copy_vision_from(&self, other: &TrainModule) -> Result<()> {
+        let theirs: BTreeMap<String, Var> = other.vars().into_iter().collect();
+        for (n, v) in self.vars() {
+            if n.starts_with("vision_tower.") {
+                if let Some(o) = theirs.get(&n) {
+                    v.set(&o.as_tensor().detach().copy()?)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// A frozen copy (no gradient tracking) for inference.
     pub fn snapshot(&self) -> Result<Vlm> {
         let mut tensors = BTreeMap::new();

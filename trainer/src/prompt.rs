@@ -37,18 +37,36 @@ impl FrameBank {
             let n = rows.len();
             rows.entry(f).or_insert(n);
         }
-        let mut px =
-            vec![Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?; rows.len()];
-        for (f, &r) in &rows {
-            px[r] = match f {
-                Some(i) => {
-                    let (w, h) = traj.frame_size;
-                    preprocess(&traj.frames[*i], w, h, size)?
+        let tokens = match &traj.features {
+            // A frozen tower: its cached features, through the (trainable) projector.
+            Some(feats) => {
+                let mut rows_f = vec![None; rows.len()];
+                for (f, &r) in &rows {
+                    rows_f[r] = Some(match f {
+                        Some(i) => feats.get(*i)?.to_dtype(candle_core::DType::F32)?,
+                        None => black_features(vlm)?,
+                    });
                 }
-                None => Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?,
-            };
-        }
-        let tokens = vlm.encode_frames(&Tensor::cat(&px, 0)?, mode)?;
+                let rows_f: Vec<Tensor> = rows_f.into_iter().flatten().collect();
+                vlm.project(&Tensor::stack(&rows_f, 0)?, mode)?
+            }
+            None => {
+                let mut px = vec![
+                    Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?;
+                    rows.len()
+                ];
+                for (f, &r) in &rows {
+                    px[r] = match f {
+                        Some(i) => {
+                            let (w, h) = traj.frame_size;
+                            preprocess(&traj.frames[*i], w, h, size)?
+                        }
+                        None => Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?,
+                    };
+                }
+                vlm.encode_frames(&Tensor::cat(&px, 0)?, mode)?
+            }
+        };
         Ok(FrameBank { rows, tokens })
     }
 
@@ -58,6 +76,13 @@ impl FrameBank {
         })?;
         Ok(self.tokens.get(*r)?)
     }
+}
+
+/// The vision features of a black frame (the sampled history's padding), without gradient.
+pub fn black_features(vlm: &Vlm) -> Result<Tensor> {
+    let size = vlm.config().vision.image_size;
+    let px = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
+    Ok(vlm.vision_features(&px, Mode::Infer)?.squeeze(0)?.detach())
 }
 
 /// The token ids that open every prompt: bos and the instruction.

@@ -43,6 +43,15 @@ pub enum Event<'a> {
         metrics: &'a Metrics,
     },
     Info(String),
+    /// Stage 0 (the base model, `base::Pretrainer`).
+    BaseStart {
+        steps: usize,
+        from: usize,
+    },
+    BaseStep {
+        step: usize,
+        metrics: &'a Metrics,
+    },
     StageEnd {
         stage: Stage,
         seconds: f64,
@@ -66,6 +75,10 @@ pub struct RunSpec {
     pub offline: Option<PathBuf>,
     /// A model directory whose weights start the run.
     pub init: Option<PathBuf>,
+    /// The base model (stage 0) both modules start from: a `pthink pretrain` run or its
+    /// model directory.
+    #[serde(default)]
+    pub base: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -93,6 +106,24 @@ pub struct Trainer {
     /// Stop after this many optimiser steps in this process (tests: simulate a kill).
     pub stop_after: Option<usize>,
 }
+
+/// Stage-2 training throughput, the per-trajectory path that trains the tower (pthink before
+/// the frozen, cached tower and batched passes) against the batched path, on the same data.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PgppBench {
+    pub steps: usize,
+    pub threads: usize,
+    pub before_points: f64,
+    pub before_seconds: f64,
+    pub before_points_per_second: f64,
+    pub after_points: f64,
+    pub after_seconds: f64,
+    pub after_points_per_second: f64,
+    pub speedup: f64,
+}
+
+/// Names of the vision tower's variables.
+const VISION_PREFIX: &str = "vision_tower.";
 
 fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
     let mut x = seed
@@ -185,11 +216,7 @@ impl Trainer {
         write_json(&dir.join("config.json"), &model)?;
         write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
         let t = Trainer::open(dir, spec, model, tok)?;
-        if let Some(init) = &t.spec.init {
-            t.prm
-                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
-            t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
-        }
+        t.initialise()?;
         Ok(t)
     }
 
@@ -209,15 +236,54 @@ impl Trainer {
             let mut runner = Runner::new(&t.train, t.camera());
             let mut pool = Vec::with_capacity(t.state.pool.len());
             for r in &t.state.pool {
-                pool.push(r.replay(&mut runner, &t.train, &t.tok)?);
+                let mut tr = r.replay(&mut runner, &t.train, &t.tok)?;
+                t.features(&mut [&mut tr])?;
+                pool.push(tr);
             }
             t.pool = pool;
-        } else if let Some(init) = &t.spec.init {
-            t.prm
-                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
-            t.pg.load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
+        } else {
+            t.initialise()?;
         }
         Ok(t)
+    }
+
+    /// The weights a new run starts from: the base (both modules), then `--init`'s; a frozen
+    /// tower is the PG-VLA's in both modules, so that one feature cache serves both.
+    fn initialise(&self) -> Result<()> {
+        if let Some(base) = &self.spec.base {
+            let dir = crate::base::base_model_dir(base)?;
+            // The base has no numeric-progress head: that one starts from its random init.
+            let f = dir.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32));
+            self.prm.load_matching(&f, &["progress_head"])?;
+            self.pg.load_matching(&f, &["progress_head"])?;
+        }
+        if let Some(init) = &self.spec.init {
+            self.prm
+                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+            self.pg
+                .load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
+        }
+        if !self.spec.train.train_vision {
+            self.prm.copy_vision_from(&self.pg)?;
+        }
+        Ok(())
+    }
+
+    /// The variables a stage's optimiser updates: all but a frozen vision tower's.
+    fn trainable(&self, m: &TrainModule) -> Vec<(String, candle_core::Var)> {
+        m.vars()
+            .into_iter()
+            .filter(|(n, _)| self.spec.train.train_vision || !n.starts_with(VISION_PREFIX))
+            .collect()
+    }
+
+    /// Fills the frozen tower's features of trajectories that lack them (no-op while the
+    /// tower trains).
+    fn features(&self, trajs: &mut [&mut Trajectory]) -> Result<()> {
+        if self.spec.train.train_vision {
+            return Ok(());
+        }
+        data::compute_features(&self.pg.vlm, trajs)
     }
 
     fn open(dir: &Path, spec: RunSpec, model: ModelConfig, tok: Tokenizer) -> Result<Trainer> {
@@ -230,7 +296,10 @@ impl Trainer {
             c.seed.wrapping_mul(2).wrapping_add(2),
             max_pos,
         )?;
-        let mut dc = DatasetConfig::default();
+        let mut dc = DatasetConfig {
+            train_houses: c.train_houses,
+            ..DatasetConfig::default()
+        };
         dc.set_episodes(Split::Train, c.train_episodes);
         let train = Arc::new(Dataset::generate(Split::Train, &dc)?);
         let offline = match &spec.offline {
@@ -287,8 +356,13 @@ impl Trainer {
     /// The expert (or offline) trajectory `i`, generated once.
     fn base(&mut self, i: usize) -> Result<&mut Trajectory> {
         let camera = self.camera();
-        if let Some(o) = &mut self.offline {
-            return Ok(&mut o[i]);
+        if self.offline.is_some() {
+            if !self.spec.train.train_vision {
+                let vlm = self.pg.vlm.clone();
+                let o = self.offline.as_mut().expect("checked");
+                data::compute_features(&vlm, &mut [&mut o[i]])?;
+            }
+            return Ok(&mut self.offline.as_mut().expect("checked")[i]);
         }
         if !self.experts.contains_key(&i) {
             let train = self.train.clone();
@@ -303,6 +377,8 @@ impl Trainer {
                 200,
                 Driver::Expert,
             )?;
+            let mut t = t;
+            self.features(&mut [&mut t])?;
             self.experts.insert(i, t);
         }
         Ok(self.experts.get_mut(&i).expect("inserted above"))
@@ -377,11 +453,11 @@ impl Trainer {
         }
         let ck = self.dir.join("checkpoint");
         let mut prm_opt = match stage {
-            Stage::Sapp | Stage::Ppcf => Some(AdamW::new(self.prm.vars())?),
+            Stage::Sapp | Stage::Ppcf => Some(AdamW::new(self.trainable(&self.prm))?),
             Stage::Pgpp => None,
         };
         let mut pg_opt = match stage {
-            Stage::Pgpp | Stage::Ppcf => Some(AdamW::new(self.pg.vars())?),
+            Stage::Pgpp | Stage::Ppcf => Some(AdamW::new(self.trainable(&self.pg))?),
             Stage::Sapp => None,
         };
         if resuming && self.state.step > 0 {
@@ -484,14 +560,16 @@ impl Trainer {
         )?;
         if self.spec.train.eval_episodes > 0 && self.offline.is_none() {
             let agent = module::agent(&self.model, &self.tok, &self.prm, &self.pg)?;
+            // val_seen: what a run reports about itself must not be a number anyone tunes on
+            // val_unseen with.
             let rep = eval::evaluate(
                 &agent,
-                Split::ValUnseen,
+                Split::ValSeen,
                 self.spec.train.eval_episodes,
                 &mut |_| {},
             )?;
             obs.event(&Event::Info(format!(
-                "after {}: val_unseen ({} episodes) SR {:.1} SPL {:.1} NE {:.2}",
+                "after {}: val_seen ({} episodes) SR {:.1} SPL {:.1} NE {:.2}",
                 stage.name(),
                 rep.summary.episodes,
                 rep.summary.sr,
@@ -542,9 +620,12 @@ impl Trainer {
         rng: &mut ChaCha8Rng,
         frozen: &pthink_runtime::Vlm,
     ) -> Result<(Tensor, Metrics)> {
+        let aux = self.spec.train.variant == Variant::InstructionReasoning;
+        if self.spec.train.batch_trajectories > 0 && !aux {
+            return self.pgpp_batch_step(rng, frozen);
+        }
         let mut losses = Vec::new();
         let mut metrics = Metrics::new();
-        let aux = self.spec.train.variant == Variant::InstructionReasoning;
         for _ in 0..self.spec.train.episodes_per_step {
             let n = self.base_len() + self.pool.len();
             let i = rng.random_range(0..n);
@@ -581,6 +662,98 @@ impl Trainer {
         finish(losses, metrics)
     }
 
+    /// Times `steps` optimiser steps of stage 2 on each path from a fresh start (trajectories
+    /// rolled out, and features computed, as a real run does on first use); the run's weights
+    /// are left as the last path's steps made them.
+    pub fn bench_pgpp(&mut self, steps: usize) -> Result<PgppBench> {
+        let frozen = self.prm.snapshot()?;
+        let saved = self.spec.train.clone();
+        let time = |t: &mut Trainer| -> Result<(f64, f64)> {
+            t.experts.clear();
+            let sched = t.spec.train.pgpp.clone();
+            let mut opt = AdamW::new(t.trainable(&t.pg))?;
+            let t0 = Instant::now();
+            let mut points = 0.0;
+            for s in 0..steps {
+                let mut rng = step_rng(t.spec.train.seed, Stage::Pgpp, s);
+                let (loss, m) = t.pgpp_step(&mut rng, &frozen)?;
+                let g = loss.backward()?;
+                opt.step(&g, sched.lr_at(s), sched.weight_decay, sched.clip)?;
+                points += m.get("samples").copied().unwrap_or(0.0);
+            }
+            Ok((points, t0.elapsed().as_secs_f64()))
+        };
+        // Before: 2 trajectories x 4 decision points a step, tower trained, frames re-encoded.
+        self.spec.train.train_vision = true;
+        self.spec.train.batch_trajectories = 0;
+        self.spec.train.episodes_per_step = 2;
+        self.spec.train.steps_per_episode = 4;
+        let before = time(self)?;
+        self.spec.train = saved;
+        self.spec.train.train_vision = false;
+        if self.spec.train.batch_trajectories == 0 {
+            self.spec.train.batch_trajectories = 16;
+        }
+        let after = time(self)?;
+        let (bp, ap) = (before.0 / before.1, after.0 / after.1);
+        Ok(PgppBench {
+            steps,
+            threads: rayon::current_num_threads(),
+            before_points: before.0,
+            before_seconds: before.1,
+            before_points_per_second: bp,
+            after_points: after.0,
+            after_seconds: after.1,
+            after_points_per_second: ap,
+            speedup: ap / bp,
+        })
+    }
+
+    /// A batched PGPP step: `batch_trajectories` trajectories drawn from the expert data and the
+    /// DAgger pool, every decision point of each (`stages::pgpp_batch`).
+    fn pgpp_batch_step(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        frozen: &pthink_runtime::Vlm,
+    ) -> Result<(Tensor, Metrics)> {
+        let mut picked = Vec::new();
+        for _ in 0..self.spec.train.batch_trajectories {
+            let n = self.base_len() + self.pool.len();
+            let i = rng.random_range(0..n);
+            let mut traj = if i < self.base_len() {
+                self.base(i)?.clone()
+            } else {
+                self.pool[i - self.base_len()].clone()
+            };
+            let steps: Vec<usize> = (0..traj.len()).collect();
+            {
+                let ctx = self.ctx();
+                stages::label_progress(frozen, &mut traj, &steps, &ctx)?;
+            }
+            if i < self.base_len() {
+                let p = traj.progress.clone();
+                self.base(i)?.progress = p;
+            } else {
+                let j = i - self.base_len();
+                self.pool[j].progress = traj.progress.clone();
+            }
+            picked.push((traj, steps));
+        }
+        let items: Vec<(&Trajectory, Vec<usize>)> =
+            picked.iter().map(|(t, s)| (t, s.clone())).collect();
+        let ctx = self.ctx();
+        let (loss, m) =
+            stages::pgpp_batch(&self.pg.vlm, &items, &ctx, self.spec.train.inflection_weight)?;
+        let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
+        let mut m = m;
+        for (k, v) in m.iter_mut() {
+            if k != "samples" {
+                *v /= n;
+            }
+        }
+        Ok((loss, m))
+    }
+
     /// DAgger round `r`: roll out the current policy mixed with the expert (beta^r) on
     /// training episodes, labelled by the expert; the trajectories join the pool.
     fn dagger(
@@ -603,27 +776,45 @@ impl Trainer {
         )?;
         let mut rng = step_rng(c.seed ^ 0xDA66E5, Stage::Pgpp, r);
         let train = self.train.clone();
-        let mut runner = Runner::new(&train, self.camera());
+        let camera = self.camera();
         let t0 = Instant::now();
-        let mut added = 0;
+        // Which episodes, their step caps and each rollout's own generator, drawn up front so
+        // that the rollouts can run on both cores and still give the same pool.
+        let mut picks = Vec::with_capacity(n);
         for _ in 0..n {
             let i = rng.random_range(0..self.train.episodes.len());
-            let ep = self.train.episodes[i].clone();
             let max = (3 * self.base(i)?.len()).max(10);
-            let t = data::rollout(
-                &mut runner,
-                &ep,
-                &self.tok,
-                self.model.chunk,
-                self.model.chunk,
-                max,
-                Driver::Mixed {
-                    agent: &agent,
-                    beta,
-                    rng: &mut rng,
-                },
-            )?;
+            picks.push((i, max, rng.random::<u64>()));
+        }
+        let (tok, chunk) = (&self.tok, self.model.chunk);
+        let rolled: Vec<(usize, Trajectory)> = {
+            use rayon::prelude::*;
+            picks
+                .par_iter()
+                .map(|&(i, max, seed)| {
+                    let mut runner = Runner::new(&train, camera);
+                    let mut r = ChaCha8Rng::seed_from_u64(seed);
+                    let t = data::rollout(
+                        &mut runner,
+                        &train.episodes[i],
+                        tok,
+                        chunk,
+                        chunk,
+                        max,
+                        Driver::Mixed {
+                            agent: &agent,
+                            beta,
+                            rng: &mut r,
+                        },
+                    )?;
+                    Ok((i, t))
+                })
+                .collect::<Result<Vec<_>>>()?
+        };
+        let mut added = 0;
+        for (i, mut t) in rolled {
             if !t.is_empty() {
+                self.features(&mut [&mut t])?;
                 self.state.pool.push(TrajectoryRecord::of(&t, i));
                 self.pool.push(t);
                 added += 1;
@@ -670,6 +861,8 @@ impl Trainer {
                 },
             )?
         };
+        let mut traj = traj;
+        self.features(&mut [&mut traj])?;
         let states: Vec<usize> = {
             let all: Vec<usize> = (0..traj.len()).collect();
             let mut v: Vec<usize> = all

@@ -453,3 +453,154 @@ pub fn ppcf_logprobs(
     }
     Ok(Tensor::stack(&out, 0)?)
 }
+
+/// The image tokens `[F, per_frame, hidden]` of `keys` (trajectory, frame; `None` a black
+/// frame): cached features where the trajectory has them, else the tower in `mode`, then the
+/// projector.
+pub fn batch_frames(
+    vlm: &Vlm,
+    trajs: &[&Trajectory],
+    keys: &[(usize, Option<usize>)],
+    mode: Mode,
+) -> Result<Tensor> {
+    let size = vlm.config().vision.image_size;
+    let mut rows: Vec<Option<Tensor>> = vec![None; keys.len()];
+    let mut pixels = Vec::new();
+    let mut live = Vec::new();
+    let mut black = None;
+    for (r, &(ti, f)) in keys.iter().enumerate() {
+        let t = trajs[ti];
+        match (&t.features, f) {
+            (Some(feats), Some(i)) => {
+                rows[r] = Some(feats.get(i)?.to_dtype(candle_core::DType::F32)?)
+            }
+            (Some(_), None) => {
+                if black.is_none() {
+                    black = Some(prompt::black_features(vlm)?);
+                }
+                rows[r] = black.clone();
+            }
+            (None, f) => {
+                pixels.push(match f {
+                    Some(i) => {
+                        let (w, h) = t.frame_size;
+                        pthink_runtime::agent::preprocess(&t.frames[i], w, h, size)?
+                    }
+                    None => Tensor::full(-1f32, (1, 3, size, size), &candle_core::Device::Cpu)?,
+                });
+                live.push(r);
+            }
+        }
+    }
+    if !pixels.is_empty() {
+        let f = vlm.vision_features(&Tensor::cat(&pixels, 0)?, mode)?;
+        for (j, &r) in live.iter().enumerate() {
+            rows[r] = Some(f.get(j)?);
+        }
+    }
+    let rows: Vec<Tensor> = rows.into_iter().flatten().collect();
+    Ok(vlm.project(&Tensor::stack(&rows, 0)?, mode)?)
+}
+
+/// PGPP over many trajectories in one batched pass (`crate::batch`): each trajectory's decision
+/// points whose history starts at frame 0 share one packed sequence, the others get one each;
+/// the loss is the mean over decision points of the chunk NLL, weighted by
+/// `inflection_weight` where the expert's action changes (VLN-CE). Progress must be labelled.
+/// Metrics: nll (unweighted mean), acc_first, samples, inflections.
+pub fn pgpp_batch(
+    pg: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    ctx: &Ctx,
+    inflection_weight: f64,
+) -> Result<(Tensor, Metrics)> {
+    use crate::batch::Seq;
+    let sp = &ctx.tok.special;
+    let k = ctx.model.chunk;
+    let per_frame = pg.config().tokens_per_frame();
+    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
+    let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
+    let mut key_of = std::collections::HashMap::new();
+    let mut frame = |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
+        *key_of.entry((ti, f)).or_insert_with(|| {
+            keys.push((ti, f));
+            keys.len() - 1
+        })
+    };
+    let mut seqs = Vec::new();
+    let mut weights = Vec::new();
+    let mut m = Metrics::new();
+    let mut group = 0;
+    for (ti, (traj, steps)) in items.iter().enumerate() {
+        let pre = prompt::prefix(sp.bos, &traj.instruction);
+        let mut sorted = steps.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        // Points whose histories are runs of frames from the same first frame (the streaming
+        // window between two drops) nest, so each such group packs into one sequence.
+        let mut groups: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+        let mut single = Vec::new();
+        for &t in &sorted {
+            let h = prompt::history(ctx.model, t);
+            match h.first().copied().flatten() {
+                Some(s0) if h.iter().enumerate().all(|(j, f)| *f == Some(s0 + j)) => {
+                    groups.entry(s0).or_default().push(t)
+                }
+                _ => single.push(t),
+            }
+        }
+        let mut add_point = |q: &mut Seq, t: usize, row_of: &dyn Fn(&mut Seq, &[u32]) -> usize| {
+            let progress = traj.progress[t].clone().unwrap_or_default();
+            let targets: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
+            let mut suffix = policy_suffix(ctx, &progress);
+            suffix.extend_from_slice(&targets[..k - 1]);
+            let row = row_of(q, &suffix);
+            let w = if traj.inflection(t) {
+                add(&mut m, "inflections", 1.0);
+                inflection_weight
+            } else {
+                1.0
+            };
+            q.targets(row + suffix.len() - k, &targets, w as f32, group);
+            weights.push(w);
+            group += 1;
+        };
+        for (s0, points) in groups {
+            let last = *points.last().expect("groups are never empty");
+            let mut q = Seq::new();
+            q.tokens(&pre);
+            let mut next = points.iter().peekable();
+            for j in s0..=last {
+                q.tokens(&[sp.image]);
+                q.frame(frame(&mut keys, ti, Some(j)), per_frame);
+                while let Some(&t) = next.next_if(|&&t| t == j) {
+                    add_point(&mut q, t, &|q, s| q.branch(s));
+                }
+            }
+            seqs.push(q);
+        }
+        for t in single {
+            let mut q = Seq::new();
+            q.tokens(&pre);
+            for f in prompt::history(ctx.model, t) {
+                q.tokens(&[sp.image]);
+                q.frame(frame(&mut keys, ti, f), per_frame);
+            }
+            add_point(&mut q, t, &|q, s| q.tokens(s));
+            seqs.push(q);
+        }
+    }
+    let frames = batch_frames(pg, &trajs, &keys, Mode::Train)?;
+    let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
+    let loss = scored.weighted_nll(weights.iter().sum())?;
+    let stats = scored.target_stats(&sp.action)?;
+    let mut seen = vec![false; group];
+    for (t, (nll, ok)) in scored.targets.iter().zip(&stats) {
+        add(&mut m, "nll", *nll);
+        if !seen[t.group] {
+            seen[t.group] = true;
+            add(&mut m, "acc_first", *ok as u8 as f64);
+        }
+    }
+    add(&mut m, "samples", group as f64);
+    Ok((loss, m))
+}

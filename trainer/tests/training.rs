@@ -247,6 +247,7 @@ fn tiny_spec(dir_cfg: impl FnOnce(&mut TrainConfig)) -> RunSpec {
         stages: vec![Stage::Sapp, Stage::Pgpp, Stage::Ppcf],
         offline: None,
         init: None,
+        base: None,
     }
 }
 
@@ -396,4 +397,54 @@ fn packed_pgpp_equals_one_pass_per_decision_point() {
     }
     // The packed path was taken (and, past the window, the unpacked one alongside it).
     assert!(packed_points > 4, "{packed_points}");
+}
+
+#[test]
+fn batched_pgpp_equals_one_pass_per_decision_point() {
+    let s = setup();
+    let (prm, pg) = modules(&s);
+    let ctx = s.ctx();
+    let frozen = prm.snapshot().unwrap();
+    let mut labelled = Vec::new();
+    let mut reference = 0f32;
+    let mut acc = 0.0;
+    let mut points = 0.0;
+    for traj in &s.trajs {
+        let mut t = traj.clone();
+        let steps: Vec<usize> = (0..t.len()).collect();
+        stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
+        let (b, mb) = stages::pgpp_unpacked(&pg.vlm, &t, &steps, &ctx).unwrap();
+        reference += b.to_scalar::<f32>().unwrap();
+        acc += mb["acc_first"];
+        points += mb["samples"];
+        labelled.push((t, steps));
+    }
+    // Past the window (12 decision points, W = 8) some histories no longer start at frame 0.
+    assert!(labelled.iter().any(|(t, _)| t.len() > s.model.window));
+    let items: Vec<(&Trajectory, Vec<usize>)> =
+        labelled.iter().map(|(t, st)| (t, st.clone())).collect();
+    let (loss, m) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0).unwrap();
+    assert_eq!(m["samples"], points);
+    assert_eq!(m["acc_first"], acc);
+    let got = loss.to_scalar::<f32>().unwrap() * points as f32;
+    assert!(
+        (got - reference).abs() <= 1e-4 * reference.abs(),
+        "batched {got} vs one pass per point {reference}"
+    );
+    // With frozen-tower features the batch gives the same loss as from pixels.
+    let mut with_features: Vec<(Trajectory, Vec<usize>)> = labelled.clone();
+    for (t, _) in with_features.iter_mut() {
+        data::compute_features(&pg.vlm, &mut [t]).unwrap();
+        assert!(t.features.is_some());
+    }
+    let items: Vec<(&Trajectory, Vec<usize>)> =
+        with_features.iter().map(|(t, st)| (t, st.clone())).collect();
+    let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0).unwrap();
+    let c = cached.to_scalar::<f32>().unwrap() * points as f32;
+    // f16 features: within half a percent.
+    assert!((c - reference).abs() <= 5e-3 * reference.abs(), "{c} vs {reference}");
+    // Inflection weighting moves the loss towards the inflection points' NLL.
+    let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2).unwrap();
+    assert!(mw["inflections"] > 0.0);
+    assert_ne!(weighted.to_scalar::<f32>().unwrap(), cached.to_scalar::<f32>().unwrap());
 }

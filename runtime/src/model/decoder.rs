@@ -130,6 +130,37 @@ impl Decoder {
         self.run(x, &cos, &sin, Some(mask), None, mode)
     }
 
+    /// Runs a padded batch `x` (`[b, t, hidden]`, no cache) with per-sequence RoPE positions
+    /// (`positions` `[b, t]` u32) and per-sequence additive masks `[b, t, t]` (0 or -inf): many
+    /// packed prompts in one pass, which is what makes a training step large enough for both
+    /// cores. Every row must see at least one key (padding rows see themselves). Returns the
+    /// final-norm hidden states `[b, t, hidden]`.
+    pub fn forward_batch(
+        &self,
+        x: &Tensor,
+        positions: &Tensor,
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        if positions.dims() != [b, t] || mask.dims() != [b, t, t] {
+            candle_core::bail!(
+                "batch of {b} x {t} tokens needs positions [{b}, {t}] and a mask [{b}, {t}, {t}], got {:?} and {:?}",
+                positions.dims(),
+                mask.dims()
+            );
+        }
+        let max = self.cos.dim(0)? as u32;
+        if positions.max_all()?.to_scalar::<u32>()? >= max {
+            candle_core::bail!("a position exceeds the {max} positions of this model");
+        }
+        let idx = positions.flatten_all()?;
+        let half = self.cos.dim(1)?;
+        let cos = self.cos.index_select(&idx, 0)?.reshape((b, t, half))?;
+        let sin = self.sin.index_select(&idx, 0)?.reshape((b, t, half))?;
+        self.run(x, &cos, &sin, Some(mask), None, mode)
+    }
+
     fn run(
         &self,
         x: &Tensor,
@@ -139,7 +170,10 @@ impl Decoder {
         mut cache: Option<&mut KvCache>,
         mode: Mode,
     ) -> Result<Tensor> {
-        let (_, t, _) = x.dims3()?;
+        let (b, t, _) = x.dims3()?;
+        if b > 1 && cache.is_some() {
+            candle_core::bail!("a KV cache holds one sequence, not a batch of {b}");
+        }
         let heads = self.cfg.num_attention_heads;
         let kvh = self.cfg.num_key_value_heads;
         let hd = self.cfg.hidden_size / heads;
@@ -150,25 +184,26 @@ impl Decoder {
             let h = l.ln1.forward(&x, mode)?;
             let q =
                 l.q.forward(&h)?
-                    .reshape((1, t, heads, hd))?
+                    .reshape((b, t, heads, hd))?
                     .transpose(1, 2)?
                     .contiguous()?;
             let k =
                 l.k.forward(&h)?
-                    .reshape((1, t, kvh, hd))?
+                    .reshape((b, t, kvh, hd))?
                     .transpose(1, 2)?
                     .contiguous()?;
             let v =
                 l.v.forward(&h)?
-                    .reshape((1, t, kvh, hd))?
+                    .reshape((b, t, kvh, hd))?
                     .transpose(1, 2)?
                     .contiguous()?;
-            let (q, k) = match mode {
-                Mode::Train => (
+            let (q, k) = match (mode, cos.rank()) {
+                (_, 3) => (rope_batched(&q, cos, sin)?, rope_batched(&k, cos, sin)?),
+                (Mode::Train, _) => (
                     candle_nn::rotary_emb::rope_slow(&q, cos, sin)?,
                     candle_nn::rotary_emb::rope_slow(&k, cos, sin)?,
                 ),
-                Mode::Infer => (
+                (Mode::Infer, _) => (
                     candle_nn::rotary_emb::rope(&q, cos, sin)?,
                     candle_nn::rotary_emb::rope(&k, cos, sin)?,
                 ),
@@ -180,25 +215,31 @@ impl Decoder {
             let total = k.dim(2)?;
             // Grouped-query attention without copying K/V: fold the query heads that share a
             // KV head into the row dimension.
-            let qg = q.reshape((1, kvh, rep * t, hd))?;
+            let qg = q.reshape((b, kvh, rep * t, hd))?;
             // One binding, so that the unmasked scores are freed as soon as the masked ones
             // exist (at a 2,000-token prefill each is [heads, t, t] f32: 0.5 GB for an 8B).
             let scores = {
                 let s = (qg.matmul(&k.t()?)? * scale)?;
                 match mask {
-                    Some(m) => s
-                        .reshape((1, kvh, rep, t, total))?
-                        .broadcast_add(m)?
-                        .reshape((1, kvh, rep * t, total))?,
+                    Some(m) => {
+                        let m = if m.rank() == 3 {
+                            m.reshape((b, 1, 1, t, total))?
+                        } else {
+                            m.clone()
+                        };
+                        s.reshape((b, kvh, rep, t, total))?
+                            .broadcast_add(&m)?
+                            .reshape((b, kvh, rep * t, total))?
+                    }
                     None => s,
                 }
             };
             let att = softmax(&scores, mode)?;
             let o = att
                 .matmul(&v)?
-                .reshape((1, heads, t, hd))?
+                .reshape((b, heads, t, hd))?
                 .transpose(1, 2)?
-                .reshape((1, t, heads * hd))?;
+                .reshape((b, t, heads * hd))?;
             x = (x + l.o.forward(&o)?)?;
             let h = l.ln2.forward(&x, mode)?;
             let mlp = l
@@ -216,6 +257,18 @@ impl Decoder {
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         self.lm_head.forward(hidden)
     }
+}
+
+/// RoPE (non-interleaved halves) with per-sequence tables `cos`, `sin` `[b, t, head_dim / 2]`
+/// on `x` `[b, heads, t, head_dim]`, from differentiable ops.
+fn rope_batched(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let d = x.dim(3)?;
+    let cos = Tensor::cat(&[cos, cos], 2)?.unsqueeze(1)?;
+    let sin = Tensor::cat(&[sin, sin], 2)?.unsqueeze(1)?;
+    let x1 = x.narrow(3, 0, d / 2)?;
+    let x2 = x.narrow(3, d / 2, d / 2)?;
+    let rot = Tensor::cat(&[&x2.neg()?, &x1], 3)?;
+    x.broadcast_mul(&cos)? + rot.broadcast_mul(&sin)?
 }
 
 /// Additive causal mask `[t, start + t]` for `t` new queries after `start` cached keys.

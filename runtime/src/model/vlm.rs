@@ -63,8 +63,18 @@ impl Vlm {
 
     /// Image tokens of `n` frames: `pixels` `[n, 3, S, S]` in [-1, 1] -> `[n, tokens, hidden]`.
     pub fn encode_frames(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
-        let feats = self.vit.forward(pixels, mode)?;
-        self.projector.forward(&feats, mode)
+        self.project(&self.vision_features(pixels, mode)?, mode)
+    }
+
+    /// The vision tower's features at the select layer, `[n, patches, vision hidden]`: what a
+    /// frozen tower's cache keeps (the trainer computes them once per frame).
+    pub fn vision_features(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.vit.forward(pixels, mode)
+    }
+
+    /// The projector: vision features `[n, patches, vision hidden]` -> image tokens.
+    pub fn project(&self, features: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.projector.forward(&features.to_dtype(candle_core::DType::F32)?, mode)
     }
 
     /// The embeddings `[1, t, hidden]` of a prompt.
@@ -103,6 +113,18 @@ impl Vlm {
     ) -> Result<Tensor> {
         let x = self.embed(pieces)?;
         self.llm.forward_packed(&x, positions, mask, mode)
+    }
+
+    /// Decoder pass over a padded batch of input embeddings `[b, t, hidden]` with
+    /// per-sequence positions and masks (see [`Decoder::forward_batch`]).
+    pub fn forward_embeddings_batch(
+        &self,
+        x: &Tensor,
+        positions: &Tensor,
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        self.llm.forward_batch(x, positions, mask, mode)
     }
 
     /// The completed fraction in [0, 1] that the scalar head reads from hidden states

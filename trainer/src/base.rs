@@ -1,0 +1,795 @@
+//! Stage 0: the base model, pthink's stand-in for NVILA-2B's pretraining (docs/METHOD.md,
+//! "Stage 0"). One module of the agents' architecture (ViT, projector, decoder) learns, from
+//! data the simulator makes for free and that holds no progress labels and no sub-instruction
+//! boundaries:
+//! - frame captions from the scene state: the room the camera is in, each visible landmark
+//!   (category, colour, side, distance band) nearest first, and the visible doorways;
+//! - inverse dynamics: the action between two consecutive frames;
+//! - text: language modelling of train-split instructions, and copying a random prefix of
+//!   one after `<progress>` (a copy skill, never paired with a trajectory).
+//!
+//! Both modules of every variant start from the base (`pthink train --base DIR`).
+//!
+//! Run directory: `run.json` (the [`BaseConfig`]), `log.jsonl`, `checkpoint/` (weights,
+//! optimiser moments, state), `eval.json` (the last measurement on val_unseen houses), and
+//! `model/`, a runtime model directory whose PRM and PG-VLA are both the base.
+
+use crate::batch::{self, Seq};
+use crate::error::{file_err, Result, TrainError};
+use crate::module::{write_atomic, TrainModule};
+use crate::optim::AdamW;
+use crate::run::{self, sim_tokenizer, Event, Observer};
+use crate::config::Schedule;
+use candle_core::Tensor;
+use pthink_runtime::agent::preprocess;
+use pthink_runtime::{preset, Mode, ModelConfig, Precision, Tokenizer};
+use pthink_sim::world::Material;
+use pthink_sim::{Action, Dataset, DatasetConfig, Pose, Renderer, Split, World};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Everything a base run needs (`run.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaseConfig {
+    pub preset: String,
+    pub seed: u64,
+    /// Houses of the train split the frames come from (the sim's seeds; val_unseen's houses
+    /// are never among them).
+    pub train_houses: usize,
+    pub schedule: Schedule,
+    /// Samples of each task in one optimiser step.
+    pub captions: usize,
+    pub dynamics: usize,
+    pub texts: usize,
+    /// Weight of the instruction language-modelling tokens (copy tokens weigh 1).
+    pub lm_weight: f64,
+    /// Measure on val_unseen houses every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Samples of each task in a measurement.
+    pub eval_samples: usize,
+    pub checkpoint_every: usize,
+}
+
+impl BaseConfig {
+    pub fn new(preset_name: &str, seed: u64) -> Result<BaseConfig> {
+        let sched = |steps, lr, warmup| Schedule {
+            steps,
+            lr,
+            warmup,
+            weight_decay: 0.01,
+            clip: 1.0,
+        };
+        match preset_name {
+            "small" => Ok(BaseConfig {
+                preset: preset_name.into(),
+                seed,
+                train_houses: 240,
+                schedule: sched(2000, 1e-3, 100),
+                captions: 32,
+                dynamics: 24,
+                texts: 16,
+                lm_weight: 0.5,
+                eval_every: 250,
+                eval_samples: 200,
+                checkpoint_every: 100,
+            }),
+            "tiny" => Ok(BaseConfig {
+                preset: preset_name.into(),
+                seed,
+                train_houses: 4,
+                schedule: sched(6, 3e-3, 2),
+                captions: 4,
+                dynamics: 4,
+                texts: 2,
+                lm_weight: 0.5,
+                eval_every: 3,
+                eval_samples: 8,
+                checkpoint_every: 2,
+            }),
+            other => Err(TrainError::Config(format!(
+                "preset `{other}` has no base-model defaults (pretrain tiny or small)"
+            ))),
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.captions + self.dynamics + self.texts == 0 {
+            return Err(TrainError::Config(
+                "captions, dynamics and texts are all 0: nothing to train".into(),
+            ));
+        }
+        if self.train_houses == 0 || self.checkpoint_every == 0 || self.eval_every == 0 {
+            return Err(TrainError::Config(
+                "train_houses, checkpoint_every and eval_every must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One attribute of a caption, for per-attribute accuracy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Attribute {
+    Room,
+    Category,
+    Colour,
+    Side,
+    Distance,
+    Door,
+    End,
+}
+
+impl Attribute {
+    const ALL: [Attribute; 7] = [
+        Attribute::Room,
+        Attribute::Category,
+        Attribute::Colour,
+        Attribute::Side,
+        Attribute::Distance,
+        Attribute::Door,
+        Attribute::End,
+    ];
+    fn name(self) -> &'static str {
+        match self {
+            Attribute::Room => "room",
+            Attribute::Category => "category",
+            Attribute::Colour => "colour",
+            Attribute::Side => "side",
+            Attribute::Distance => "distance",
+            Attribute::Door => "door",
+            Attribute::End => "end",
+        }
+    }
+}
+
+/// A caption: words, each tagged with the attribute it states.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Caption {
+    pub words: Vec<(String, Attribute)>,
+}
+
+impl Caption {
+    pub fn text(&self) -> String {
+        self.words
+            .iter()
+            .map(|(w, _)| w.as_str())
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+}
+
+/// Landmarks and doorways visible at most this far, and at most this many of each.
+const MAX_RANGE: f32 = 8.0;
+const MAX_LANDMARKS: usize = 4;
+const MAX_DOORS: usize = 2;
+
+/// Every word a caption can use (the tokenizer must know them).
+pub fn caption_vocabulary() -> String {
+    use pthink_sim::house::{Category, Colour, RoomKind};
+    let mut w: Vec<String> = RoomKind::ALL.iter().map(|r| r.name().to_string()).collect();
+    w.extend(Category::ALL.iter().map(|c| c.name().to_string()));
+    w.extend(Colour::ALL.iter().map(|c| c.name().to_string()));
+    w.extend(
+        ["caption", "door", "left", "ahead", "right", "near", "mid", "far", "none"]
+            .map(String::from),
+    );
+    w.join(" ")
+}
+
+fn side_and_band(pose: &Pose, p: (f32, f32)) -> Option<(f32, &'static str, &'static str)> {
+    let (fx, fy) = pose.dir();
+    let (dx, dy) = (p.0 - pose.x, p.1 - pose.y);
+    let ahead = dx * fx + dy * fy;
+    let right = dx * fy - dy * fx;
+    let dist = (dx * dx + dy * dy).sqrt();
+    // Inside the 90-degree field of view, in front of the camera.
+    if ahead <= 0.05 || right.abs() > ahead || dist > MAX_RANGE {
+        return None;
+    }
+    let side = if right > ahead * 0.27 {
+        "right"
+    } else if right < -ahead * 0.27 {
+        "left"
+    } else {
+        "ahead"
+    };
+    let band = if dist < 1.5 {
+        "near"
+    } else if dist < 3.0 {
+        "mid"
+    } else {
+        "far"
+    };
+    Some((dist, side, band))
+}
+
+/// Whether walls leave the line of sight from the camera to `p` open (sampled every 5 cm;
+/// the last 15 cm, inside the target, are not checked).
+fn line_of_sight(world: &World, from: (f32, f32), p: (f32, f32)) -> bool {
+    let len = ((p.0 - from.0).powi(2) + (p.1 - from.1).powi(2)).sqrt();
+    let n = ((len - 0.15).max(0.0) / 0.05).ceil() as usize;
+    (0..n).all(|i| {
+        let t = i as f32 * 0.05 / len.max(1e-6);
+        let m = world.material_at(from.0 + (p.0 - from.0) * t, from.1 + (p.1 - from.1) * t);
+        !matches!(m, Material::Wall | Material::Frame)
+    })
+}
+
+/// The caption of the view from `pose`, from the scene state.
+pub fn caption(world: &World, pose: &Pose) -> Caption {
+    let house = &world.house;
+    let mut c = Caption::default();
+    let push = |s: &str, a: Attribute, c: &mut Caption| {
+        for w in s.split_whitespace() {
+            c.words.push((w.to_string(), a));
+        }
+    };
+    let room = world
+        .room_at(pose.x, pose.y)
+        .map(|r| house.rooms[r].kind.name())
+        .unwrap_or("none");
+    push(room, Attribute::Room, &mut c);
+    let mut seen: Vec<(f32, &pthink_sim::house::Object, &str, &str)> = house
+        .objects
+        .iter()
+        .filter_map(|o| {
+            let (cx, cy) = o.centre();
+            let (d, side, band) = side_and_band(pose, (cx, cy))?;
+            line_of_sight(world, (pose.x, pose.y), (cx, cy)).then_some((d, o, side, band))
+        })
+        .collect();
+    seen.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (_, o, side, band) in seen.into_iter().take(MAX_LANDMARKS) {
+        push(o.category.name(), Attribute::Category, &mut c);
+        push(o.colour.name(), Attribute::Colour, &mut c);
+        push(side, Attribute::Side, &mut c);
+        push(band, Attribute::Distance, &mut c);
+    }
+    let mut doors: Vec<(f32, &str, &str)> = house
+        .doors
+        .iter()
+        .filter_map(|d| {
+            let p = d.centre();
+            let (dist, side, band) = side_and_band(pose, p)?;
+            line_of_sight(world, (pose.x, pose.y), p).then_some((dist, side, band))
+        })
+        .collect();
+    doors.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (_, side, band) in doors.into_iter().take(MAX_DOORS) {
+        push("door", Attribute::Door, &mut c);
+        push(side, Attribute::Side, &mut c);
+        push(band, Attribute::Distance, &mut c);
+    }
+    c
+}
+
+/// The houses of one side of the split, with their renderers.
+pub struct Houses {
+    worlds: Vec<(Arc<World>, Renderer)>,
+    instructions: Vec<String>,
+}
+
+impl Houses {
+    /// Train houses (`train_houses` of them) or val_unseen's, rendering at `size` pixels.
+    pub fn new(split: Split, train_houses: usize, size: usize, seed: u64) -> Result<Houses> {
+        let cfg = DatasetConfig {
+            seed,
+            train_houses,
+            train_episodes: train_houses * 4,
+            val_unseen_episodes: 12,
+            ..DatasetConfig::default()
+        };
+        let ds = Dataset::generate(split, &cfg)?;
+        let camera = crate::data::camera(size);
+        let worlds = ds
+            .scenes
+            .values()
+            .map(|h| {
+                let w = Arc::new(World::new(h.clone()));
+                let r = Renderer::new(&w, camera);
+                (w, r)
+            })
+            .collect();
+        Ok(Houses {
+            worlds,
+            instructions: ds.episodes.into_iter().map(|e| e.instruction_text).collect(),
+        })
+    }
+
+    fn pose(&self, rng: &mut ChaCha8Rng) -> (usize, Pose) {
+        loop {
+            let h = rng.random_range(0..self.worlds.len());
+            let w = &self.worlds[h].0;
+            let (wm, hm) = w.house.size_m();
+            let (x, y) = (rng.random::<f32>() * wm, rng.random::<f32>() * hm);
+            if w.is_navigable(x, y) {
+                let heading = rng.random::<f32>() * std::f32::consts::TAU;
+                return (h, Pose::new(x, y, heading));
+            }
+        }
+    }
+}
+
+/// One sample of the pretraining tasks, made from a generator seeded per sample.
+pub enum Sample {
+    Caption {
+        frame: Vec<u8>,
+        caption: Caption,
+    },
+    Dynamics {
+        before: Vec<u8>,
+        after: Vec<u8>,
+        action: Action,
+    },
+}
+
+fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
+    let (i, pose) = h.pose(rng);
+    let (w, r) = &h.worlds[i];
+    Sample::Caption {
+        frame: r.render(w, &pose).data,
+        caption: caption(w, &pose),
+    }
+}
+
+fn dynamics_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
+    loop {
+        let (i, pose) = h.pose(rng);
+        let (w, r) = &h.worlds[i];
+        let action = Action::ALL[rng.random_range(0..9)];
+        let next = w.apply(pose, action);
+        // A forward move that a wall cut short looks like a shorter move: keep full moves.
+        if action.forward_m() > 0.0 && next.dist(&pose) < action.forward_m() - 0.02 {
+            continue;
+        }
+        return Sample::Dynamics {
+            before: r.render(w, &pose).data,
+            after: r.render(w, &next).data,
+            action,
+        };
+    }
+}
+
+fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
+    let mut x = seed ^ tag.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 29)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ChaCha8Rng::seed_from_u64(x ^ (x >> 32))
+}
+
+/// `n` caption and `n` dynamics samples (`tag` separates steps and the evaluation set),
+/// rendered in parallel; deterministic in (seed, tag).
+fn samples(h: &Houses, seed: u64, tag: u64, captions: usize, dynamics: usize) -> Vec<Sample> {
+    (0..captions + dynamics)
+        .into_par_iter()
+        .map(|i| {
+            let mut rng = sample_rng(seed, tag, i as u64);
+            if i < captions {
+                caption_sample(h, &mut rng)
+            } else {
+                dynamics_sample(h, &mut rng)
+            }
+        })
+        .collect()
+}
+
+/// Sequences and frames of a set of samples, plus text samples.
+struct Built {
+    seqs: Vec<Seq>,
+    pixels: Vec<Tensor>,
+    /// Per target: the task and attribute it scores.
+    kinds: Vec<(Task, Option<Attribute>)>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Task {
+    Caption,
+    Dynamics,
+    Lm,
+    Copy,
+}
+
+fn build(
+    samples: &[Sample],
+    texts: &[(Vec<u32>, usize)],
+    tok: &Tokenizer,
+    model: &ModelConfig,
+    lm_weight: f32,
+) -> Result<Built> {
+    let sp = &tok.special;
+    let size = model.pgvla.vision.image_size;
+    let per_frame = model.pgvla.tokens_per_frame();
+    let caption_marker = tok.encode("caption")?;
+    let mut b = Built {
+        seqs: Vec::new(),
+        pixels: Vec::new(),
+        kinds: Vec::new(),
+    };
+    let frame = |b: &mut Built, rgb: &[u8]| -> Result<usize> {
+        b.pixels.push(preprocess(rgb, size, size, size)?);
+        Ok(b.pixels.len() - 1)
+    };
+    for s in samples {
+        let mut q = Seq::new();
+        match s {
+            Sample::Caption { frame: f, caption } => {
+                let fi = frame(&mut b, f)?;
+                q.tokens(&[sp.bos, sp.image]);
+                q.frame(fi, per_frame);
+                let mut words: Vec<u32> = Vec::new();
+                let mut attrs = Vec::new();
+                for (w, a) in &caption.words {
+                    for id in tok.encode(w)? {
+                        words.push(id);
+                        attrs.push(Some(*a));
+                    }
+                }
+                let mut input = caption_marker.clone();
+                input.extend_from_slice(&words);
+                let first = q.tokens(&input) + caption_marker.len() - 1;
+                words.push(sp.eos);
+                attrs.push(Some(Attribute::End));
+                q.targets(first, &words, 1.0 / words.len() as f32, 0);
+                b.kinds
+                    .extend(attrs.into_iter().map(|a| (Task::Caption, a)));
+            }
+            Sample::Dynamics {
+                before,
+                after,
+                action,
+            } => {
+                let f0 = frame(&mut b, before)?;
+                let f1 = frame(&mut b, after)?;
+                q.tokens(&[sp.bos, sp.image]);
+                q.frame(f0, per_frame);
+                q.tokens(&[sp.image]);
+                q.frame(f1, per_frame);
+                let row = q.tokens(&[sp.actions]);
+                q.targets(row, &[sp.action[action.index()]], 1.0, 0);
+                b.kinds.push((Task::Dynamics, None));
+            }
+        }
+        b.seqs.push(q);
+    }
+    for (ins, k) in texts {
+        let mut q = Seq::new();
+        let row = q.tokens(&[sp.bos]);
+        q.tokens(ins);
+        let lm = lm_weight / ins.len().max(1) as f32;
+        q.targets(row, ins, lm, 0);
+        b.kinds.extend(ins.iter().map(|_| (Task::Lm, None)));
+        let mut copy = vec![sp.progress];
+        copy.extend_from_slice(&ins[..*k]);
+        let at = q.tokens(&copy);
+        let mut target = ins[..*k].to_vec();
+        target.push(sp.eos);
+        q.targets(at, &target, 1.0 / target.len() as f32, 0);
+        b.kinds.extend(target.iter().map(|_| (Task::Copy, None)));
+        b.seqs.push(q);
+    }
+    Ok(b)
+}
+
+/// Per-task and per-attribute accuracy (argmax, teacher-forced: each word given the words
+/// before it) and the inverse-dynamics accuracy over the 10 action tokens.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BaseEval {
+    pub step: usize,
+    /// Caption accuracy per attribute (fraction of that attribute's words predicted right).
+    pub caption: std::collections::BTreeMap<String, f64>,
+    pub caption_nll: f64,
+    pub dynamics_accuracy: f64,
+    pub dynamics_nll: f64,
+    pub copy_accuracy: f64,
+    pub samples: usize,
+    pub split: String,
+}
+
+impl BaseEval {
+    pub fn summary(&self) -> String {
+        let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
+        format!(
+            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%",
+            self.split,
+            self.samples,
+            self.step,
+            c("room"),
+            c("category"),
+            c("colour"),
+            c("side"),
+            c("distance"),
+            c("door"),
+            self.dynamics_accuracy * 100.0,
+            self.copy_accuracy * 100.0
+        )
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct BaseState {
+    step: usize,
+    seconds: f64,
+}
+
+/// A stage-0 run.
+pub struct Pretrainer {
+    pub dir: PathBuf,
+    pub cfg: BaseConfig,
+    pub model: ModelConfig,
+    pub tok: Tokenizer,
+    pub base: TrainModule,
+    state: BaseState,
+    train: Houses,
+    unseen: Houses,
+    /// Stop after this many optimiser steps in this process (tests: simulate a kill).
+    pub stop_after: Option<usize>,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
+    let s = std::fs::read_to_string(p).map_err(|e| file_err(p, e))?;
+    serde_json::from_str(&s).map_err(|e| file_err(p, format!("invalid JSON: {e}")))
+}
+
+fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
+    let s = serde_json::to_string_pretty(v).map_err(|e| file_err(p, e))?;
+    write_atomic(p, s.as_bytes())
+}
+
+/// The model directory a `--base` argument names: a base run (its `model/`) or a model
+/// directory itself.
+pub fn base_model_dir(dir: &Path) -> Result<PathBuf> {
+    if dir.join("model").join("config.json").exists() {
+        return Ok(dir.join("model"));
+    }
+    if dir.join("config.json").exists() {
+        return Ok(dir.to_path_buf());
+    }
+    Err(file_err(
+        dir,
+        "is neither a base run with a finished model/ nor a model directory (run `pthink pretrain` first, and let it finish)",
+    ))
+}
+
+impl Pretrainer {
+    pub fn create(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
+        cfg.validate()?;
+        if dir.join("run.json").exists() {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                dir.display()
+            )));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        write_json(&dir.join("run.json"), &cfg)?;
+        Pretrainer::open(dir, cfg)
+    }
+
+    pub fn resume(dir: &Path) -> Result<Pretrainer> {
+        let cfg: BaseConfig = read_json(&dir.join("run.json"))?;
+        let mut p = Pretrainer::open(dir, cfg)?;
+        let ck = dir.join("checkpoint");
+        if ck.join("state.json").exists() {
+            p.state = read_json(&ck.join("state.json"))?;
+            p.base.load(&ck.join("base.safetensors"))?;
+        }
+        Ok(p)
+    }
+
+    fn open(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
+        let tok = sim_tokenizer()?;
+        let model = preset(&cfg.preset, tok.vocab_size())?;
+        let max_pos = model.max_sequence(&model.pgvla) + model.max_instruction_tokens;
+        let base = TrainModule::new(&model.pgvla, cfg.seed.wrapping_mul(2).wrapping_add(7), max_pos)?;
+        let size = model.pgvla.vision.image_size;
+        let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
+        let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
+        Ok(Pretrainer {
+            dir: dir.to_path_buf(),
+            cfg,
+            model,
+            tok,
+            base,
+            state: BaseState::default(),
+            train,
+            unseen,
+            stop_after: None,
+        })
+    }
+
+    fn log(&self, v: serde_json::Value) -> Result<()> {
+        let p = self.dir.join("log.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&p)
+            .map_err(|e| file_err(&p, e))?;
+        writeln!(f, "{v}").map_err(|e| file_err(&p, e))
+    }
+
+    fn texts(&self, houses: &Houses, rng: &mut ChaCha8Rng, n: usize) -> Result<Vec<(Vec<u32>, usize)>> {
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            let t = &houses.instructions[rng.random_range(0..houses.instructions.len())];
+            let ids = self.tok.encode(t)?;
+            let k = rng.random_range(0..=ids.len());
+            out.push((ids, k));
+        }
+        Ok(out)
+    }
+
+    /// The loss of one batch and its per-target scores.
+    fn pass(&self, built: &Built, mode: Mode, norm: usize) -> Result<(Tensor, batch::Scored)> {
+        let vlm = &self.base.vlm;
+        let frames = if built.pixels.is_empty() {
+            None
+        } else {
+            Some(vlm.encode_frames(&Tensor::cat(&built.pixels, 0)?, mode)?)
+        };
+        let scored = batch::forward(vlm, &built.seqs, frames.as_ref(), mode)?;
+        let loss = scored.weighted_nll(norm as f64)?;
+        Ok((loss, scored))
+    }
+
+    /// Measures the base on val_unseen houses (or train houses with `seen`).
+    pub fn evaluate(&self, seen: bool) -> Result<BaseEval> {
+        let houses = if seen { &self.train } else { &self.unseen };
+        let n = self.cfg.eval_samples;
+        let tag = 0xE7A1_0000 + seen as u64;
+        let all = samples(houses, self.cfg.seed, tag, n, n);
+        let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
+        let texts = self.texts(houses, &mut rng, n.min(100))?;
+        let mut hits: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
+        let (mut cap_nll, mut cap_n, mut dyn_hit, mut dyn_nll, mut dyn_n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut copy_hit, mut copy_n) = (0.0, 0.0);
+        let chunk = 64;
+        for (ci, part) in all.chunks(chunk).enumerate() {
+            let tx = if ci == 0 { &texts[..] } else { &[][..] };
+            let built = build(part, tx, &self.tok, &self.model, self.cfg.lm_weight as f32)?;
+            let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
+            let stats = scored.target_stats(&[])?;
+            let actions = scored.target_stats(&self.tok.special.action)?;
+            for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
+                match task {
+                    Task::Caption => {
+                        cap_nll += nll;
+                        cap_n += 1.0;
+                        if let Some(a) = attr {
+                            let e = hits.entry(a.name()).or_default();
+                            e.0 += *ok as u8 as f64;
+                            e.1 += 1.0;
+                        }
+                    }
+                    Task::Dynamics => {
+                        dyn_hit += actions[i].1 as u8 as f64;
+                        dyn_nll += nll;
+                        dyn_n += 1.0;
+                    }
+                    Task::Copy => {
+                        copy_hit += *ok as u8 as f64;
+                        copy_n += 1.0;
+                    }
+                    Task::Lm => {}
+                }
+            }
+        }
+        let mut caption = std::collections::BTreeMap::new();
+        for a in Attribute::ALL {
+            if let Some((h, n)) = hits.get(a.name()) {
+                caption.insert(a.name().to_string(), h / n.max(1.0));
+            }
+        }
+        Ok(BaseEval {
+            step: self.state.step,
+            caption,
+            caption_nll: cap_nll / f64::max(cap_n, 1.0),
+            dynamics_accuracy: dyn_hit / f64::max(dyn_n, 1.0),
+            dynamics_nll: dyn_nll / f64::max(dyn_n, 1.0),
+            copy_accuracy: copy_hit / f64::max(copy_n, 1.0),
+            samples: n,
+            split: if seen { "train houses" } else { "val_unseen houses" }.into(),
+        })
+    }
+
+    /// Trains from the saved step to the end; writes `model/` and `eval.json`.
+    pub fn run(&mut self, obs: &mut dyn Observer) -> Result<()> {
+        let sched = self.cfg.schedule.clone();
+        let ck = self.dir.join("checkpoint");
+        let mut opt = AdamW::new(self.base.vars())?;
+        if self.state.step > 0 {
+            opt.load(&ck.join("adam.safetensors"), self.state.step)?;
+        }
+        let from = self.state.step;
+        obs.event(&Event::BaseStart {
+            steps: sched.steps,
+            from,
+        });
+        let mut budget = self.stop_after;
+        let t0 = Instant::now();
+        for step in from..sched.steps {
+            if let Some(b) = budget.as_mut() {
+                if *b == 0 {
+                    return Ok(());
+                }
+                *b -= 1;
+            }
+            let ts = Instant::now();
+            let c = &self.cfg;
+            let all = samples(&self.train, c.seed, step as u64 + 1, c.captions, c.dynamics);
+            let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
+            let texts = self.texts(&self.train, &mut rng, c.texts)?;
+            // One pass per task: their sequence lengths differ, and padding them to the longest
+            // costs more than the extra passes.
+            let (caps, dyns) = all.split_at(c.captions);
+            let lm = c.lm_weight as f32;
+            let parts = [
+                build(caps, &[], &self.tok, &self.model, lm)?,
+                build(dyns, &[], &self.tok, &self.model, lm)?,
+                build(&[], &texts, &self.tok, &self.model, lm)?,
+            ];
+            let total: usize = parts.iter().map(|b| b.seqs.len()).sum();
+            let t_data = ts.elapsed().as_secs_f64();
+            let mut terms = Vec::new();
+            for b in parts.iter().filter(|b| !b.seqs.is_empty()) {
+                let (l, _) = self.pass(b, Mode::Train, total)?;
+                terms.push(l);
+            }
+            let loss = Tensor::stack(&terms, 0)?.sum_all()?;
+            let grads = loss.backward()?;
+            let lr = sched.lr_at(step);
+            let info = opt.step(&grads, lr, sched.weight_decay, sched.clip)?;
+            self.state.step = step + 1;
+            let l = loss.to_scalar::<f32>()? as f64;
+            let mut metrics = crate::stages::Metrics::new();
+            metrics.insert("loss".into(), l);
+            metrics.insert("grad_norm".into(), info.grad_norm);
+            self.log(serde_json::json!({"stage": "base", "step": step, "lr": lr, "loss": l,
+                "grad_norm": info.grad_norm, "seconds": ts.elapsed().as_secs_f64(), "data_seconds": t_data}))?;
+            obs.event(&Event::BaseStep {
+                step,
+                metrics: &metrics,
+            });
+            if (step + 1) % self.cfg.checkpoint_every == 0 || step + 1 == sched.steps {
+                self.state.seconds += t0.elapsed().as_secs_f64();
+                self.checkpoint(&opt)?;
+            }
+            if (step + 1) % self.cfg.eval_every == 0 && step + 1 < sched.steps {
+                let e = self.evaluate(false)?;
+                obs.event(&Event::Info(e.summary()));
+                self.log(serde_json::json!({"event": "eval", "eval": e}))?;
+            }
+        }
+        let e = self.evaluate(false)?;
+        obs.event(&Event::Info(e.summary()));
+        self.log(serde_json::json!({"event": "eval", "eval": e}))?;
+        write_json(&self.dir.join("eval.json"), &e)?;
+        self.write_model(&self.dir.join("model"))?;
+        self.log(serde_json::json!({"event": "done", "seconds": self.state.seconds}))?;
+        Ok(())
+    }
+
+    fn checkpoint(&self, opt: &AdamW) -> Result<()> {
+        let ck = self.dir.join("checkpoint");
+        std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
+        self.base.save(&ck.join("base.safetensors"))?;
+        opt.save(&ck.join("adam.safetensors"))?;
+        write_json(&ck.join("state.json"), &self.state)
+    }
+
+    /// A runtime model directory whose two modules are the base (f32).
+    pub fn write_model(&self, dir: &Path) -> Result<()> {
+        run::write_model_dir(
+            dir,
+            &self.model,
+            &self.tok,
+            &self.base,
+            &self.base,
+            &[Precision::F32],
+        )
+    }
+}

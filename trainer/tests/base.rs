@@ -1,0 +1,202 @@
+//! Stage 0 and the batched pass: captions state what the scene holds, the batched decoder pass
+//! equals one pass per prompt, a killed and resumed base run ends where an uninterrupted one
+//! does, and the base's model directory starts a training run.
+
+use candle_core::Tensor;
+use pthink_runtime::{preset, Mode, Piece, Tokenizer};
+use pthink_sim::{House, Pose, World};
+use pthink_trainer::base::{caption, Attribute, BaseConfig, Pretrainer};
+use pthink_trainer::batch::{self, Seq};
+use pthink_trainer::module::TrainModule;
+use pthink_trainer::run::Quiet;
+
+fn words(c: &pthink_trainer::base::Caption, a: Attribute) -> Vec<String> {
+    c.words
+        .iter()
+        .filter(|(_, x)| *x == a)
+        .map(|(w, _)| w.clone())
+        .collect()
+}
+
+#[test]
+fn captions_name_the_room_and_the_landmark_in_front() {
+    let world = World::new(House::generate(3).unwrap());
+    let house = world.house.clone();
+    let mut checked = 0;
+    for o in &house.objects {
+        let (cx, cy) = o.centre();
+        // Stand 1.1 m in front of the landmark, in its room, looking at it.
+        for (dx, dy) in [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+            let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
+            let (x, y) = (cx + dx * (half + 1.1), cy + dy * (half + 1.1));
+            if !world.is_navigable(x, y) || world.room_at(x, y) != Some(o.room) {
+                continue;
+            }
+            let pose = Pose::new(x, y, (-dy).atan2(-dx));
+            let c = caption(&world, &pose);
+            let room = house.rooms[o.room].kind.name();
+            assert_eq!(words(&c, Attribute::Room).join(" "), room, "{}", c.text());
+            let cats = words(&c, Attribute::Category);
+            assert!(
+                cats.iter().any(|w| o.category.name().starts_with(w.as_str())),
+                "the {} in front of the camera is missing from `{}`",
+                o.label(),
+                c.text()
+            );
+            // The landmark's words: category, colour, then "ahead" (the camera faces it).
+            let cat: Vec<&str> = o.category.name().split_whitespace().collect();
+            let ws: Vec<&str> = c.words.iter().map(|(w, _)| w.as_str()).collect();
+            let at = ws
+                .windows(cat.len() + 2)
+                .position(|w| w[..cat.len()] == cat[..] && w[cat.len()] == o.colour.name())
+                .unwrap_or_else(|| panic!("{} missing from `{}`", o.label(), c.text()));
+            assert_eq!(ws[at + cat.len() + 1], "ahead", "`{}`", c.text());
+            checked += 1;
+            break;
+        }
+    }
+    assert!(checked >= 3, "only {checked} landmarks could be checked");
+    // Looking at nothing but a wall: a room and no landmark behind the camera.
+    let o = &house.objects[0];
+    let (cx, cy) = o.centre();
+    let mut found = false;
+    for (dx, dy) in [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+        let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
+        let (x, y) = (cx + dx * (half + 1.1), cy + dy * (half + 1.1));
+        if world.is_navigable(x, y) {
+            // Facing away from the landmark.
+            let c = caption(&world, &Pose::new(x, y, dy.atan2(dx)));
+            let t = c.text();
+            let me = format!("{} {}", o.category.name(), o.colour.name());
+            assert!(!t.contains(&me), "{me} is behind the camera: `{t}`");
+            found = true;
+            break;
+        }
+    }
+    assert!(found);
+}
+
+#[test]
+fn batched_pass_equals_one_pass_per_prompt() {
+    let tok = Tokenizer::word_level(["go to the red table and stop"]).unwrap();
+    let model = preset("tiny", tok.vocab_size()).unwrap();
+    let m = TrainModule::new(&model.pgvla, 5, 256).unwrap();
+    let vlm = &m.vlm;
+    let sp = &tok.special;
+    let ins = tok.encode("go to the red table and stop").unwrap();
+    let px = Tensor::rand(-1f32, 1f32, (3, 3, 32, 32), &candle_core::Device::Cpu).unwrap();
+    let frames = vlm.encode_frames(&px, Mode::Train).unwrap();
+    let pf = model.pgvla.tokens_per_frame();
+    // Sequence 1: prefix, frame 0, branch A, frame 1, branch B (packed); sequence 2: short.
+    let mut a = Seq::new();
+    a.tokens(&[sp.bos]);
+    a.tokens(&ins);
+    a.tokens(&[sp.image]);
+    a.frame(0, pf);
+    let ra = a.branch(&[sp.actions, sp.action[0], sp.action[3]]);
+    a.targets(ra, &[sp.action[0], sp.action[3], sp.action[9]], 1.0, 0);
+    a.tokens(&[sp.image]);
+    a.frame(1, pf);
+    let rb = a.branch(&[sp.actions, sp.action[1]]);
+    a.targets(rb, &[sp.action[1], sp.action[2]], 0.5, 1);
+    let mut b = Seq::new();
+    b.tokens(&[sp.bos, sp.image]);
+    b.frame(2, pf);
+    let rc = b.tokens(&[sp.actions]);
+    b.targets(rc, &[sp.action[4]], 2.0, 2);
+    let scored = batch::forward(vlm, &[a, b], Some(&frames), Mode::Train).unwrap();
+    let got: Vec<f32> = scored.logprob.to_vec1().unwrap();
+    // The same log-probs from one unpacked, unbatched pass per prompt.
+    let f = |i: usize| frames.get(i).unwrap();
+    let lp = |pieces: &[Piece], rows: usize, targets: &[u32]| -> Vec<f32> {
+        let h = vlm.forward(pieces, None, Mode::Train).unwrap();
+        let n = h.dim(1).unwrap();
+        let l = vlm.logits(&h.narrow(1, n - rows, rows).unwrap().squeeze(0).unwrap()).unwrap();
+        let l = candle_nn::ops::log_softmax(&l, 1).unwrap();
+        let v: Vec<Vec<f32>> = l.to_vec2().unwrap();
+        targets.iter().enumerate().map(|(i, &t)| v[i][t as usize]).collect()
+    };
+    let mut pre = vec![sp.bos];
+    pre.extend_from_slice(&ins);
+    let (f0, f1, f2) = (f(0), f(1), f(2));
+    let img = [sp.image];
+    let mut want = lp(
+        &[
+            Piece::Tokens(&pre),
+            Piece::Tokens(&img),
+            Piece::Frame(&f0),
+            Piece::Tokens(&[sp.actions, sp.action[0], sp.action[3]]),
+        ],
+        3,
+        &[sp.action[0], sp.action[3], sp.action[9]],
+    );
+    want.extend(lp(
+        &[
+            Piece::Tokens(&pre),
+            Piece::Tokens(&img),
+            Piece::Frame(&f0),
+            Piece::Tokens(&img),
+            Piece::Frame(&f1),
+            Piece::Tokens(&[sp.actions, sp.action[1]]),
+        ],
+        2,
+        &[sp.action[1], sp.action[2]],
+    ));
+    want.extend(lp(
+        &[
+            Piece::Tokens(&[sp.bos, sp.image]),
+            Piece::Frame(&f2),
+            Piece::Tokens(&[sp.actions]),
+        ],
+        1,
+        &[sp.action[4]],
+    ));
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-4, "batched {got:?} vs one by one {want:?}");
+    }
+    // Every trainable variable gets a gradient through the batched pass.
+    let loss = scored.weighted_nll(3.0).unwrap();
+    let grads = loss.backward().unwrap();
+    for (name, v) in m.vars() {
+        if name.starts_with("progress_head") {
+            continue;
+        }
+        assert!(
+            grads.get(v.as_tensor()).is_some(),
+            "{name} received no gradient"
+        );
+    }
+}
+
+#[test]
+fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = BaseConfig::new("tiny", 0).unwrap();
+    let mut full = Pretrainer::create(&dir.path().join("full"), cfg.clone()).unwrap();
+    full.run(&mut Quiet).unwrap();
+    let mut killed = Pretrainer::create(&dir.path().join("killed"), cfg).unwrap();
+    killed.stop_after = Some(3);
+    killed.run(&mut Quiet).unwrap();
+    assert!(!dir.path().join("killed/model").exists());
+    let mut resumed = Pretrainer::resume(&dir.path().join("killed")).unwrap();
+    resumed.run(&mut Quiet).unwrap();
+    for ((n, a), (_, b)) in full.base.vars().iter().zip(resumed.base.vars().iter()) {
+        let d = (a.as_tensor() - b.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "{n} differs by {d} after resume");
+    }
+    let e: pthink_trainer::base::BaseEval = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(e.caption.contains_key("room") && e.caption.contains_key("category"));
+    assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
+    assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
+}
