@@ -106,8 +106,12 @@ pub struct ExportArgs {
 #[derive(Args)]
 pub struct ReportArgs {
     /// Run directories (or model directories) to evaluate, `NAME=DIR` or `DIR`.
-    #[arg(long = "run", required = true)]
+    #[arg(long = "run", required_unless_present = "base")]
     runs: Vec<String>,
+    /// A base run (`pthink pretrain`): caption accuracy per attribute and inverse-dynamics
+    /// accuracy of its last checkpoint, on val_unseen houses and on train houses.
+    #[arg(long)]
+    base: Option<PathBuf>,
     /// Episodes of val_unseen.
     #[arg(long, default_value_t = 200)]
     episodes: usize,
@@ -159,9 +163,11 @@ struct Bars {
 impl Observer for Bars {
     fn event(&mut self, e: &Event) {
         match e {
-            Event::StageStart { stage, steps, from } => {
-                self.start(&format!("{} {}", stage.number(), stage.name()), *steps, *from)
-            }
+            Event::StageStart { stage, steps, from } => self.start(
+                &format!("{} {}", stage.number(), stage.name()),
+                *steps,
+                *from,
+            ),
             Event::BaseStart { steps, from } => self.start("0 base", *steps, *from),
             Event::Step { metrics, .. } | Event::BaseStep { metrics, .. } => {
                 if let Some(b) = &self.bar {
@@ -196,22 +202,25 @@ impl Observer for Bars {
 
 impl Bars {
     fn start(&mut self, prefix: &str, steps: usize, from: usize) {
-                let b = ProgressBar::new(steps as u64);
-                b.set_style(
-                    ProgressStyle::with_template(
-                        "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
-                    )
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-                );
-                b.set_prefix(prefix.to_string());
-                b.set_position(from as u64);
-                b.reset_eta();
-                self.bar = Some(b);
+        let b = ProgressBar::new(steps as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        b.set_prefix(prefix.to_string());
+        b.set_position(from as u64);
+        b.reset_eta();
+        self.bar = Some(b);
     }
 }
 
-fn apply_sets<T: serde::Serialize + serde::de::DeserializeOwned>(cfg: T, sets: &[String]) -> Result<T> {
+fn apply_sets<T: serde::Serialize + serde::de::DeserializeOwned>(
+    cfg: T,
+    sets: &[String],
+) -> Result<T> {
     if sets.is_empty() {
         return Ok(cfg);
     }
@@ -348,6 +357,17 @@ pub fn export(a: ExportArgs) -> Result<()> {
 
 pub fn report(a: ReportArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    if let Some(b) = &a.base {
+        let p = pthink_trainer::base::Pretrainer::resume(b)
+            .with_context(|| format!("opening the base run {}", b.display()))?;
+        let unseen = p.evaluate(false)?;
+        let seen = p.evaluate(true)?;
+        println!("{}", unseen.summary());
+        println!("{}", seen.summary());
+        let path = a.out.join("base.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&[&unseen, &seen])?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     let mut rows = Vec::new();
     let mut for_plot = Vec::new();
     for r in &a.runs {

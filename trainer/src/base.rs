@@ -15,11 +15,11 @@
 //! `model/`, a runtime model directory whose PRM and PG-VLA are both the base.
 
 use crate::batch::{self, Seq};
+use crate::config::Schedule;
 use crate::error::{file_err, Result, TrainError};
 use crate::module::{write_atomic, TrainModule};
 use crate::optim::AdamW;
 use crate::run::{self, sim_tokenizer, Event, Observer};
-use crate::config::Schedule;
 use candle_core::Tensor;
 use pthink_runtime::agent::preprocess;
 use pthink_runtime::{preset, Mode, ModelConfig, Precision, Tokenizer};
@@ -177,8 +177,10 @@ pub fn caption_vocabulary() -> String {
     w.extend(Category::ALL.iter().map(|c| c.name().to_string()));
     w.extend(Colour::ALL.iter().map(|c| c.name().to_string()));
     w.extend(
-        ["caption", "door", "left", "ahead", "right", "near", "mid", "far", "none"]
-            .map(String::from),
+        [
+            "caption", "door", "left", "ahead", "right", "near", "mid", "far", "none",
+        ]
+        .map(String::from),
     );
     w.join(" ")
 }
@@ -299,7 +301,11 @@ impl Houses {
             .collect();
         Ok(Houses {
             worlds,
-            instructions: ds.episodes.into_iter().map(|e| e.instruction_text).collect(),
+            instructions: ds
+                .episodes
+                .into_iter()
+                .map(|e| e.instruction_text)
+                .collect(),
         })
     }
 
@@ -358,7 +364,8 @@ fn dynamics_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
 }
 
 fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
-    let mut x = seed ^ tag.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let mut x =
+        seed ^ tag.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i.wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 29)).wrapping_mul(0x94D0_49BB_1331_11EB);
     ChaCha8Rng::seed_from_u64(x ^ (x >> 32))
 }
@@ -585,7 +592,11 @@ impl Pretrainer {
         let tok = sim_tokenizer()?;
         let model = preset(&cfg.preset, tok.vocab_size())?;
         let max_pos = model.max_sequence(&model.pgvla) + model.max_instruction_tokens;
-        let base = TrainModule::new(&model.pgvla, cfg.seed.wrapping_mul(2).wrapping_add(7), max_pos)?;
+        let base = TrainModule::new(
+            &model.pgvla,
+            cfg.seed.wrapping_mul(2).wrapping_add(7),
+            max_pos,
+        )?;
         let size = model.pgvla.vision.image_size;
         let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
         let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
@@ -612,7 +623,12 @@ impl Pretrainer {
         writeln!(f, "{v}").map_err(|e| file_err(&p, e))
     }
 
-    fn texts(&self, houses: &Houses, rng: &mut ChaCha8Rng, n: usize) -> Result<Vec<(Vec<u32>, usize)>> {
+    fn texts(
+        &self,
+        houses: &Houses,
+        rng: &mut ChaCha8Rng,
+        n: usize,
+    ) -> Result<Vec<(Vec<u32>, usize)>> {
         let mut out = Vec::with_capacity(n);
         for _ in 0..n {
             let t = &houses.instructions[rng.random_range(0..houses.instructions.len())];
@@ -645,7 +661,8 @@ impl Pretrainer {
         let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
         let texts = self.texts(houses, &mut rng, n.min(100))?;
         let mut hits: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
-        let (mut cap_nll, mut cap_n, mut dyn_hit, mut dyn_nll, mut dyn_n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut cap_nll, mut cap_n, mut dyn_hit, mut dyn_nll, mut dyn_n) =
+            (0.0, 0.0, 0.0, 0.0, 0.0);
         let (mut copy_hit, mut copy_n) = (0.0, 0.0);
         let chunk = 64;
         for (ci, part) in all.chunks(chunk).enumerate() {
@@ -692,7 +709,12 @@ impl Pretrainer {
             dynamics_nll: dyn_nll / f64::max(dyn_n, 1.0),
             copy_accuracy: copy_hit / f64::max(copy_n, 1.0),
             samples: n,
-            split: if seen { "train houses" } else { "val_unseen houses" }.into(),
+            split: if seen {
+                "train houses"
+            } else {
+                "val_unseen houses"
+            }
+            .into(),
         })
     }
 

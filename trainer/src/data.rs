@@ -415,7 +415,10 @@ pub fn compute_features(vlm: &pthink_runtime::Vlm, trajs: &mut [&mut Trajectory]
     let mut pixels = Vec::new();
     let mut owners = Vec::new();
     let mut done: Vec<Vec<Tensor>> = vec![Vec::new(); trajs.len()];
-    let flush = |pixels: &mut Vec<Tensor>, owners: &mut Vec<usize>, done: &mut Vec<Vec<Tensor>>| -> Result<()> {
+    let flush = |pixels: &mut Vec<Tensor>,
+                 owners: &mut Vec<usize>,
+                 done: &mut Vec<Vec<Tensor>>|
+     -> Result<()> {
         if pixels.is_empty() {
             return Ok(());
         }

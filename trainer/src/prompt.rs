@@ -51,10 +51,11 @@ impl FrameBank {
                 vlm.project(&Tensor::stack(&rows_f, 0)?, mode)?
             }
             None => {
-                let mut px = vec![
-                    Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?;
-                    rows.len()
-                ];
+                let mut px =
+                    vec![
+                        Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?;
+                        rows.len()
+                    ];
                 for (f, &r) in &rows {
                     px[r] = match f {
                         Some(i) => {

@@ -358,11 +358,15 @@ impl Trainer {
         let camera = self.camera();
         if self.offline.is_some() {
             if !self.spec.train.train_vision {
-                let vlm = self.pg.vlm.clone();
-                let o = self.offline.as_mut().expect("checked");
-                data::compute_features(&vlm, &mut [&mut o[i]])?;
+                if let Some(o) = self.offline.as_mut() {
+                    data::compute_features(&self.pg.vlm, &mut [&mut o[i]])?;
+                }
             }
-            return Ok(&mut self.offline.as_mut().expect("checked")[i]);
+            return self
+                .offline
+                .as_mut()
+                .map(|o| &mut o[i])
+                .ok_or_else(|| TrainError::Invalid("no offline data".into()));
         }
         if !self.experts.contains_key(&i) {
             let train = self.train.clone();
@@ -742,8 +746,12 @@ impl Trainer {
         let items: Vec<(&Trajectory, Vec<usize>)> =
             picked.iter().map(|(t, s)| (t, s.clone())).collect();
         let ctx = self.ctx();
-        let (loss, m) =
-            stages::pgpp_batch(&self.pg.vlm, &items, &ctx, self.spec.train.inflection_weight)?;
+        let (loss, m) = stages::pgpp_batch(
+            &self.pg.vlm,
+            &items,
+            &ctx,
+            self.spec.train.inflection_weight,
+        )?;
         let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
         let mut m = m;
         for (k, v) in m.iter_mut() {

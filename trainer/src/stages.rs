@@ -520,12 +520,13 @@ pub fn pgpp_batch(
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
     let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
     let mut key_of = std::collections::HashMap::new();
-    let mut frame = |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
-        *key_of.entry((ti, f)).or_insert_with(|| {
-            keys.push((ti, f));
-            keys.len() - 1
-        })
-    };
+    let mut frame =
+        |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
+            *key_of.entry((ti, f)).or_insert_with(|| {
+                keys.push((ti, f));
+                keys.len() - 1
+            })
+        };
     let mut seqs = Vec::new();
     let mut weights = Vec::new();
     let mut m = Metrics::new();

@@ -38,7 +38,8 @@ fn captions_name_the_room_and_the_landmark_in_front() {
             assert_eq!(words(&c, Attribute::Room).join(" "), room, "{}", c.text());
             let cats = words(&c, Attribute::Category);
             assert!(
-                cats.iter().any(|w| o.category.name().starts_with(w.as_str())),
+                cats.iter()
+                    .any(|w| o.category.name().starts_with(w.as_str())),
                 "the {} in front of the camera is missing from `{}`",
                 o.label(),
                 c.text()
@@ -111,10 +112,16 @@ fn batched_pass_equals_one_pass_per_prompt() {
     let lp = |pieces: &[Piece], rows: usize, targets: &[u32]| -> Vec<f32> {
         let h = vlm.forward(pieces, None, Mode::Train).unwrap();
         let n = h.dim(1).unwrap();
-        let l = vlm.logits(&h.narrow(1, n - rows, rows).unwrap().squeeze(0).unwrap()).unwrap();
+        let l = vlm
+            .logits(&h.narrow(1, n - rows, rows).unwrap().squeeze(0).unwrap())
+            .unwrap();
         let l = candle_nn::ops::log_softmax(&l, 1).unwrap();
         let v: Vec<Vec<f32>> = l.to_vec2().unwrap();
-        targets.iter().enumerate().map(|(i, &t)| v[i][t as usize]).collect()
+        targets
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| v[i][t as usize])
+            .collect()
     };
     let mut pre = vec![sp.bos];
     pre.extend_from_slice(&ins);
@@ -153,7 +160,10 @@ fn batched_pass_equals_one_pass_per_prompt() {
     ));
     assert_eq!(got.len(), want.len());
     for (g, w) in got.iter().zip(&want) {
-        assert!((g - w).abs() < 1e-4, "batched {got:?} vs one by one {want:?}");
+        assert!(
+            (g - w).abs() < 1e-4,
+            "batched {got:?} vs one by one {want:?}"
+        );
     }
     // Every trainable variable gets a gradient through the batched pass.
     let loss = scored.weighted_nll(3.0).unwrap();
@@ -192,10 +202,9 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
             .unwrap();
         assert!(d < 1e-6, "{n} differs by {d} after resume");
     }
-    let e: pthink_trainer::base::BaseEval = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap(),
-    )
-    .unwrap();
+    let e: pthink_trainer::base::BaseEval =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())
+            .unwrap();
     assert!(e.caption.contains_key("room") && e.caption.contains_key("category"));
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());

@@ -437,14 +437,22 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
         data::compute_features(&pg.vlm, &mut [t]).unwrap();
         assert!(t.features.is_some());
     }
-    let items: Vec<(&Trajectory, Vec<usize>)> =
-        with_features.iter().map(|(t, st)| (t, st.clone())).collect();
+    let items: Vec<(&Trajectory, Vec<usize>)> = with_features
+        .iter()
+        .map(|(t, st)| (t, st.clone()))
+        .collect();
     let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0).unwrap();
     let c = cached.to_scalar::<f32>().unwrap() * points as f32;
     // f16 features: within half a percent.
-    assert!((c - reference).abs() <= 5e-3 * reference.abs(), "{c} vs {reference}");
+    assert!(
+        (c - reference).abs() <= 5e-3 * reference.abs(),
+        "{c} vs {reference}"
+    );
     // Inflection weighting moves the loss towards the inflection points' NLL.
     let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2).unwrap();
     assert!(mw["inflections"] > 0.0);
-    assert_ne!(weighted.to_scalar::<f32>().unwrap(), cached.to_scalar::<f32>().unwrap());
+    assert_ne!(
+        weighted.to_scalar::<f32>().unwrap(),
+        cached.to_scalar::<f32>().unwrap()
+    );
 }

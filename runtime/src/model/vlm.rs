@@ -74,7 +74,8 @@ impl Vlm {
 
     /// The projector: vision features `[n, patches, vision hidden]` -> image tokens.
     pub fn project(&self, features: &Tensor, mode: Mode) -> Result<Tensor> {
-        self.projector.forward(&features.to_dtype(candle_core::DType::F32)?, mode)
+        self.projector
+            .forward(&features.to_dtype(candle_core::DType::F32)?, mode)
     }
 
     /// The embeddings `[1, t, hidden]` of a prompt.
