@@ -128,6 +128,26 @@ impl Renderer {
 
     /// Renders into `out` (`height * width * 3` bytes).
     pub fn render_into(&self, world: &World, pose: &Pose, out: &mut [u8]) {
+        self.render_full(world, pose, out, None);
+    }
+
+    /// The frame and its depth map: the distance along the view axis of what each pixel shows,
+    /// metres, row-major `height x width` (what a depth camera gives; the base model's dense
+    /// target).
+    pub fn render_depth(&self, world: &World, pose: &Pose) -> (Frame, Vec<f32>) {
+        let mut frame = Frame::black(self.camera.width, self.camera.height);
+        let mut depth = vec![0f32; (self.camera.width * self.camera.height) as usize];
+        self.render_full(world, pose, &mut frame.data, Some(&mut depth));
+        (frame, depth)
+    }
+
+    fn render_full(
+        &self,
+        world: &World,
+        pose: &Pose,
+        out: &mut [u8],
+        mut depth: Option<&mut [f32]>,
+    ) {
         let (w, h) = (self.camera.width as usize, self.camera.height as usize);
         debug_assert_eq!(out.len(), w * h * 3);
         let (fx, fy) = pose.dir();
@@ -247,6 +267,11 @@ impl Renderer {
                 let o = (r * w + c) * 3;
                 for k in 0..3 {
                     out[o + k] = rgb[k].clamp(0.0, 255.0) as u8;
+                }
+            }
+            if let Some(d) = depth.as_deref_mut() {
+                for (r, z) in zbuf.iter().enumerate() {
+                    d[r * w + c] = *z;
                 }
             }
         }

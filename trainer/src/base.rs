@@ -49,6 +49,11 @@ pub struct BaseConfig {
     pub texts: usize,
     /// Weight of the instruction language-modelling tokens (copy tokens weigh 1).
     pub lm_weight: f64,
+    /// Weight of the dense depth task: each image token of a captioned frame names the depth
+    /// band of its region (`near` / `mid` / `far`, as in captions) through the LM head. 0: off
+    /// (runs made before it existed).
+    #[serde(default)]
+    pub depth_weight: f64,
     /// Measure on val_unseen houses every this many steps (and at the end).
     pub eval_every: usize,
     /// Samples of each task in a measurement.
@@ -75,6 +80,7 @@ impl BaseConfig {
                 dynamics: 24,
                 texts: 16,
                 lm_weight: 0.5,
+                depth_weight: 1.0,
                 eval_every: 250,
                 eval_samples: 200,
                 checkpoint_every: 100,
@@ -88,6 +94,7 @@ impl BaseConfig {
                 dynamics: 4,
                 texts: 2,
                 lm_weight: 0.5,
+                depth_weight: 1.0,
                 eval_every: 3,
                 eval_samples: 8,
                 checkpoint_every: 2,
@@ -328,6 +335,8 @@ pub enum Sample {
     Caption {
         frame: Vec<u8>,
         caption: Caption,
+        /// Depth per pixel, metres (row-major).
+        depth: Vec<f32>,
     },
     Dynamics {
         before: Vec<u8>,
@@ -339,9 +348,11 @@ pub enum Sample {
 fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
     let (i, pose) = h.pose(rng);
     let (w, r) = &h.worlds[i];
+    let (frame, depth) = r.render_depth(w, &pose);
     Sample::Caption {
-        frame: r.render(w, &pose).data,
+        frame: frame.data,
         caption: caption(w, &pose),
+        depth,
     }
 }
 
@@ -397,9 +408,38 @@ struct Built {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Task {
     Caption,
+    Depth,
     Dynamics,
     Lm,
     Copy,
+}
+
+/// The depth band of each image token's region (row-major tokens, each covering a square of
+/// `size / grid` pixels): the median depth, banded as captions band distances.
+fn depth_bands(depth: &[f32], size: usize, grid: usize) -> Vec<&'static str> {
+    let cell = size / grid;
+    let mut out = Vec::with_capacity(grid * grid);
+    let mut vals = Vec::with_capacity(cell * cell);
+    for ty in 0..grid {
+        for tx in 0..grid {
+            vals.clear();
+            for y in ty * cell..(ty + 1) * cell {
+                for x in tx * cell..(tx + 1) * cell {
+                    vals.push(depth[y * size + x]);
+                }
+            }
+            vals.sort_by(|a, b| a.total_cmp(b));
+            let d = vals[vals.len() / 2];
+            out.push(if d < 1.5 {
+                "near"
+            } else if d < 3.0 {
+                "mid"
+            } else {
+                "far"
+            });
+        }
+    }
+    out
 }
 
 fn build(
@@ -408,6 +448,7 @@ fn build(
     tok: &Tokenizer,
     model: &ModelConfig,
     lm_weight: f32,
+    depth_weight: f32,
 ) -> Result<Built> {
     let sp = &tok.special;
     let size = model.pgvla.vision.image_size;
@@ -425,10 +466,23 @@ fn build(
     for s in samples {
         let mut q = Seq::new();
         match s {
-            Sample::Caption { frame: f, caption } => {
+            Sample::Caption {
+                frame: f,
+                caption,
+                depth,
+            } => {
                 let fi = frame(&mut b, f)?;
                 q.tokens(&[sp.bos, sp.image]);
-                q.frame(fi, per_frame);
+                let at = q.frame(fi, per_frame);
+                if depth_weight > 0.0 {
+                    let grid = (per_frame as f64).sqrt().round() as usize;
+                    let bands = depth_bands(depth, size, grid);
+                    for (j, band) in bands.iter().enumerate() {
+                        let id = tok.encode(band)?;
+                        q.targets(at + j, &id[..1], depth_weight / per_frame as f32, 0);
+                        b.kinds.push((Task::Depth, None));
+                    }
+                }
                 let mut words: Vec<u32> = Vec::new();
                 let mut attrs = Vec::new();
                 for (w, a) in &caption.words {
@@ -494,6 +548,9 @@ pub struct BaseEval {
     pub dynamics_accuracy: f64,
     pub dynamics_nll: f64,
     pub copy_accuracy: f64,
+    /// Share of image tokens whose depth band is predicted right (when the task is on).
+    #[serde(default)]
+    pub depth_accuracy: f64,
     pub samples: usize,
     pub split: String,
 }
@@ -502,7 +559,7 @@ impl BaseEval {
     pub fn summary(&self) -> String {
         let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
         format!(
-            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%",
+            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%",
             self.split,
             self.samples,
             self.step,
@@ -513,7 +570,8 @@ impl BaseEval {
             c("distance"),
             c("door"),
             self.dynamics_accuracy * 100.0,
-            self.copy_accuracy * 100.0
+            self.copy_accuracy * 100.0,
+            self.depth_accuracy * 100.0
         )
     }
 }
@@ -664,10 +722,18 @@ impl Pretrainer {
         let (mut cap_nll, mut cap_n, mut dyn_hit, mut dyn_nll, mut dyn_n) =
             (0.0, 0.0, 0.0, 0.0, 0.0);
         let (mut copy_hit, mut copy_n) = (0.0, 0.0);
+        let (mut depth_hit, mut depth_n) = (0.0, 0.0);
         let chunk = 64;
         for (ci, part) in all.chunks(chunk).enumerate() {
             let tx = if ci == 0 { &texts[..] } else { &[][..] };
-            let built = build(part, tx, &self.tok, &self.model, self.cfg.lm_weight as f32)?;
+            let built = build(
+                part,
+                tx,
+                &self.tok,
+                &self.model,
+                self.cfg.lm_weight as f32,
+                self.cfg.depth_weight as f32,
+            )?;
             let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
             let stats = scored.target_stats(&[])?;
             let actions = scored.target_stats(&self.tok.special.action)?;
@@ -691,6 +757,10 @@ impl Pretrainer {
                         copy_hit += *ok as u8 as f64;
                         copy_n += 1.0;
                     }
+                    Task::Depth => {
+                        depth_hit += *ok as u8 as f64;
+                        depth_n += 1.0;
+                    }
                     Task::Lm => {}
                 }
             }
@@ -708,6 +778,7 @@ impl Pretrainer {
             dynamics_accuracy: dyn_hit / f64::max(dyn_n, 1.0),
             dynamics_nll: dyn_nll / f64::max(dyn_n, 1.0),
             copy_accuracy: copy_hit / f64::max(copy_n, 1.0),
+            depth_accuracy: depth_hit / f64::max(depth_n, 1.0),
             samples: n,
             split: if seen {
                 "train houses"
@@ -748,11 +819,11 @@ impl Pretrainer {
             // One pass per task: their sequence lengths differ, and padding them to the longest
             // costs more than the extra passes.
             let (caps, dyns) = all.split_at(c.captions);
-            let lm = c.lm_weight as f32;
+            let (lm, dw) = (c.lm_weight as f32, c.depth_weight as f32);
             let parts = [
-                build(caps, &[], &self.tok, &self.model, lm)?,
-                build(dyns, &[], &self.tok, &self.model, lm)?,
-                build(&[], &texts, &self.tok, &self.model, lm)?,
+                build(caps, &[], &self.tok, &self.model, lm, dw)?,
+                build(dyns, &[], &self.tok, &self.model, lm, dw)?,
+                build(&[], &texts, &self.tok, &self.model, lm, dw)?,
             ];
             let total: usize = parts.iter().map(|b| b.seqs.len()).sum();
             let t_data = ts.elapsed().as_secs_f64();

@@ -67,14 +67,17 @@ impl Seq {
         at
     }
 
-    /// Appends the `per_frame` image tokens of batch frame `f` (shared).
-    pub fn frame(&mut self, f: usize, per_frame: usize) {
+    /// Appends the `per_frame` image tokens of batch frame `f` (shared); returns the row of
+    /// the first.
+    pub fn frame(&mut self, f: usize, per_frame: usize) -> usize {
+        let at = self.src.len();
         for j in 0..per_frame {
             self.src.push(Src::Frame(f, j));
             self.pos.push(self.next_pos);
             self.owner.push(0);
             self.next_pos += 1;
         }
+        at
     }
 
     /// Appends a branch: tokens at the positions after the shared part so far, visible only to

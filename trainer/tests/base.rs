@@ -209,3 +209,32 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
 }
+
+#[test]
+#[ignore]
+fn dump_caption_samples() {
+    let world = World::new(House::generate(11).unwrap());
+    let r = pthink_sim::Renderer::new(&world, pthink_sim::Camera::square(64));
+    let mut rng = 1u64;
+    let mut n = 0;
+    std::fs::create_dir_all("/tmp/caps").unwrap();
+    let (wm, hm) = world.house.size_m();
+    while n < 8 {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let x = (rng >> 40) as f32 / (1u64 << 24) as f32 * wm;
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let y = (rng >> 40) as f32 / (1u64 << 24) as f32 * hm;
+        if !world.is_navigable(x, y) {
+            continue;
+        }
+        let pose = Pose::new(x, y, (rng >> 20) as f32 * 0.001);
+        let f = r.render(&world, &pose);
+        std::fs::write(format!("/tmp/caps/{n}.png"), f.to_png().unwrap()).unwrap();
+        println!("{n}: {}", caption(&world, &pose).text());
+        n += 1;
+    }
+}
