@@ -803,7 +803,8 @@ impl Pretrainer {
             from,
         });
         let mut budget = self.stop_after;
-        let t0 = Instant::now();
+        // Training seconds so far, carried across resumes (counted at each checkpoint).
+        let mut last = Instant::now();
         for step in from..sched.steps {
             if let Some(b) = budget.as_mut() {
                 if *b == 0 {
@@ -848,7 +849,8 @@ impl Pretrainer {
                 metrics: &metrics,
             });
             if (step + 1) % self.cfg.checkpoint_every == 0 || step + 1 == sched.steps {
-                self.state.seconds += t0.elapsed().as_secs_f64();
+                self.state.seconds += last.elapsed().as_secs_f64();
+                last = Instant::now();
                 self.checkpoint(&opt)?;
             }
             if (step + 1) % self.cfg.eval_every == 0 && step + 1 < sched.steps {

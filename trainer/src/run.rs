@@ -415,9 +415,62 @@ impl Trainer {
         write_json(&ck.join("state.json"), &self.state)
     }
 
+    /// Rolls out the expert on every training episode not done yet, on all cores, and computes
+    /// a frozen tower's features for them: the data every stage draws from, made once up front
+    /// instead of one trajectory at a time inside the training steps. Returns the seconds spent.
+    pub fn prepare_experts(&mut self) -> Result<f64> {
+        use rayon::prelude::*;
+        if self.offline.is_some() {
+            return Ok(0.0);
+        }
+        let t0 = Instant::now();
+        let todo: Vec<usize> = (0..self.train.episodes.len())
+            .filter(|i| !self.experts.contains_key(i))
+            .collect();
+        let train = self.train.clone();
+        let camera = self.camera();
+        let (tok, chunk) = (&self.tok, self.model.chunk);
+        let mut done: Vec<(usize, Trajectory)> = todo
+            .par_iter()
+            .map_init(
+                || Runner::new(&train, camera),
+                |runner, &i| {
+                    let t = data::rollout(
+                        runner,
+                        &train.episodes[i],
+                        tok,
+                        chunk,
+                        chunk,
+                        200,
+                        Driver::Expert,
+                    )?;
+                    Ok((i, t))
+                },
+            )
+            .collect::<Result<Vec<_>>>()?;
+        {
+            let mut refs: Vec<&mut Trajectory> = done.iter_mut().map(|(_, t)| t).collect();
+            self.features(&mut refs)?;
+        }
+        self.experts.extend(done);
+        let secs = t0.elapsed().as_secs_f64();
+        self.log(serde_json::json!({"event": "experts", "trajectories": todo.len(), "seconds": secs}))?;
+        Ok(secs)
+    }
+
     /// Runs the remaining stages.
     pub fn run(&mut self, obs: &mut dyn Observer) -> Result<()> {
         let stages = self.spec.stages.clone();
+        if stages.iter().any(|s| !self.state.completed.contains(s)) {
+            let n = self.train.episodes.len();
+            obs.event(&Event::Info(format!(
+                "rolling out the expert on {n} training episodes"
+            )));
+            let secs = self.prepare_experts()?;
+            obs.event(&Event::Info(format!(
+                "{n} expert trajectories ready in {secs:.1} s"
+            )));
+        }
         let mut budget = self.stop_after;
         for stage in stages {
             if self.state.completed.contains(&stage) {
@@ -672,8 +725,10 @@ impl Trainer {
     pub fn bench_pgpp(&mut self, steps: usize) -> Result<PgppBench> {
         let frozen = self.prm.snapshot()?;
         let saved = self.spec.train.clone();
+        // The expert data is made once, before either path is timed (a run does the same).
         let time = |t: &mut Trainer| -> Result<(f64, f64)> {
             t.experts.clear();
+            t.prepare_experts()?;
             let sched = t.spec.train.pgpp.clone();
             let mut opt = AdamW::new(t.trainable(&t.pg))?;
             let t0 = Instant::now();
