@@ -367,6 +367,9 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let path = a.out.join("base.json");
         std::fs::write(&path, serde_json::to_string_pretty(&[&unseen, &seen])?)
             .with_context(|| format!("writing {}", path.display()))?;
+        if a.runs.is_empty() {
+            return Ok(());
+        }
     }
     let mut rows = Vec::new();
     let mut for_plot = Vec::new();

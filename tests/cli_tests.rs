@@ -255,6 +255,71 @@ fn bench_episodes_cut_to_the_first_actions() {
 }
 
 #[test]
+fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
+    let d = tempfile::tempdir().unwrap();
+    let base = d.path().join("base");
+    let base_s = base.to_str().unwrap();
+    let out = pthink(&["pretrain", "--preset", "tiny", "--out", base_s]);
+    assert!(
+        out.status.success(),
+        "pretrain failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(base.join("model/pgvla.f32.safetensors").exists());
+    let rep = pthink(&[
+        "report",
+        "--base",
+        base_s,
+        "--out",
+        d.path().join("rep").to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&rep.stdout);
+    assert!(
+        rep.status.success(),
+        "{}",
+        String::from_utf8_lossy(&rep.stderr)
+    );
+    assert!(
+        text.contains("caption room") && text.contains("inverse dynamics"),
+        "{text}"
+    );
+    let run = d.path().join("run");
+    let out = pthink(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--variant",
+        "no-progress",
+        "--base",
+        base_s,
+        "--out",
+        run.to_str().unwrap(),
+        "--max-steps",
+        "2",
+        "--set",
+        "eval_episodes=0",
+        "--set",
+        "dagger_episodes=1",
+    ]);
+    assert!(
+        out.status.success(),
+        "train --base failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A directory that holds no base is refused with its name.
+    let err = pthink_err(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--base",
+        d.path().to_str().unwrap(),
+        "--out",
+        d.path().join("run2").to_str().unwrap(),
+    ]);
+    assert!(err.contains("pthink pretrain"), "{err}");
+}
+
+#[test]
 fn train_export_demo_on_the_tiny_preset() {
     let d = tempfile::tempdir().unwrap();
     let run = d.path().join("run");

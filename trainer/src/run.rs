@@ -454,7 +454,9 @@ impl Trainer {
         }
         self.experts.extend(done);
         let secs = t0.elapsed().as_secs_f64();
-        self.log(serde_json::json!({"event": "experts", "trajectories": todo.len(), "seconds": secs}))?;
+        self.log(
+            serde_json::json!({"event": "experts", "trajectories": todo.len(), "seconds": secs}),
+        )?;
         Ok(secs)
     }
 

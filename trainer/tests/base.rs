@@ -238,3 +238,67 @@ fn dump_caption_samples() {
         n += 1;
     }
 }
+
+/// How well can any model name the room from one frame? The best guess of the room kind from
+/// what a frame shows of it (the floor pattern, and the categories of the visible landmarks),
+/// fitted on train houses and scored on unseen ones. Prints the ceiling; run by hand.
+#[test]
+#[ignore]
+fn room_caption_ceiling() {
+    use std::collections::HashMap;
+    let mut table: HashMap<String, HashMap<String, usize>> = HashMap::new();
+    let key_of = |world: &World, pose: &Pose| -> Option<(String, String)> {
+        let r = world.room_at(pose.x, pose.y)?;
+        let room = &world.house.rooms[r];
+        let c = caption(world, pose);
+        let mut cats = words(&c, Attribute::Category);
+        cats.sort();
+        Some((
+            format!("{:?} {}", room.floor_pattern, cats.join(",")),
+            room.kind.name().to_string(),
+        ))
+    };
+    let mut rng = 7u64;
+    let mut next = || {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let mut sample = |seeds: std::ops::Range<u64>, n: usize| -> Vec<(String, String)> {
+        let mut out = Vec::new();
+        let worlds: Vec<World> = seeds
+            .map(|s| World::new(House::generate(s).unwrap()))
+            .collect();
+        while out.len() < n {
+            let w = &worlds[(next() * worlds.len() as f32) as usize % worlds.len()];
+            let (wm, hm) = w.house.size_m();
+            let (x, y) = (next() * wm, next() * hm);
+            if !w.is_navigable(x, y) {
+                continue;
+            }
+            if let Some(k) = key_of(w, &Pose::new(x, y, next() * std::f32::consts::TAU)) {
+                out.push(k);
+            }
+        }
+        out
+    };
+    for (k, room) in sample(0..240, 40_000) {
+        *table.entry(k).or_default().entry(room).or_default() += 1;
+    }
+    let test = sample(500_000..500_012, 4000);
+    let hits = test
+        .iter()
+        .filter(|(k, room)| {
+            table
+                .get(k)
+                .and_then(|m| m.iter().max_by_key(|(_, c)| **c))
+                .is_some_and(|(best, _)| best == room)
+        })
+        .count();
+    println!(
+        "room from floor pattern + visible categories: {:.1}% of {} unseen-house frames",
+        100.0 * hits as f64 / test.len() as f64,
+        test.len()
+    );
+}
