@@ -17,9 +17,9 @@
 use crate::batch::{self, Seq};
 use crate::config::Schedule;
 use crate::error::{file_err, Result, TrainError};
-use crate::module::{write_atomic, TrainModule};
+use crate::module::TrainModule;
 use crate::optim::AdamW;
-use crate::run::{self, sim_tokenizer, Event, Observer};
+use crate::run::{self, read_json, sim_tokenizer, write_json, Event, Observer};
 use candle_core::Tensor;
 use pthink_runtime::agent::preprocess;
 use pthink_runtime::{preset, Mode, ModelConfig, Precision, Tokenizer};
@@ -29,7 +29,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -596,16 +595,6 @@ pub struct Pretrainer {
     pub stop_after: Option<usize>,
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
-    let s = std::fs::read_to_string(p).map_err(|e| file_err(p, e))?;
-    serde_json::from_str(&s).map_err(|e| file_err(p, format!("invalid JSON: {e}")))
-}
-
-fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
-    let s = serde_json::to_string_pretty(v).map_err(|e| file_err(p, e))?;
-    write_atomic(p, s.as_bytes())
-}
-
 /// The model directory a `--base` argument names: a base run (its `model/`) or a model
 /// directory itself.
 pub fn base_model_dir(dir: &Path) -> Result<PathBuf> {
@@ -672,13 +661,7 @@ impl Pretrainer {
     }
 
     fn log(&self, v: serde_json::Value) -> Result<()> {
-        let p = self.dir.join("log.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&p)
-            .map_err(|e| file_err(&p, e))?;
-        writeln!(f, "{v}").map_err(|e| file_err(&p, e))
+        run::append_log(&self.dir, v)
     }
 
     fn texts(

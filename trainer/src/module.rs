@@ -45,27 +45,7 @@ impl TrainModule {
 
     /// Overwrites the variables with a saved module (f32, f16 or int8 file of this shape).
     pub fn load(&self, path: &Path) -> Result<()> {
-        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
-        let name = path.display().to_string();
-        let store = io::deserialize(&name, &bytes, true)?;
-        let tensors = io::dense_tensors(&store)?;
-        for (n, var) in self.vars() {
-            let t = tensors
-                .get(&n)
-                .ok_or_else(|| file_err(path, format!("tensor `{n}` is missing")))?;
-            if t.dims() != var.as_tensor().dims() {
-                return Err(file_err(
-                    path,
-                    format!(
-                        "tensor `{n}` has shape {:?}, this model needs {:?}",
-                        t.dims(),
-                        var.as_tensor().dims()
-                    ),
-                ));
-            }
-            var.set(&t.to_dtype(candle_core::DType::F32)?)?;
-        }
-        Ok(())
+        self.load_matching(path, &[])
     }
 
     /// Overwrites the variables with those of a saved module of the same shapes, leaving the

@@ -150,14 +150,25 @@ pub fn sim_tokenizer() -> Result<Tokenizer> {
     Ok(Tokenizer::word_level(texts.iter().map(String::as_str))?)
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
     let s = std::fs::read_to_string(p).map_err(|e| file_err(p, e))?;
     serde_json::from_str(&s).map_err(|e| file_err(p, format!("invalid JSON: {e}")))
 }
 
-fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
     let s = serde_json::to_string_pretty(v).map_err(|e| file_err(p, e))?;
     write_atomic(p, s.as_bytes())
+}
+
+/// Appends one line to a run directory's `log.jsonl`.
+pub(crate) fn append_log(dir: &Path, v: serde_json::Value) -> Result<()> {
+    let p = dir.join("log.jsonl");
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&p)
+        .map_err(|e| file_err(&p, e))?;
+    writeln!(f, "{v}").map_err(|e| file_err(&p, e))
 }
 
 /// Writes a runtime model directory (config, tokenizer, both modules at `precisions`).
@@ -336,13 +347,7 @@ impl Trainer {
     }
 
     fn log(&self, v: serde_json::Value) -> Result<()> {
-        let p = self.dir.join("log.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&p)
-            .map_err(|e| file_err(&p, e))?;
-        writeln!(f, "{v}").map_err(|e| file_err(&p, e))
+        append_log(&self.dir, v)
     }
 
     /// Number of trajectories a stage samples from (expert or offline).
