@@ -691,28 +691,10 @@ impl Trainer {
         let mut losses = Vec::new();
         let mut metrics = Metrics::new();
         for _ in 0..self.spec.train.episodes_per_step {
-            let n = self.base_len() + self.pool.len();
-            let i = rng.random_range(0..n);
-            let len = if i < self.base_len() {
-                self.base(i)?.len()
-            } else {
-                self.pool[i - self.base_len()].len()
-            };
+            let i = rng.random_range(0..self.base_len() + self.pool.len());
+            let len = self.stage2_trajectory(i)?.len();
             let steps = self.pick_steps(rng, len);
-            let mut traj = if i < self.base_len() {
-                self.base(i)?.clone()
-            } else {
-                self.pool[i - self.base_len()].clone()
-            };
-            {
-                let ctx = self.ctx();
-                stages::label_progress(frozen, &mut traj, &steps, &ctx)?;
-            }
-            if i < self.base_len() {
-                // Keep the labels (the PRM is frozen in this stage).
-                let p = traj.progress.clone();
-                self.base(i)?.progress = p;
-            }
+            let traj = self.labelled(i, &steps, frozen)?;
             let ctx = self.ctx();
             let (l, m) = stages::pgpp(&self.pg.vlm, &traj, &steps, &ctx)?;
             losses.push(l);
@@ -784,25 +766,9 @@ impl Trainer {
     ) -> Result<(Tensor, Metrics)> {
         let mut picked = Vec::new();
         for _ in 0..self.spec.train.batch_trajectories {
-            let n = self.base_len() + self.pool.len();
-            let i = rng.random_range(0..n);
-            let mut traj = if i < self.base_len() {
-                self.base(i)?.clone()
-            } else {
-                self.pool[i - self.base_len()].clone()
-            };
-            let steps: Vec<usize> = (0..traj.len()).collect();
-            {
-                let ctx = self.ctx();
-                stages::label_progress(frozen, &mut traj, &steps, &ctx)?;
-            }
-            if i < self.base_len() {
-                let p = traj.progress.clone();
-                self.base(i)?.progress = p;
-            } else {
-                let j = i - self.base_len();
-                self.pool[j].progress = traj.progress.clone();
-            }
+            let i = rng.random_range(0..self.base_len() + self.pool.len());
+            let steps: Vec<usize> = (0..self.stage2_trajectory(i)?.len()).collect();
+            let traj = self.labelled(i, &steps, frozen)?;
             picked.push((traj, steps));
         }
         let items: Vec<(&Trajectory, Vec<usize>)> =
@@ -814,14 +780,34 @@ impl Trainer {
             &ctx,
             self.spec.train.inflection_weight,
         )?;
-        let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
-        let mut m = m;
-        for (k, v) in m.iter_mut() {
-            if k != "samples" {
-                *v /= n;
-            }
+        Ok((loss, per_sample(m)))
+    }
+
+    /// Stage 2's trajectory `i`: the expert (or offline) data first, then the DAgger pool.
+    fn stage2_trajectory(&mut self, i: usize) -> Result<&mut Trajectory> {
+        let n = self.base_len();
+        if i < n {
+            self.base(i)
+        } else {
+            Ok(&mut self.pool[i - n])
         }
-        Ok((loss, m))
+    }
+
+    /// A copy of stage 2's trajectory `i` with the frozen PRM's progress at `steps`; the
+    /// labels are kept with the trajectory (the PRM does not change in this stage).
+    fn labelled(
+        &mut self,
+        i: usize,
+        steps: &[usize],
+        frozen: &pthink_runtime::Vlm,
+    ) -> Result<Trajectory> {
+        let mut traj = self.stage2_trajectory(i)?.clone();
+        {
+            let ctx = self.ctx();
+            stages::label_progress(frozen, &mut traj, steps, &ctx)?;
+        }
+        self.stage2_trajectory(i)?.progress = traj.progress.clone();
+        Ok(traj)
     }
 
     /// DAgger round `r`: roll out the current policy mixed with the expert (beta^r) on
@@ -1030,15 +1016,21 @@ fn merge(into: &mut Metrics, m: Metrics) {
 }
 
 /// Mean loss over the samples, and per-sample means of the metrics.
-fn finish(losses: Vec<Tensor>, mut m: Metrics) -> Result<(Tensor, Metrics)> {
+fn finish(losses: Vec<Tensor>, m: Metrics) -> Result<(Tensor, Metrics)> {
     let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
     let loss = (Tensor::stack(&losses, 0)?.sum_all()? / n)?;
+    Ok((loss, per_sample(m)))
+}
+
+/// Metrics summed over samples as per-sample means (the counts `samples` and `anchor_*` stay).
+fn per_sample(mut m: Metrics) -> Metrics {
+    let n = m.get("samples").copied().unwrap_or(1.0).max(1.0);
     for (k, v) in m.iter_mut() {
         if k != "samples" && !k.starts_with("anchor") {
             *v /= n;
         }
     }
-    Ok((loss, m))
+    m
 }
 
 fn with_info(mut m: Metrics, loss: f64, info: crate::optim::StepInfo) -> Metrics {
