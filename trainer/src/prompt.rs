@@ -31,43 +31,16 @@ impl FrameBank {
         needed: impl IntoIterator<Item = Option<usize>>,
         mode: Mode,
     ) -> Result<FrameBank> {
-        let size = vlm.config().vision.image_size;
         let mut rows = BTreeMap::new();
         for f in needed {
             let n = rows.len();
             rows.entry(f).or_insert(n);
         }
-        let tokens = match &traj.features {
-            // A frozen tower: its cached features, through the (trainable) projector.
-            Some(feats) => {
-                let mut rows_f = vec![None; rows.len()];
-                for (f, &r) in &rows {
-                    rows_f[r] = Some(match f {
-                        Some(i) => feats.get(*i)?.to_dtype(candle_core::DType::F32)?,
-                        None => black_features(vlm)?,
-                    });
-                }
-                let rows_f: Vec<Tensor> = rows_f.into_iter().flatten().collect();
-                vlm.project(&Tensor::stack(&rows_f, 0)?, mode)?
-            }
-            None => {
-                let mut px =
-                    vec![
-                        Tensor::zeros((1, 1, 1, 1), candle_core::DType::F32, &Device::Cpu)?;
-                        rows.len()
-                    ];
-                for (f, &r) in &rows {
-                    px[r] = match f {
-                        Some(i) => {
-                            let (w, h) = traj.frame_size;
-                            preprocess(&traj.frames[*i], w, h, size)?
-                        }
-                        None => Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?,
-                    };
-                }
-                vlm.encode_frames(&Tensor::cat(&px, 0)?, mode)?
-            }
-        };
+        let mut keys = vec![(0, None); rows.len()];
+        for (f, &r) in &rows {
+            keys[r] = (0, *f);
+        }
+        let tokens = frame_tokens(vlm, &[traj], &keys, mode)?;
         Ok(FrameBank { rows, tokens })
     }
 
@@ -77,6 +50,54 @@ impl FrameBank {
         })?;
         Ok(self.tokens.get(*r)?)
     }
+}
+
+/// The image tokens `[F, per_frame, hidden]` of `keys` (trajectory, frame; `None` a black
+/// frame): cached features where the trajectory has them, else the tower in `mode`, then the
+/// projector.
+pub fn frame_tokens(
+    vlm: &Vlm,
+    trajs: &[&Trajectory],
+    keys: &[(usize, Option<usize>)],
+    mode: Mode,
+) -> Result<Tensor> {
+    let size = vlm.config().vision.image_size;
+    let mut rows: Vec<Option<Tensor>> = vec![None; keys.len()];
+    let mut pixels = Vec::new();
+    let mut live = Vec::new();
+    let mut black = None;
+    for (r, &(ti, f)) in keys.iter().enumerate() {
+        let t = trajs[ti];
+        match (&t.features, f) {
+            (Some(feats), Some(i)) => {
+                rows[r] = Some(feats.get(i)?.to_dtype(candle_core::DType::F32)?)
+            }
+            (Some(_), None) => {
+                if black.is_none() {
+                    black = Some(black_features(vlm)?);
+                }
+                rows[r] = black.clone();
+            }
+            (None, f) => {
+                pixels.push(match f {
+                    Some(i) => {
+                        let (w, h) = t.frame_size;
+                        preprocess(&t.frames[i], w, h, size)?
+                    }
+                    None => Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?,
+                });
+                live.push(r);
+            }
+        }
+    }
+    if !pixels.is_empty() {
+        let f = vlm.vision_features(&Tensor::cat(&pixels, 0)?, mode)?;
+        for (j, &r) in live.iter().enumerate() {
+            rows[r] = Some(f.get(j)?);
+        }
+    }
+    let rows: Vec<Tensor> = rows.into_iter().flatten().collect();
+    Ok(vlm.project(&Tensor::stack(&rows, 0)?, mode)?)
 }
 
 /// The vision features of a black frame (the sampled history's padding), without gradient.

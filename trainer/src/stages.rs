@@ -454,54 +454,6 @@ pub fn ppcf_logprobs(
     Ok(Tensor::stack(&out, 0)?)
 }
 
-/// The image tokens `[F, per_frame, hidden]` of `keys` (trajectory, frame; `None` a black
-/// frame): cached features where the trajectory has them, else the tower in `mode`, then the
-/// projector.
-pub fn batch_frames(
-    vlm: &Vlm,
-    trajs: &[&Trajectory],
-    keys: &[(usize, Option<usize>)],
-    mode: Mode,
-) -> Result<Tensor> {
-    let size = vlm.config().vision.image_size;
-    let mut rows: Vec<Option<Tensor>> = vec![None; keys.len()];
-    let mut pixels = Vec::new();
-    let mut live = Vec::new();
-    let mut black = None;
-    for (r, &(ti, f)) in keys.iter().enumerate() {
-        let t = trajs[ti];
-        match (&t.features, f) {
-            (Some(feats), Some(i)) => {
-                rows[r] = Some(feats.get(i)?.to_dtype(candle_core::DType::F32)?)
-            }
-            (Some(_), None) => {
-                if black.is_none() {
-                    black = Some(prompt::black_features(vlm)?);
-                }
-                rows[r] = black.clone();
-            }
-            (None, f) => {
-                pixels.push(match f {
-                    Some(i) => {
-                        let (w, h) = t.frame_size;
-                        pthink_runtime::agent::preprocess(&t.frames[i], w, h, size)?
-                    }
-                    None => Tensor::full(-1f32, (1, 3, size, size), &candle_core::Device::Cpu)?,
-                });
-                live.push(r);
-            }
-        }
-    }
-    if !pixels.is_empty() {
-        let f = vlm.vision_features(&Tensor::cat(&pixels, 0)?, mode)?;
-        for (j, &r) in live.iter().enumerate() {
-            rows[r] = Some(f.get(j)?);
-        }
-    }
-    let rows: Vec<Tensor> = rows.into_iter().flatten().collect();
-    Ok(vlm.project(&Tensor::stack(&rows, 0)?, mode)?)
-}
-
 /// PGPP over many trajectories in one batched pass (`crate::batch`): each trajectory's decision
 /// points whose history starts at frame 0 share one packed sequence, the others get one each;
 /// the loss is the mean over decision points of the chunk NLL, weighted by
@@ -590,7 +542,7 @@ pub fn pgpp_batch(
             seqs.push(q);
         }
     }
-    let frames = batch_frames(pg, &trajs, &keys, Mode::Train)?;
+    let frames = prompt::frame_tokens(pg, &trajs, &keys, Mode::Train)?;
     let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
     let loss = scored.weighted_nll(weights.iter().sum())?;
     let stats = scored.target_stats(&sp.action)?;
