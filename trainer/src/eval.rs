@@ -159,11 +159,13 @@ pub fn evaluate(
     for part in eps.chunks(per) {
         let recs = part
             .par_iter()
-            .map(|ep| {
-                let mut runner = Runner::new(&ds, camera);
-                let mut policy = AgentPolicy::new(agent.clone());
-                Ok(runner.run_episode(ep, &mut policy)?)
-            })
+            .map_init(
+                || Runner::new(&ds, camera),
+                |runner, ep| {
+                    let mut policy = AgentPolicy::new(agent.clone());
+                    Ok(runner.run_episode(ep, &mut policy)?)
+                },
+            )
             .collect::<Result<Vec<_>>>()?;
         for (ep, rec) in part.iter().zip(recs) {
             let r = EpisodeResult {

@@ -360,7 +360,6 @@ impl Trainer {
 
     /// The expert (or offline) trajectory `i`, generated once.
     fn base(&mut self, i: usize) -> Result<&mut Trajectory> {
-        let camera = self.camera();
         if self.offline.is_some() {
             if !self.spec.train.train_vision {
                 if let Some(o) = self.offline.as_mut() {
@@ -374,21 +373,7 @@ impl Trainer {
                 .ok_or_else(|| TrainError::Invalid("no offline data".into()));
         }
         if !self.experts.contains_key(&i) {
-            let train = self.train.clone();
-            let mut runner = Runner::new(&train, camera);
-            let ep = train.episodes[i].clone();
-            let t = data::rollout(
-                &mut runner,
-                &ep,
-                &self.tok,
-                self.model.chunk,
-                self.model.chunk,
-                200,
-                Driver::Expert,
-            )?;
-            let mut t = t;
-            self.features(&mut [&mut t])?;
-            self.experts.insert(i, t);
+            self.make_experts(&[i])?;
         }
         Ok(self.experts.get_mut(&i).expect("inserted above"))
     }
@@ -424,7 +409,6 @@ impl Trainer {
     /// a frozen tower's features for them: the data every stage draws from, made once up front
     /// instead of one trajectory at a time inside the training steps. Returns the seconds spent.
     pub fn prepare_experts(&mut self) -> Result<f64> {
-        use rayon::prelude::*;
         if self.offline.is_some() {
             return Ok(0.0);
         }
@@ -432,6 +416,18 @@ impl Trainer {
         let todo: Vec<usize> = (0..self.train.episodes.len())
             .filter(|i| !self.experts.contains_key(i))
             .collect();
+        self.make_experts(&todo)?;
+        let secs = t0.elapsed().as_secs_f64();
+        self.log(
+            serde_json::json!({"event": "experts", "trajectories": todo.len(), "seconds": secs}),
+        )?;
+        Ok(secs)
+    }
+
+    /// The expert trajectories of training episodes `todo` (on all cores), with a frozen
+    /// tower's features, added to the expert data.
+    fn make_experts(&mut self, todo: &[usize]) -> Result<()> {
+        use rayon::prelude::*;
         let train = self.train.clone();
         let camera = self.camera();
         let (tok, chunk) = (&self.tok, self.model.chunk);
@@ -458,11 +454,7 @@ impl Trainer {
             self.features(&mut refs)?;
         }
         self.experts.extend(done);
-        let secs = t0.elapsed().as_secs_f64();
-        self.log(
-            serde_json::json!({"event": "experts", "trajectories": todo.len(), "seconds": secs}),
-        )?;
-        Ok(secs)
+        Ok(())
     }
 
     /// Runs the remaining stages.
@@ -847,34 +839,38 @@ impl Trainer {
             use rayon::prelude::*;
             picks
                 .par_iter()
-                .map(|&(i, max, seed)| {
-                    let mut runner = Runner::new(&train, camera);
-                    let mut r = ChaCha8Rng::seed_from_u64(seed);
-                    let t = data::rollout(
-                        &mut runner,
-                        &train.episodes[i],
-                        tok,
-                        chunk,
-                        chunk,
-                        max,
-                        Driver::Mixed {
-                            agent: &agent,
-                            beta,
-                            rng: &mut r,
-                        },
-                    )?;
-                    Ok((i, t))
-                })
+                .map_init(
+                    || Runner::new(&train, camera),
+                    |runner, &(i, max, seed)| {
+                        let mut r = ChaCha8Rng::seed_from_u64(seed);
+                        let t = data::rollout(
+                            runner,
+                            &train.episodes[i],
+                            tok,
+                            chunk,
+                            chunk,
+                            max,
+                            Driver::Mixed {
+                                agent: &agent,
+                                beta,
+                                rng: &mut r,
+                            },
+                        )?;
+                        Ok((i, t))
+                    },
+                )
                 .collect::<Result<Vec<_>>>()?
         };
-        let mut added = 0;
-        for (i, mut t) in rolled {
-            if !t.is_empty() {
-                self.features(&mut [&mut t])?;
-                self.state.pool.push(TrajectoryRecord::of(&t, i));
-                self.pool.push(t);
-                added += 1;
-            }
+        let mut rolled: Vec<(usize, Trajectory)> =
+            rolled.into_iter().filter(|(_, t)| !t.is_empty()).collect();
+        {
+            let mut refs: Vec<&mut Trajectory> = rolled.iter_mut().map(|(_, t)| t).collect();
+            self.features(&mut refs)?;
+        }
+        let added = rolled.len();
+        for (i, t) in rolled {
+            self.state.pool.push(TrajectoryRecord::of(&t, i));
+            self.pool.push(t);
         }
         self.log(serde_json::json!({"event": "dagger", "round": r, "beta": beta, "added": added, "pool": self.pool.len(), "seconds": t0.elapsed().as_secs_f64()}))?;
         Ok(())
