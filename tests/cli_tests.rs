@@ -17,6 +17,17 @@ fn pthink_err(args: &[&str]) -> String {
     err
 }
 
+/// Runs a command that must succeed (its stderr in the failure message).
+fn pthink_ok(args: &[&str]) -> std::process::Output {
+    let out = pthink(args);
+    assert!(
+        out.status.success(),
+        "pthink {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 fn json(out: &std::process::Output) -> serde_json::Value {
     assert!(
         out.status.success(),
@@ -60,7 +71,7 @@ fn eval_json_has_the_documented_keys() {
 fn generated_files_evaluate_like_in_memory_splits() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    let out = pthink(&[
+    pthink_ok(&[
         "sim",
         "generate",
         "--split",
@@ -70,11 +81,6 @@ fn generated_files_evaluate_like_in_memory_splits() {
         "--episodes",
         "8",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     assert!(dir
         .path()
         .join("rxr_val_unseen/rxr_val_unseen.json.gz")
@@ -112,7 +118,7 @@ fn generated_files_evaluate_like_in_memory_splits() {
 fn render_writes_the_strip_and_the_map() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    let out = pthink(&[
+    pthink_ok(&[
         "sim",
         "render",
         "--split",
@@ -126,11 +132,6 @@ fn render_writes_the_strip_and_the_map() {
         "--frames",
         "4",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     for name in ["val_unseen_3_frames.png", "val_unseen_3_map.png"] {
         let bytes = std::fs::read(dir.path().join(name)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{name}");
@@ -259,14 +260,9 @@ fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
     let d = tempfile::tempdir().unwrap();
     let base = d.path().join("base");
     let base_s = base.to_str().unwrap();
-    let out = pthink(&["pretrain", "--preset", "tiny", "--out", base_s]);
-    assert!(
-        out.status.success(),
-        "pretrain failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    pthink_ok(&["pretrain", "--preset", "tiny", "--out", base_s]);
     assert!(base.join("model/pgvla.f32.safetensors").exists());
-    let rep = pthink(&[
+    let rep = pthink_ok(&[
         "report",
         "--base",
         base_s,
@@ -275,16 +271,11 @@ fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
     ]);
     let text = String::from_utf8_lossy(&rep.stdout);
     assert!(
-        rep.status.success(),
-        "{}",
-        String::from_utf8_lossy(&rep.stderr)
-    );
-    assert!(
         text.contains("caption room") && text.contains("inverse dynamics"),
         "{text}"
     );
     let run = d.path().join("run");
-    let out = pthink(&[
+    pthink_ok(&[
         "train",
         "--preset",
         "tiny",
@@ -301,11 +292,6 @@ fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
         "--set",
         "dagger_episodes=1",
     ]);
-    assert!(
-        out.status.success(),
-        "train --base failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     // A directory that holds no base is refused with its name.
     let err = pthink_err(&[
         "train",
@@ -324,7 +310,7 @@ fn train_export_demo_on_the_tiny_preset() {
     let d = tempfile::tempdir().unwrap();
     let run = d.path().join("run");
     let run_s = run.to_str().unwrap();
-    let out = pthink(&[
+    pthink_ok(&[
         "train",
         "--preset",
         "tiny",
@@ -339,11 +325,6 @@ fn train_export_demo_on_the_tiny_preset() {
         "--set",
         "dagger_episodes=1",
     ]);
-    assert!(
-        out.status.success(),
-        "train failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
     for stage in ["sapp", "pgpp", "ppcf"] {
         assert!(
@@ -420,7 +401,7 @@ fn train_export_demo_on_the_tiny_preset() {
 fn trains_on_trajectories_in_the_offline_layout() {
     let d = tempfile::tempdir().unwrap();
     let data = d.path().join("offline");
-    let out = pthink(&[
+    pthink_ok(&[
         "sim",
         "trajectories",
         "--episodes",
@@ -430,14 +411,9 @@ fn trains_on_trajectories_in_the_offline_layout() {
         "--out",
         data.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     assert!(data.join("episodes.json").exists());
     let run = d.path().join("run");
-    let out = pthink(&[
+    pthink_ok(&[
         "train",
         "--preset",
         "tiny",
@@ -450,11 +426,6 @@ fn trains_on_trajectories_in_the_offline_layout() {
         "--max-steps",
         "2",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     assert!(run.join("model/prm.f32.safetensors").exists());
 }
 
