@@ -216,25 +216,31 @@ impl Decoder {
             // Grouped-query attention without copying K/V: fold the query heads that share a
             // KV head into the row dimension.
             let qg = q.reshape((b, kvh, rep * t, hd))?;
-            // One binding, so that the unmasked scores are freed as soon as the masked ones
-            // exist (at a 2,000-token prefill each is [heads, t, t] f32: 0.5 GB for an 8B).
-            let scores = {
-                let s = (qg.matmul(&k.t()?)? * scale)?;
-                match mask {
-                    Some(m) => {
-                        let m = if m.rank() == 3 {
-                            m.reshape((b, 1, 1, t, total))?
-                        } else {
-                            m.clone()
-                        };
-                        s.reshape((b, kvh, rep, t, total))?
-                            .broadcast_add(&m)?
-                            .reshape((b, kvh, rep * t, total))?
-                    }
-                    None => s,
+            // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, total]).
+            let qg = (qg * scale)?;
+            let att = match mode {
+                // One fused pass (mask, softmax) with its own backward.
+                Mode::Train => super::fused::masked_softmax(&qg.matmul(&k.t()?)?, mask)?,
+                // One binding, so that the unmasked scores are freed as soon as the masked ones
+                // exist (at a 2,000-token prefill each is [heads, t, t] f32: 0.5 GB for an 8B).
+                Mode::Infer => {
+                    let s = qg.matmul(&k.t()?)?;
+                    let scores = match mask {
+                        Some(m) => {
+                            let m = if m.rank() == 3 {
+                                m.reshape((b, 1, 1, t, total))?
+                            } else {
+                                m.clone()
+                            };
+                            s.reshape((b, kvh, rep, t, total))?
+                                .broadcast_add(&m)?
+                                .reshape((b, kvh, rep * t, total))?
+                        }
+                        None => s,
+                    };
+                    softmax(&scores, mode)?
                 }
             };
-            let att = softmax(&scores, mode)?;
             let o = att
                 .matmul(&v)?
                 .reshape((b, heads, t, hd))?

@@ -162,7 +162,7 @@ impl RmsNorm {
 
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         match mode {
-            Mode::Train => candle_nn::ops::rms_norm_slow(x, &self.weight, self.eps),
+            Mode::Train => super::fused::rms_normalize(x, self.eps)?.broadcast_mul(&self.weight),
             Mode::Infer => candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps),
         }
     }
@@ -196,7 +196,7 @@ impl LayerNorm {
 
 pub fn softmax(x: &Tensor, mode: Mode) -> Result<Tensor> {
     match mode {
-        Mode::Train => candle_nn::ops::softmax(x, D::Minus1),
+        Mode::Train => super::fused::masked_softmax(x, None),
         Mode::Infer => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
     }
 }

@@ -1,6 +1,7 @@
 //! The NVILA-style model, one file per part.
 
 pub mod decoder;
+mod fused;
 pub mod layers;
 pub mod projector;
 pub mod vit;

@@ -1,0 +1,393 @@
+//! Fused CPU kernels for the training path that keep their gradients.
+//!
+//! Candle's own fused softmax and RMSNorm have no backward (they cut gradients silently), so
+//! training used to compose them from five or six elementwise ops, each a pass over memory with
+//! its own backward. These two do the same work in one pass forward and one pass backward:
+//! - [`masked_softmax`]: `softmax(scores + mask)` over the last dimension, the mask broadcast
+//!   over heads, as attention needs it;
+//! - [`rms_normalize`]: `x / sqrt(mean(x^2) + eps)` over the last dimension (the weight is then
+//!   a plain `broadcast_mul`, which candle differentiates).
+//!
+//! Both are f32 on the CPU; anything else (another dtype, a GPU tensor, a layout they do not
+//! take) goes through the composed ops, which give the same values. Tests check values and
+//! gradients against those composed ops.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
+
+/// `softmax(scores + mask)` over the last dimension. `scores` is `[b, g, rows, n]` (any `g`;
+/// any shape without a mask),
+/// `mask` is additive (0 or -inf), `[rows_q, n]` shared by the batch or `[b, rows_q, n]`, where
+/// row `r` of a `[rows, n]` block uses mask row `r % rows_q` (query heads folded into rows, as
+/// grouped-query attention does). Every row must see at least one finite score.
+pub fn masked_softmax(scores: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let fused = scores.dtype() == DType::F32 && scores.device().is_cpu();
+    let Some(mask) = mask else {
+        return if fused {
+            scores.contiguous()?.apply_op1(Softmax)
+        } else {
+            candle_nn::ops::softmax(scores, D::Minus1)
+        };
+    };
+    let (b, _, rows, n) = scores.dims4()?;
+    let (mb, rq) = match mask.dims() {
+        &[rq, mn] if mn == n => (1, rq),
+        &[mb, rq, mn] if mn == n && (mb == b || mb == 1) => (mb, rq),
+        d => candle_core::bail!("mask {d:?} does not fit scores {:?}", scores.dims()),
+    };
+    if rq == 0 || rows % rq != 0 {
+        candle_core::bail!("mask of {rq} rows does not divide {rows} score rows");
+    }
+    if fused && mask.dtype() == DType::F32 {
+        let op = MaskedSoftmax {
+            rows,
+            mask_rows: rq,
+            mask_batch: mb,
+        };
+        return scores.contiguous()?.apply_op2(&mask.contiguous()?, op);
+    }
+    let g = scores.dim(1)?;
+    let m = mask.reshape((mb, 1, 1, rq, n))?;
+    let s = scores
+        .reshape((b, g, rows / rq, rq, n))?
+        .broadcast_add(&m)?
+        .reshape((b, g, rows, n))?;
+    candle_nn::ops::softmax(&s, D::Minus1)
+}
+
+/// `x / sqrt(mean(x^2) + eps)` over the last dimension, differentiable.
+pub fn rms_normalize(x: &Tensor, eps: f32) -> Result<Tensor> {
+    if x.dtype() == DType::F32 && x.device().is_cpu() {
+        return x.contiguous()?.apply_op1(RmsNormalize { eps });
+    }
+    let r = (x.sqr()?.mean_keepdim(D::Minus1)? + eps as f64)?.sqrt()?;
+    x.broadcast_div(&r)
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{what}: f32 expected");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{what}: contiguous input expected"),
+    }
+}
+
+fn softmax_row(dst: &mut [f32]) {
+    let max = dst.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for d in dst.iter_mut() {
+        *d = (*d - max).exp();
+        sum += *d;
+    }
+    let inv = 1.0 / sum;
+    for d in dst.iter_mut() {
+        *d *= inv;
+    }
+}
+
+/// The gradient of a softmax with output `y`: `y * (g - sum(g * y))`, row by row.
+fn softmax_grad(y: &Tensor, g: &Tensor) -> Result<Tensor> {
+    y.contiguous()?
+        .apply_op2_no_bwd(&g.contiguous()?, &SoftmaxGrad)
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "pthink-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, self.name())?;
+        let n = l.dims()[l.dims().len() - 1];
+        let mut dst = src.to_vec();
+        dst.par_chunks_mut(n).for_each(softmax_row);
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+
+    fn bwd(&self, _: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(softmax_grad(res, grad)?))
+    }
+}
+
+struct MaskedSoftmax {
+    /// Rows of one `[rows, n]` block of the scores.
+    rows: usize,
+    mask_rows: usize,
+    /// 1 (one mask for the batch) or b.
+    mask_batch: usize,
+}
+
+impl CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "pthink-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let src = contiguous(s1, l1, self.name())?;
+        let mask = contiguous(s2, l2, self.name())?;
+        let dims = l1.dims();
+        let (g, n) = (dims[1], dims[3]);
+        let per_batch = g * self.rows;
+        let mut dst = src.to_vec();
+        dst.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
+            let batch = if self.mask_batch == 1 {
+                0
+            } else {
+                r / per_batch
+            };
+            let mr = (batch * self.mask_rows + (r % self.rows) % self.mask_rows) * n;
+            for (d, m) in row.iter_mut().zip(&mask[mr..mr + n]) {
+                *d += m;
+            }
+            softmax_row(row);
+        });
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _: &Tensor,
+        _: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(softmax_grad(res, grad)?), None))
+    }
+}
+
+struct SoftmaxGrad;
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "pthink-softmax-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = contiguous(s1, l1, self.name())?;
+        let g = contiguous(s2, l2, self.name())?;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let n = l1.dims()[l1.dims().len() - 1];
+        let mut dst = vec![0f32; y.len()];
+        dst.par_chunks_mut(n)
+            .zip(y.par_chunks(n).zip(g.par_chunks(n)))
+            .for_each(|(d, (y, g))| {
+                let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+                for ((d, y), g) in d.iter_mut().zip(y).zip(g) {
+                    *d = y * (g - dot);
+                }
+            });
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+}
+
+struct RmsNormalize {
+    eps: f32,
+}
+
+fn inv_rms(x: &[f32], eps: f32) -> f32 {
+    let ms = x.iter().map(|v| v * v).sum::<f32>() / x.len() as f32;
+    1.0 / (ms + eps).sqrt()
+}
+
+impl CustomOp1 for RmsNormalize {
+    fn name(&self) -> &'static str {
+        "pthink-rms-normalize"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = contiguous(s, l, self.name())?;
+        let n = l.dims()[l.dims().len() - 1];
+        let mut dst = src.to_vec();
+        dst.par_chunks_mut(n).for_each(|row| {
+            let r = inv_rms(row, self.eps);
+            row.iter_mut().for_each(|v| *v *= r);
+        });
+        Ok((CpuStorage::F32(dst), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let op = RmsNormalizeGrad { eps: self.eps };
+        Ok(Some(
+            x.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?,
+        ))
+    }
+}
+
+/// `dx = r * (g - y * mean(g * y))` with `y = x * r`, `r = 1 / rms(x)`.
+struct RmsNormalizeGrad {
+    eps: f32,
+}
+
+impl CustomOp2 for RmsNormalizeGrad {
+    fn name(&self) -> &'static str {
+        "pthink-rms-normalize-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, self.name())?;
+        let g = contiguous(s2, l2, self.name())?;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let n = l1.dims()[l1.dims().len() - 1];
+        let mut dst = vec![0f32; x.len()];
+        dst.par_chunks_mut(n)
+            .zip(x.par_chunks(n).zip(g.par_chunks(n)))
+            .for_each(|(d, (x, g))| {
+                let r = inv_rms(x, self.eps);
+                let mean = x.iter().zip(g).map(|(x, g)| x * r * g).sum::<f32>() / n as f32;
+                for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
+                    *d = r * (g - x * r * mean);
+                }
+            });
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn close(a: &Tensor, b: &Tensor, tol: f32) {
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d <= tol, "max difference {d} > {tol}");
+    }
+
+    /// A causal mask with a few extra -inf entries, `[mb, rq, n]`.
+    fn mask(mb: usize, rq: usize, n: usize) -> Tensor {
+        let v: Vec<f32> = (0..mb * rq * n)
+            .map(|i| {
+                let (b, q, k) = (i / (rq * n), (i / n) % rq, i % n);
+                if k > q + n - rq || (k + b) % 5 == 3 && k != q {
+                    f32::NEG_INFINITY
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Tensor::from_vec(v, (mb, rq, n), &Device::Cpu).unwrap()
+    }
+
+    fn composed(s: &Tensor, m: &Tensor, rq: usize) -> Tensor {
+        let (b, g, rows, n) = s.dims4().unwrap();
+        let mb = m.dim(0).unwrap();
+        let m = m.reshape((mb, 1, 1, rq, n)).unwrap();
+        let x = s
+            .reshape((b, g, rows / rq, rq, n))
+            .unwrap()
+            .broadcast_add(&m)
+            .unwrap()
+            .reshape((b, g, rows, n))
+            .unwrap();
+        candle_nn::ops::softmax(&x, D::Minus1).unwrap()
+    }
+
+    #[test]
+    fn masked_softmax_matches_composed_ops_with_gradients() {
+        let dev = Device::Cpu;
+        let (b, g, rq, rep, n) = (3, 2, 5, 2, 7);
+        let w = Tensor::randn(0f32, 1.0, (b, g, rep * rq, n), &dev).unwrap();
+        for mb in [1, b] {
+            let m = mask(mb, rq, n);
+            let s = Var::from_tensor(&(&w * 2.0).unwrap()).unwrap();
+            let ours = masked_softmax(s.as_tensor(), Some(&m)).unwrap();
+            let theirs = composed(s.as_tensor(), &m, rq);
+            close(&ours, &theirs, 1e-6);
+            let gs1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gs2 = (theirs * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            close(gs1.get(&s).unwrap(), gs2.get(&s).unwrap(), 1e-5);
+            // A 2-D mask is the shared one.
+            if mb == 1 {
+                let m2 = m.squeeze(0).unwrap();
+                let o2 = masked_softmax(s.as_tensor(), Some(&m2)).unwrap();
+                close(&o2, &composed(s.as_tensor(), &m, rq), 1e-6);
+            }
+        }
+        let s = Var::from_tensor(&w).unwrap();
+        let ours = masked_softmax(s.as_tensor(), None).unwrap();
+        let theirs = candle_nn::ops::softmax(s.as_tensor(), D::Minus1).unwrap();
+        close(&ours, &theirs, 1e-6);
+        let g1 = (ours.sqr().unwrap()).sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs.sqr().unwrap())
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        close(g1.get(&s).unwrap(), g2.get(&s).unwrap(), 1e-5);
+    }
+
+    #[test]
+    fn masked_softmax_rejects_a_mask_that_does_not_fit() {
+        let s = Tensor::zeros((2, 2, 6, 4), DType::F32, &Device::Cpu).unwrap();
+        let e = masked_softmax(&s, Some(&mask(1, 4, 4))).unwrap_err();
+        assert!(e.to_string().contains("does not divide"), "{e}");
+        let e = masked_softmax(&s, Some(&mask(3, 3, 4))).unwrap_err();
+        assert!(e.to_string().contains("does not fit"), "{e}");
+    }
+
+    #[test]
+    fn rms_normalize_matches_composed_ops_with_gradients() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (4, 3, 16), &dev).unwrap();
+        let x = Var::from_tensor(&(&w * 3.0).unwrap()).unwrap();
+        let ours = rms_normalize(x.as_tensor(), 1e-6).unwrap();
+        let ones = Tensor::ones(16, DType::F32, &dev).unwrap();
+        let theirs = candle_nn::ops::rms_norm_slow(x.as_tensor(), &ones, 1e-6).unwrap();
+        close(&ours, &theirs, 1e-5);
+        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
+    }
+}
