@@ -221,7 +221,9 @@ impl Agent {
     }
 
     /// Starts an episode. Errors on an empty or over-long instruction.
-    pub fn start(self: &Arc<Self>, instruction: &str) -> Result<Episode> {
+    /// The instruction's token ids, or why this model cannot take it (blank, or longer than
+    /// its `max_instruction_tokens`).
+    pub fn instruction_tokens(&self, instruction: &str) -> Result<Vec<u32>> {
         if instruction.trim().is_empty() {
             return Err(RuntimeError::Instruction("empty instruction".into()));
         }
@@ -233,6 +235,11 @@ impl Agent {
                 self.config.max_instruction_tokens
             )));
         }
+        Ok(ids)
+    }
+
+    pub fn start(self: &Arc<Self>, instruction: &str) -> Result<Episode> {
+        let ids = self.instruction_tokens(instruction)?;
         if !(1..=self.config.chunk).contains(&self.options.executed) {
             return Err(RuntimeError::Invalid(format!(
                 "executed actions per call must be 1..={}, got {}",

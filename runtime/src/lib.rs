@@ -21,5 +21,5 @@ pub use config::{
 };
 pub use error::{Result, RuntimeError};
 pub use model::{Mode, Piece, Vlm};
-pub use tokenizer::{Tokenizer, ACTION_NAMES};
+pub use tokenizer::{ActionSpec, Tokenizer, ACTIONS, ACTION_NAMES};
 pub use weights::Precision;

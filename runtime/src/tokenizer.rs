@@ -5,19 +5,49 @@
 use crate::error::{Result, RuntimeError};
 use serde_json::json;
 
+/// One of the 10 actions and its geometry (METHOD.md, "The task").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ActionSpec {
+    /// The name in files and over HTTP; the action token is `<name>`.
+    pub name: &'static str,
+    /// Metres moved along the heading (0 for turns and stop).
+    pub forward_m: f32,
+    /// Degrees turned, counter-clockwise positive (left_30 is 30, right_30 is -30).
+    pub turn_deg: f32,
+}
+
+const fn act(name: &'static str, forward_m: f32, turn_deg: f32) -> ActionSpec {
+    ActionSpec {
+        name,
+        forward_m,
+        turn_deg,
+    }
+}
+
 /// The 10 actions, in the order of the simulator's action indices.
-pub const ACTION_NAMES: [&str; 10] = [
-    "forward_25",
-    "forward_50",
-    "forward_75",
-    "left_15",
-    "left_30",
-    "left_45",
-    "right_15",
-    "right_30",
-    "right_45",
-    "stop",
+pub const ACTIONS: [ActionSpec; 10] = [
+    act("forward_25", 0.25, 0.0),
+    act("forward_50", 0.50, 0.0),
+    act("forward_75", 0.75, 0.0),
+    act("left_15", 0.0, 15.0),
+    act("left_30", 0.0, 30.0),
+    act("left_45", 0.0, 45.0),
+    act("right_15", 0.0, -15.0),
+    act("right_30", 0.0, -30.0),
+    act("right_45", 0.0, -45.0),
+    act("stop", 0.0, 0.0),
 ];
+
+/// The names of [`ACTIONS`], in order.
+pub const ACTION_NAMES: [&str; 10] = {
+    let mut names = [""; 10];
+    let mut i = 0;
+    while i < 10 {
+        names[i] = ACTIONS[i].name;
+        i += 1;
+    }
+    names
+};
 
 /// Special tokens, in id order for the tokenizers pthink builds.
 pub const SPECIAL: [&str; 7] = [

@@ -4,16 +4,52 @@
 //! full queue is refused; idle sessions expire (TTL); caps on sessions and on KV-cache memory
 //! evict the least recently used.
 
-use crate::error::ApiError;
 use crate::image::Rgb;
 use crate::metrics::Metrics;
-use axum::http::StatusCode;
-use pthink_runtime::{Agent, Episode, StepOutput};
+use pthink_runtime::{Agent, Episode, RuntimeError, StepOutput};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
+
+/// What can go wrong in the engine; the server layer maps each to an HTTP answer.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error("`instruction` is required to start an episode")]
+    MissingInstruction,
+    #[error("episode `{0}` is unknown (expired, deleted or never started); send `instruction` to start it")]
+    UnknownEpisode(String),
+    #[error("episode id {0:?} is not 1 to {MAX_ID_LEN} of the characters A-Z a-z 0-9 . _ ~ -")]
+    BadEpisodeId(String),
+    #[error("all inference workers are busy and the queue is full; retry later")]
+    Overloaded,
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    #[error("the previous step of this episode failed to finish")]
+    EpisodeBusy,
+    #[error("the step took longer than {} s", .0.as_secs_f64())]
+    Timeout(Duration),
+    #[error("inference worker failed: {0}")]
+    Worker(String),
+    #[error("session table lock poisoned")]
+    Poisoned,
+    /// The runtime refused the instruction or the frame, or failed.
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+}
+
+/// Longest episode id.
+pub const MAX_ID_LEN: usize = 128;
+
+/// Episode ids are URL path segments (`/v1/episodes/{id}`) that a balancer can hash as they
+/// are: 1 to [`MAX_ID_LEN`] unreserved characters.
+pub fn valid_episode_id(id: &str) -> bool {
+    (1..=MAX_ID_LEN).contains(&id.len())
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'~' | b'-'))
+}
 
 #[derive(Clone, Debug)]
 pub struct Limits {
@@ -103,12 +139,8 @@ fn finish_step(
     (guard.steps, out, took, bytes)
 }
 
-fn lock_err<T>(_: T) -> ApiError {
-    ApiError::new(
-        StatusCode::INTERNAL_SERVER_ERROR,
-        "internal",
-        "session table lock poisoned",
-    )
+fn lock_err<T>(_: T) -> EngineError {
+    EngineError::Poisoned
 }
 
 impl Engine {
@@ -159,7 +191,14 @@ impl Engine {
     }
 
     /// Starts (or restarts) an episode; `id` is chosen by the client or generated.
-    pub fn create(&self, id: Option<String>, instruction: &str) -> Result<Arc<Session>, ApiError> {
+    pub fn create(
+        &self,
+        id: Option<String>,
+        instruction: &str,
+    ) -> Result<Arc<Session>, EngineError> {
+        if let Some(id) = id.as_deref().filter(|i| !valid_episode_id(i)) {
+            return Err(EngineError::BadEpisodeId(id.to_string()));
+        }
         let episode = self.agent.start(instruction)?;
         let id =
             id.unwrap_or_else(|| format!("ep-{}", self.next_id.fetch_add(1, Ordering::Relaxed)));
@@ -206,12 +245,12 @@ impl Engine {
         }
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<Arc<Session>>, ApiError> {
+    pub fn get(&self, id: &str) -> Result<Option<Arc<Session>>, EngineError> {
         self.sweep();
         Ok(self.sessions.lock().map_err(lock_err)?.get(id).cloned())
     }
 
-    pub fn delete(&self, id: &str) -> Result<bool, ApiError> {
+    pub fn delete(&self, id: &str) -> Result<bool, EngineError> {
         Ok(self.sessions.lock().map_err(lock_err)?.remove(id).is_some())
     }
 
@@ -221,13 +260,16 @@ impl Engine {
         id: Option<String>,
         instruction: Option<&str>,
         reset: bool,
-    ) -> Result<Arc<Session>, ApiError> {
-        let missing = || {
-            ApiError::bad_request(
-                "missing_instruction",
-                "`instruction` is required to start an episode",
-            )
-        };
+    ) -> Result<Arc<Session>, EngineError> {
+        let missing = || EngineError::MissingInstruction;
+        if let Some(id) = id.as_deref().filter(|i| !valid_episode_id(i)) {
+            return Err(EngineError::BadEpisodeId(id.to_string()));
+        }
+        // An instruction is checked wherever it is given, also where a running episode keeps
+        // its own.
+        if let Some(i) = instruction {
+            self.agent.instruction_tokens(i)?;
+        }
         match id {
             None => self.create(None, instruction.ok_or_else(missing)?),
             Some(id) => match self.get(&id)? {
@@ -241,18 +283,14 @@ impl Engine {
                 }
                 None => match instruction {
                     Some(i) => self.create(Some(id), i),
-                    None => Err(ApiError::new(
-                        StatusCode::NOT_FOUND,
-                        "unknown_episode",
-                        format!("episode `{id}` is unknown (expired, deleted or never started); send `instruction` to start it"),
-                    )),
+                    None => Err(EngineError::UnknownEpisode(id)),
                 },
             },
         }
     }
 
     /// One step of a session: waits for the session's previous step, then for a worker.
-    pub async fn step(&self, session: Arc<Session>, frame: Rgb) -> Result<Acted, ApiError> {
+    pub async fn step(&self, session: Arc<Session>, frame: Rgb) -> Result<Acted, EngineError> {
         let mut guard = session.state.clone().lock_owned().await;
         // Backpressure: refuse when too many steps already wait for a worker.
         let permit = match self.workers.clone().try_acquire_owned() {
@@ -261,32 +299,14 @@ impl Engine {
                 if self.waiting.fetch_add(1, Ordering::SeqCst) >= self.limits.queue {
                     self.waiting.fetch_sub(1, Ordering::SeqCst);
                     self.metrics.rejected.fetch_add(1, Ordering::Relaxed);
-                    let mut e = ApiError::new(
-                        StatusCode::SERVICE_UNAVAILABLE,
-                        "overloaded",
-                        "all inference workers are busy and the queue is full; retry later",
-                    );
-                    e.retry_after = Some(1);
-                    return Err(e);
+                    return Err(EngineError::Overloaded);
                 }
                 let p = self.workers.clone().acquire_owned().await;
                 self.waiting.fetch_sub(1, Ordering::SeqCst);
-                p.map_err(|_| {
-                    ApiError::new(
-                        StatusCode::SERVICE_UNAVAILABLE,
-                        "shutting_down",
-                        "the server is shutting down",
-                    )
-                })?
+                p.map_err(|_| EngineError::ShuttingDown)?
             }
         };
-        let mut episode = guard.episode.take().ok_or_else(|| {
-            ApiError::new(
-                StatusCode::CONFLICT,
-                "episode_busy",
-                "the previous step of this episode failed to finish",
-            )
-        })?;
+        let mut episode = guard.episode.take().ok_or(EngineError::EpisodeBusy)?;
         let timeout = self.limits.request_timeout;
         let mut handle = tokio::task::spawn_blocking(move || {
             let t0 = Instant::now();
@@ -295,13 +315,7 @@ impl Engine {
             (episode, out, t0.elapsed())
         });
         let result = match tokio::time::timeout(timeout, &mut handle).await {
-            Ok(joined) => joined.map_err(|e| {
-                ApiError::new(
-                    StatusCode::INTERNAL_SERVER_ERROR,
-                    "inference_failed",
-                    e.to_string(),
-                )
-            })?,
+            Ok(joined) => joined.map_err(|e| EngineError::Worker(e.to_string()))?,
             Err(_) => {
                 // The step keeps running on its worker; the session stays locked until it
                 // finishes and its caches are put back, so the episode is never lost and its
@@ -314,11 +328,7 @@ impl Engine {
                         session.touch();
                     }
                 });
-                return Err(ApiError::new(
-                    StatusCode::GATEWAY_TIMEOUT,
-                    "timeout",
-                    format!("the step took longer than {} s", timeout.as_secs_f64()),
-                ));
+                return Err(EngineError::Timeout(timeout));
             }
         };
         let (steps, out, took, bytes) = finish_step(guard, result);

@@ -1,3 +1,4 @@
+use crate::engine::EngineError;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
@@ -39,18 +40,29 @@ impl IntoResponse for ApiError {
     }
 }
 
-impl From<pthink_runtime::RuntimeError> for ApiError {
-    fn from(e: pthink_runtime::RuntimeError) -> ApiError {
+impl From<EngineError> for ApiError {
+    fn from(e: EngineError) -> ApiError {
         use pthink_runtime::RuntimeError as R;
-        match e {
-            R::Frame(m) => ApiError::bad_request("bad_image", m),
-            R::Instruction(m) => ApiError::bad_request("bad_instruction", m),
-            R::Invalid(m) => ApiError::bad_request("invalid", m),
-            other => ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "inference_failed",
-                other.to_string(),
-            ),
+        let message = e.to_string();
+        let (status, code) = match e {
+            EngineError::MissingInstruction => (StatusCode::BAD_REQUEST, "missing_instruction"),
+            EngineError::BadEpisodeId(_) => (StatusCode::BAD_REQUEST, "bad_episode_id"),
+            EngineError::UnknownEpisode(_) => (StatusCode::NOT_FOUND, "unknown_episode"),
+            EngineError::Overloaded => (StatusCode::SERVICE_UNAVAILABLE, "overloaded"),
+            EngineError::ShuttingDown => (StatusCode::SERVICE_UNAVAILABLE, "shutting_down"),
+            EngineError::EpisodeBusy => (StatusCode::CONFLICT, "episode_busy"),
+            EngineError::Timeout(_) => (StatusCode::GATEWAY_TIMEOUT, "timeout"),
+            EngineError::Worker(_) => (StatusCode::INTERNAL_SERVER_ERROR, "inference_failed"),
+            EngineError::Poisoned => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+            EngineError::Runtime(R::Frame(_)) => (StatusCode::BAD_REQUEST, "bad_image"),
+            EngineError::Runtime(R::Instruction(_)) => (StatusCode::BAD_REQUEST, "bad_instruction"),
+            EngineError::Runtime(R::Invalid(_)) => (StatusCode::BAD_REQUEST, "invalid"),
+            EngineError::Runtime(_) => (StatusCode::INTERNAL_SERVER_ERROR, "inference_failed"),
+        };
+        let mut a = ApiError::new(status, code, message);
+        if code == "overloaded" {
+            a.retry_after = Some(1);
         }
+        a
     }
 }

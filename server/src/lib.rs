@@ -2,11 +2,13 @@
 //! answers the next actions; each episode's caches stay in a session between calls. The
 //! server knows nothing of model internals: it calls the runtime's `Agent`/`Episode`.
 
+pub mod api;
 pub mod engine;
 pub mod error;
 pub mod image;
 pub mod metrics;
 
+use api::{ActIn, ActMeta, ActResponse, CreateIn, CreatedEpisode, ErrorOut, Health, ModelInfo};
 use axum::body::Body;
 use axum::extract::{FromRequest, MatchedPath, Multipart, Path, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -14,17 +16,13 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
-use engine::{Acted, Engine};
+use engine::Engine;
 use error::ApiError;
-use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::sync::Arc;
 use std::time::Instant;
 
 pub use engine::Limits;
-
-/// The OpenAPI document of this service (kept in the repository as `server/openapi.json`).
-pub const OPENAPI: &str = include_str!("../openapi.json");
 
 #[derive(Clone)]
 pub struct AppState {
@@ -64,12 +62,9 @@ pub fn app(state: AppState) -> Router {
         .route("/v1/episodes", post(create_episode))
         .route("/v1/episodes/{id}", delete(delete_episode))
         .route("/v1/model", get(model))
-        .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
+        .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
-        .route(
-            "/openapi.json",
-            get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }),
-        );
+        .route("/openapi.json", get(openapi_json));
     let api = match &state.web {
         Some(dir) => api.fallback_service(
             tower_http::services::ServeDir::new(dir).append_index_html_on_directories(true),
@@ -130,35 +125,19 @@ async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Response 
     next.run(req).await
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ImageIn {
-    format: String,
+/// A frame's declared size: both sides, or neither.
+fn declared_size(
     width: Option<usize>,
     height: Option<usize>,
-    data: String,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ActIn {
-    episode_id: Option<String>,
-    instruction: Option<String>,
-    image: Option<ImageIn>,
-    #[serde(default)]
-    reset: bool,
-}
-
-/// The JSON part of a multipart `/act` (the image comes as a file part).
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ActMeta {
-    episode_id: Option<String>,
-    instruction: Option<String>,
-    #[serde(default)]
-    reset: bool,
-    width: Option<usize>,
-    height: Option<usize>,
+) -> Result<Option<(usize, usize)>, ApiError> {
+    match (width, height) {
+        (Some(w), Some(h)) => Ok(Some((w, h))),
+        (None, None) => Ok(None),
+        _ => Err(ApiError::bad_request(
+            "bad_image",
+            "give both width and height, or neither",
+        )),
+    }
 }
 
 fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
@@ -177,7 +156,29 @@ async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiEr
     })
 }
 
-async fn act(State(st): State<AppState>, req: Request) -> Result<Json<Value>, ApiError> {
+/// One decision: the next actions for a frame.
+#[utoipa::path(
+    post,
+    path = "/act",
+    request_body(
+        description = "JSON with an inline image, or multipart with an `image` part (PNG or JPEG) and a JSON `request` part",
+        content(
+            (ActIn = "application/json"),
+            (api::ActMultipart = "multipart/form-data")
+        )
+    ),
+    responses(
+        (status = 200, description = "The actions to execute", body = ActResponse),
+        (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, missing_instruction, bad_instruction, bad_episode_id, bad_multipart", body = ErrorOut),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
+        (status = 404, description = "unknown_episode", body = ErrorOut),
+        (status = 409, description = "episode_busy", body = ErrorOut),
+        (status = 413, description = "payload_too_large", body = ErrorOut),
+        (status = 503, description = "overloaded (queue full; see Retry-After) or shutting_down", body = ErrorOut),
+        (status = 504, description = "timeout", body = ErrorOut)
+    )
+)]
+async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActResponse>, ApiError> {
     let ctype = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -193,17 +194,8 @@ async fn act(State(st): State<AppState>, req: Request) -> Result<Json<Value>, Ap
             .image
             .ok_or_else(|| ApiError::bad_request("missing_image", "`image` is required"))?;
         let raw = image::decode_base64(&img.data)?;
-        let declared = match (img.width, img.height) {
-            (Some(w), Some(h)) => Some((w, h)),
-            (None, None) => None,
-            _ => {
-                return Err(ApiError::bad_request(
-                    "bad_image",
-                    "give both image.width and image.height, or neither",
-                ))
-            }
-        };
-        let frame = image::decode(&img.format, &raw, declared)?;
+        let declared = declared_size(img.width, img.height)?;
+        let frame = image::decode(img.format.name(), &raw, declared)?;
         (
             ActMeta {
                 episode_id: body.episode_id,
@@ -219,7 +211,7 @@ async fn act(State(st): State<AppState>, req: Request) -> Result<Json<Value>, Ap
         st.engine
             .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
     let acted = st.engine.step(session, frame).await?;
-    Ok(Json(act_json(&acted)))
+    Ok(Json(ActResponse::new(&acted)))
 }
 
 async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::Rgb), ApiError> {
@@ -272,67 +264,49 @@ async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::R
     let format = image::sniff(&image).ok_or_else(|| {
         ApiError::bad_request("bad_image", "the `image` part is neither PNG nor JPEG")
     })?;
-    let declared = meta.width.zip(meta.height);
+    let declared = declared_size(meta.width, meta.height)?;
     let frame = image::decode(format, &image, declared)?;
     Ok((meta, frame))
 }
 
-fn act_json(a: &Acted) -> Value {
-    let actions: Vec<Value> = a
-        .output
-        .actions
-        .iter()
-        .map(|c| {
-            let mut v = json!({"name": c.name});
-            if let Some(m) = c
-                .name
-                .strip_prefix("forward_")
-                .and_then(|d| d.parse::<f64>().ok())
-            {
-                v["forward_m"] = json!(m / 100.0);
-            } else if let Some(d) = c
-                .name
-                .strip_prefix("left_")
-                .and_then(|d| d.parse::<f64>().ok())
-            {
-                v["turn_deg"] = json!(d);
-            } else if let Some(d) = c
-                .name
-                .strip_prefix("right_")
-                .and_then(|d| d.parse::<f64>().ok())
-            {
-                v["turn_deg"] = json!(-d);
-            }
-            v
-        })
-        .collect();
-    let t = &a.output.timings;
-    json!({
-        "episode_id": a.episode_id,
-        "step": a.step,
-        "actions": actions,
-        "progress": {"text": a.output.progress.text, "tokens": a.output.progress.tokens},
-        "timing_ms": {"vision": t.vision_ms, "prm": t.prm_ms, "pgvla": t.pgvla_ms, "total": t.total_ms},
-    })
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CreateIn {
-    instruction: String,
-    episode_id: Option<String>,
-}
-
+/// Start an episode.
+#[utoipa::path(
+    post,
+    path = "/v1/episodes",
+    request_body = CreateIn,
+    responses(
+        (status = 201, description = "Created", body = CreatedEpisode),
+        (status = 400, description = "Bad input: bad_json, bad_instruction, bad_episode_id", body = ErrorOut),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
+        (status = 413, description = "payload_too_large", body = ErrorOut)
+    )
+)]
 async fn create_episode(
     State(st): State<AppState>,
     body: Body,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<CreatedEpisode>), ApiError> {
     let bytes = read_body(&st, body).await?;
     let c: CreateIn = parse_json(&bytes)?;
     let s = st.engine.create(c.episode_id, &c.instruction)?;
-    Ok((StatusCode::CREATED, Json(json!({"episode_id": s.id}))))
+    Ok((
+        StatusCode::CREATED,
+        Json(CreatedEpisode {
+            episode_id: s.id.clone(),
+        }),
+    ))
 }
 
+/// End an episode and free its caches.
+#[utoipa::path(
+    delete,
+    path = "/v1/episodes/{id}",
+    params(("id" = String, Path, description = "The episode id")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
+        (status = 404, description = "unknown_episode", body = ErrorOut)
+    )
+)]
 async fn delete_episode(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -348,26 +322,62 @@ async fn delete_episode(
     }
 }
 
-async fn model(State(st): State<AppState>) -> Json<Value> {
+/// The model served.
+#[utoipa::path(
+    get,
+    path = "/v1/model",
+    responses(
+        (status = 200, description = "Model information", body = ModelInfo),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut)
+    )
+)]
+async fn model(State(st): State<AppState>) -> Json<ModelInfo> {
     let a = &st.engine.agent;
     let c = &a.config;
-    Json(json!({
-        "preset": c.preset,
-        "precision": a.precision.name(),
-        "image_size": a.image_size(),
-        "chunk": c.chunk,
-        "executed": a.options.executed,
-        "window": c.window,
-        "history": c.history,
-        "vocab_size": a.tokenizer.vocab_size(),
-        "parameters": {
-            "prm": pthink_runtime::weights::parameter_count(&c.prm),
-            "pgvla": pthink_runtime::weights::parameter_count(&c.pgvla),
+    Json(ModelInfo {
+        preset: c.preset.clone(),
+        precision: a.precision.name().to_string(),
+        image_size: a.image_size(),
+        chunk: c.chunk,
+        executed: a.options.executed,
+        window: c.window,
+        history: serde_json::to_value(c.history).unwrap_or(Value::Null),
+        vocab_size: a.tokenizer.vocab_size(),
+        max_instruction_tokens: c.max_instruction_tokens,
+        parameters: api::Parameters {
+            prm: pthink_runtime::weights::parameter_count(&c.prm),
+            pgvla: pthink_runtime::weights::parameter_count(&c.pgvla),
         },
-        "actions": pthink_runtime::ACTION_NAMES,
-    }))
+        actions: pthink_runtime::ACTION_NAMES
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+    })
 }
 
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "ok", body = Health)))]
+async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
+}
+
+/// This document (OpenAPI 3.1, generated from the request and answer types).
+#[utoipa::path(get, path = "/openapi.json", responses((status = 200, description = "OpenAPI 3.1", body = Object)))]
+async fn openapi_json(State(st): State<AppState>) -> Json<Value> {
+    Json(api::openapi(st.engine.agent.config.max_instruction_tokens))
+}
+
+/// Prometheus metrics.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    responses(
+        (status = 200, description = "Prometheus text format", body = String, content_type = "text/plain"),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut)
+    )
+)]
 async fn metrics(State(st): State<AppState>, _h: HeaderMap) -> impl IntoResponse {
     let e = &st.engine;
     (

@@ -114,6 +114,18 @@ async fn episodes_route_creates_sessions_with_client_ids() {
         (StatusCode::BAD_REQUEST, "bad_instruction"),
         "{v}"
     );
+    // An id must be a usable path segment: "" could never be deleted.
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes",
+        &json!({"instruction": INSTRUCTION, "episode_id": ""}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_episode_id"),
+        "{v}"
+    );
 }
 
 #[tokio::test]
@@ -175,12 +187,17 @@ async fn bad_requests_get_4xx_with_a_code_and_a_message() {
         (json!({"instruction": INSTRUCTION, "image": {"format": "rgb8", "width": 32, "height": 32, "data": "@@@"}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_base64"),
         (json!({"instruction": INSTRUCTION, "image": {"format": "rgb8", "width": 33, "height": 32, "data": b64(&frame(32, 1))}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_image"),
         (json!({"instruction": INSTRUCTION, "image": {"format": "png", "width": 20, "height": 20, "data": b64(&png_bytes(32, 1))}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_image"),
-        (json!({"instruction": INSTRUCTION, "image": {"format": "gif", "data": "AAAA"}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_image"),
+        (json!({"instruction": INSTRUCTION, "image": {"format": "gif", "data": "AAAA"}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_json"),
         (json!({"instruction": INSTRUCTION, "image": {"format": "jpeg", "data": b64(b"not a jpeg")}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_image"),
         (json!({"image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "missing_instruction"),
         (json!({"episode_id": "nope", "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::NOT_FOUND, "unknown_episode"),
         (json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1), "colour": "red"}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_json"),
         (json!({"instruction": "walk ".repeat(400), "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_instruction"),
+        (json!({"instruction": null, "episode_id": "e1", "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_json"),
+        (json!({"instruction": INSTRUCTION, "episode_id": "", "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_episode_id"),
+        (json!({"instruction": INSTRUCTION, "episode_id": "a/b", "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_episode_id"),
+        (json!({"instruction": " \u{85}", "image": rgb_image(32, 1)}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_instruction"),
+        (json!({"instruction": INSTRUCTION, "image": {"format": "rgb8", "width": 32, "data": b64(&frame(32, 1))}}).to_string().into_bytes(), StatusCode::BAD_REQUEST, "bad_image"),
         (vec![b' '; 100 << 10], StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
     ];
     for (body, status, want) in cases {
@@ -279,6 +296,20 @@ async fn model_health_metrics_and_openapi() {
     ] {
         assert!(v["paths"].get(path).is_some(), "openapi lacks {path}");
     }
+    // What the server refuses, the schema says: a new episode needs an instruction, ids have
+    // a pattern, instructions a non-blank character, unknown fields are refused.
+    let schemas = &v["components"]["schemas"];
+    for name in ["ActRequest", "ActMultipartRequest"] {
+        assert_eq!(
+            schemas[name]["anyOf"].as_array().map(|a| a.len()),
+            Some(2),
+            "{name}"
+        );
+    }
+    let create = &schemas["CreateEpisodeRequest"];
+    assert_eq!(create["additionalProperties"], json!(false));
+    assert_eq!(create["properties"]["instruction"]["minLength"], json!(1));
+    assert!(create["properties"]["episode_id"]["pattern"].is_string());
 }
 
 #[tokio::test]
