@@ -2,7 +2,7 @@
 //! SwiGLU MLP, tied embeddings. It takes input embeddings (text and image tokens interleaved)
 //! and returns hidden states at every position; `logits` maps any of them to the vocabulary.
 
-use super::layers::{softmax, Linear, Mode, RmsNorm, Weight};
+use super::layers::{Linear, Mode, RmsNorm, Weight};
 use crate::cache::KvCache;
 use crate::config::DecoderConfig;
 use crate::weights::{Embedding, Loader};
@@ -212,35 +212,12 @@ impl Decoder {
                 Some(c) => c.append(li, &k, &v)?,
                 None => (k, v),
             };
-            let total = k.dim(2)?;
             // Grouped-query attention without copying K/V: fold the query heads that share a
             // KV head into the row dimension.
             let qg = q.reshape((b, kvh, rep * t, hd))?;
-            // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, total]).
+            // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, keys]).
             let qg = (qg * scale)?;
-            let att = match mode {
-                // One fused pass (mask, softmax) with its own backward.
-                Mode::Train => super::fused::masked_softmax(&qg.matmul(&k.t()?)?, mask)?,
-                // One binding, so that the unmasked scores are freed as soon as the masked ones
-                // exist (at a 2,000-token prefill each is [heads, t, t] f32: 0.5 GB for an 8B).
-                Mode::Infer => {
-                    let s = qg.matmul(&k.t()?)?;
-                    let scores = match mask {
-                        Some(m) => {
-                            let m = if m.rank() == 3 {
-                                m.reshape((b, 1, 1, t, total))?
-                            } else {
-                                m.clone()
-                            };
-                            s.reshape((b, kvh, rep, t, total))?
-                                .broadcast_add(&m)?
-                                .reshape((b, kvh, rep * t, total))?
-                        }
-                        None => s,
-                    };
-                    softmax(&scores, mode)?
-                }
-            };
+            let att = super::fused::masked_softmax(qg.matmul(&k.t()?)?, mask, mode)?;
             let o = att
                 .matmul(&v)?
                 .reshape((b, heads, t, hd))?

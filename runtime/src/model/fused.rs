@@ -12,24 +12,23 @@
 //! take) goes through the composed ops, which give the same values. Tests check values and
 //! gradients against those composed ops.
 
+use super::layers::{self, Mode};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
-/// `softmax(scores + mask)` over the last dimension. `scores` is `[b, g, rows, n]` (any `g`;
-/// any shape without a mask),
-/// `mask` is additive (0 or -inf), `[rows_q, n]` shared by the batch or `[b, rows_q, n]`, where
-/// row `r` of a `[rows, n]` block uses mask row `r % rows_q` (query heads folded into rows, as
-/// grouped-query attention does). Every row must see at least one finite score.
-pub fn masked_softmax(scores: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-    let fused = scores.dtype() == DType::F32 && scores.device().is_cpu();
+/// `softmax(scores + mask)` over the last dimension, for attention. `scores` is
+/// `[b, g, rows, n]` (any `g`; any shape without a mask), `mask` is additive (0 or -inf),
+/// `[rows_q, n]` shared by the batch or `[b, rows_q, n]`, where row `r` of a `[rows, n]` block
+/// uses mask row `r % rows_q` (query heads folded into rows, as grouped-query attention does).
+/// Every row must see at least one finite score. Training on the CPU at f32 takes the fused
+/// kernel; everything else adds the mask, then [`layers::softmax`]. `scores` is taken by value
+/// so that it is freed as soon as the masked scores exist (at a 2,000-token prefill each is
+/// `[heads, t, t]` f32: 0.5 GB for an 8B).
+pub fn masked_softmax(scores: Tensor, mask: Option<&Tensor>, mode: Mode) -> Result<Tensor> {
     let Some(mask) = mask else {
-        return if fused {
-            scores.contiguous()?.apply_op1(Softmax)
-        } else {
-            candle_nn::ops::softmax(scores, D::Minus1)
-        };
+        return layers::softmax(&scores, mode);
     };
-    let (b, _, rows, n) = scores.dims4()?;
+    let (b, g, rows, n) = scores.dims4()?;
     let (mb, rq) = match mask.dims() {
         &[rq, mn] if mn == n => (1, rq),
         &[mb, rq, mn] if mn == n && (mb == b || mb == 1) => (mb, rq),
@@ -38,7 +37,7 @@ pub fn masked_softmax(scores: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> 
     if rq == 0 || rows % rq != 0 {
         candle_core::bail!("mask of {rq} rows does not divide {rows} score rows");
     }
-    if fused && mask.dtype() == DType::F32 {
+    if mode == Mode::Train && cpu_f32(&scores) && cpu_f32(mask) {
         let op = MaskedSoftmax {
             rows,
             mask_rows: rq,
@@ -46,18 +45,31 @@ pub fn masked_softmax(scores: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> 
         };
         return scores.contiguous()?.apply_op2(&mask.contiguous()?, op);
     }
-    let g = scores.dim(1)?;
     let m = mask.reshape((mb, 1, 1, rq, n))?;
-    let s = scores
+    let masked = scores
         .reshape((b, g, rows / rq, rq, n))?
         .broadcast_add(&m)?
         .reshape((b, g, rows, n))?;
-    candle_nn::ops::softmax(&s, D::Minus1)
+    drop(scores);
+    layers::softmax(&masked, mode)
+}
+
+/// A differentiable softmax over the last dimension (the fused kernel on the CPU at f32).
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    if cpu_f32(x) {
+        x.contiguous()?.apply_op1(Softmax)
+    } else {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+fn cpu_f32(x: &Tensor) -> bool {
+    x.dtype() == DType::F32 && x.device().is_cpu()
 }
 
 /// `x / sqrt(mean(x^2) + eps)` over the last dimension, differentiable.
 pub fn rms_normalize(x: &Tensor, eps: f32) -> Result<Tensor> {
-    if x.dtype() == DType::F32 && x.device().is_cpu() {
+    if cpu_f32(x) {
         return x.contiguous()?.apply_op1(RmsNormalize { eps });
     }
     let r = (x.sqr()?.mean_keepdim(D::Minus1)? + eps as f64)?.sqrt()?;
@@ -74,6 +86,19 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]
     }
 }
 
+/// A copy of a contiguous f32 input with `f` applied to each last-dimension row.
+fn map_rows(
+    s: &CpuStorage,
+    l: &Layout,
+    what: &str,
+    f: impl Fn(&mut [f32]) + Sync + Send,
+) -> Result<(CpuStorage, Shape)> {
+    let n = l.dims()[l.dims().len() - 1];
+    let mut dst = contiguous(s, l, what)?.to_vec();
+    dst.par_chunks_mut(n).for_each(f);
+    Ok((CpuStorage::F32(dst), l.shape().clone()))
+}
+
 fn softmax_row(dst: &mut [f32]) {
     let max = dst.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0;
@@ -87,10 +112,14 @@ fn softmax_row(dst: &mut [f32]) {
     }
 }
 
-/// The gradient of a softmax with output `y`: `y * (g - sum(g * y))`, row by row.
+/// The gradient of a softmax with output `y`.
 fn softmax_grad(y: &Tensor, g: &Tensor) -> Result<Tensor> {
-    y.contiguous()?
-        .apply_op2_no_bwd(&g.contiguous()?, &SoftmaxGrad)
+    let op = RowGrad {
+        name: "pthink-softmax-grad",
+        kernel: softmax_grad_row,
+        eps: 0.0,
+    };
+    y.contiguous()?.apply_op2_no_bwd(&g.contiguous()?, &op)
 }
 
 struct Softmax;
@@ -101,11 +130,7 @@ impl CustomOp1 for Softmax {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let src = contiguous(s, l, self.name())?;
-        let n = l.dims()[l.dims().len() - 1];
-        let mut dst = src.to_vec();
-        dst.par_chunks_mut(n).for_each(softmax_row);
-        Ok((CpuStorage::F32(dst), l.shape().clone()))
+        map_rows(s, l, self.name(), softmax_row)
     }
 
     fn bwd(&self, _: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -165,44 +190,6 @@ impl CustomOp2 for MaskedSoftmax {
     }
 }
 
-struct SoftmaxGrad;
-
-impl CustomOp2 for SoftmaxGrad {
-    fn name(&self) -> &'static str {
-        "pthink-softmax-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let y = contiguous(s1, l1, self.name())?;
-        let g = contiguous(s2, l2, self.name())?;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!(
-                "{}: shapes {:?} and {:?}",
-                self.name(),
-                l1.dims(),
-                l2.dims()
-            );
-        }
-        let n = l1.dims()[l1.dims().len() - 1];
-        let mut dst = vec![0f32; y.len()];
-        dst.par_chunks_mut(n)
-            .zip(y.par_chunks(n).zip(g.par_chunks(n)))
-            .for_each(|(d, (y, g))| {
-                let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-                for ((d, y), g) in d.iter_mut().zip(y).zip(g) {
-                    *d = y * (g - dot);
-                }
-            });
-        Ok((CpuStorage::F32(dst), l1.shape().clone()))
-    }
-}
-
 struct RmsNormalize {
     eps: f32,
 }
@@ -218,32 +205,53 @@ impl CustomOp1 for RmsNormalize {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let src = contiguous(s, l, self.name())?;
-        let n = l.dims()[l.dims().len() - 1];
-        let mut dst = src.to_vec();
-        dst.par_chunks_mut(n).for_each(|row| {
+        map_rows(s, l, self.name(), |row| {
             let r = inv_rms(row, self.eps);
             row.iter_mut().for_each(|v| *v *= r);
-        });
-        Ok((CpuStorage::F32(dst), l.shape().clone()))
+        })
     }
 
     fn bwd(&self, x: &Tensor, _: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let op = RmsNormalizeGrad { eps: self.eps };
+        let op = RowGrad {
+            name: "pthink-rms-normalize-grad",
+            kernel: rms_grad_row,
+            eps: self.eps,
+        };
         Ok(Some(
             x.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?,
         ))
     }
 }
 
-/// `dx = r * (g - y * mean(g * y))` with `y = x * r`, `r = 1 / rms(x)`.
-struct RmsNormalizeGrad {
+/// A backward pass row by row: `kernel(dx, a, g, eps)` writes one row of the gradient from
+/// the same row of a saved tensor `a` (the softmax's output, or the normaliser's input) and of
+/// the incoming gradient `g`.
+struct RowGrad {
+    name: &'static str,
+    kernel: fn(&mut [f32], &[f32], &[f32], f32),
     eps: f32,
 }
 
-impl CustomOp2 for RmsNormalizeGrad {
+/// `dx = y * (g - sum(g * y))` for a softmax with output `y`.
+fn softmax_grad_row(d: &mut [f32], y: &[f32], g: &[f32], _: f32) {
+    let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+    for ((d, y), g) in d.iter_mut().zip(y).zip(g) {
+        *d = y * (g - dot);
+    }
+}
+
+/// `dx = r * (g - y * mean(g * y))` with `y = x * r`, `r = 1 / rms(x)`.
+fn rms_grad_row(d: &mut [f32], x: &[f32], g: &[f32], eps: f32) {
+    let r = inv_rms(x, eps);
+    let mean = x.iter().zip(g).map(|(x, g)| x * r * g).sum::<f32>() / x.len() as f32;
+    for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
+        *d = r * (g - x * r * mean);
+    }
+}
+
+impl CustomOp2 for RowGrad {
     fn name(&self) -> &'static str {
-        "pthink-rms-normalize-grad"
+        self.name
     }
 
     fn cpu_fwd(
@@ -253,27 +261,16 @@ impl CustomOp2 for RmsNormalizeGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, self.name())?;
-        let g = contiguous(s2, l2, self.name())?;
+        let a = contiguous(s1, l1, self.name)?;
+        let g = contiguous(s2, l2, self.name)?;
         if l1.shape() != l2.shape() {
-            candle_core::bail!(
-                "{}: shapes {:?} and {:?}",
-                self.name(),
-                l1.dims(),
-                l2.dims()
-            );
+            candle_core::bail!("{}: shapes {:?} and {:?}", self.name, l1.dims(), l2.dims());
         }
         let n = l1.dims()[l1.dims().len() - 1];
-        let mut dst = vec![0f32; x.len()];
+        let mut dst = vec![0f32; a.len()];
         dst.par_chunks_mut(n)
-            .zip(x.par_chunks(n).zip(g.par_chunks(n)))
-            .for_each(|(d, (x, g))| {
-                let r = inv_rms(x, self.eps);
-                let mean = x.iter().zip(g).map(|(x, g)| x * r * g).sum::<f32>() / n as f32;
-                for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
-                    *d = r * (g - x * r * mean);
-                }
-            });
+            .zip(a.par_chunks(n).zip(g.par_chunks(n)))
+            .for_each(|(d, (a, g))| (self.kernel)(d, a, g, self.eps));
         Ok((CpuStorage::F32(dst), l1.shape().clone()))
     }
 }
@@ -332,9 +329,12 @@ mod tests {
         for mb in [1, b] {
             let m = mask(mb, rq, n);
             let s = Var::from_tensor(&(&w * 2.0).unwrap()).unwrap();
-            let ours = masked_softmax(s.as_tensor(), Some(&m)).unwrap();
+            let ours = masked_softmax(s.as_tensor().clone(), Some(&m), Mode::Train).unwrap();
             let theirs = composed(s.as_tensor(), &m, rq);
             close(&ours, &theirs, 1e-6);
+            // Inference adds the mask, then takes candle's fused softmax.
+            let infer = masked_softmax(s.as_tensor().clone(), Some(&m), Mode::Infer).unwrap();
+            close(&infer, &theirs, 1e-6);
             let gs1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
             let gs2 = (theirs * &w)
                 .unwrap()
@@ -346,12 +346,12 @@ mod tests {
             // A 2-D mask is the shared one.
             if mb == 1 {
                 let m2 = m.squeeze(0).unwrap();
-                let o2 = masked_softmax(s.as_tensor(), Some(&m2)).unwrap();
+                let o2 = masked_softmax(s.as_tensor().clone(), Some(&m2), Mode::Train).unwrap();
                 close(&o2, &composed(s.as_tensor(), &m, rq), 1e-6);
             }
         }
         let s = Var::from_tensor(&w).unwrap();
-        let ours = masked_softmax(s.as_tensor(), None).unwrap();
+        let ours = softmax(s.as_tensor()).unwrap();
         let theirs = candle_nn::ops::softmax(s.as_tensor(), D::Minus1).unwrap();
         close(&ours, &theirs, 1e-6);
         let g1 = (ours.sqr().unwrap()).sum_all().unwrap().backward().unwrap();
@@ -366,9 +366,9 @@ mod tests {
     #[test]
     fn masked_softmax_rejects_a_mask_that_does_not_fit() {
         let s = Tensor::zeros((2, 2, 6, 4), DType::F32, &Device::Cpu).unwrap();
-        let e = masked_softmax(&s, Some(&mask(1, 4, 4))).unwrap_err();
+        let e = masked_softmax(s.clone(), Some(&mask(1, 4, 4)), Mode::Train).unwrap_err();
         assert!(e.to_string().contains("does not divide"), "{e}");
-        let e = masked_softmax(&s, Some(&mask(3, 3, 4))).unwrap_err();
+        let e = masked_softmax(s.clone(), Some(&mask(3, 3, 4)), Mode::Train).unwrap_err();
         assert!(e.to_string().contains("does not fit"), "{e}");
     }
 

@@ -196,7 +196,7 @@ impl LayerNorm {
 
 pub fn softmax(x: &Tensor, mode: Mode) -> Result<Tensor> {
     match mode {
-        Mode::Train => super::fused::masked_softmax(x, None),
+        Mode::Train => super::fused::softmax(x),
         Mode::Infer => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
     }
 }
