@@ -6,9 +6,11 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::{OpenApi, ToSchema};
 
-// Patterns in the schema attributes below: an episode id is what
-// `engine::valid_episode_id` takes; an instruction holds a character that is not Unicode
-// White_Space (what the runtime trims).
+/// An episode id, as `engine::valid_episode_id` takes it.
+const EPISODE_ID_PATTERN: &str = "^[A-Za-z0-9._~-]{1,128}$";
+/// An instruction holds a character that is not Unicode White_Space (what the runtime trims).
+const INSTRUCTION_PATTERN: &str =
+    r"[^\t\n\u000b\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]";
 
 /// An optional field that, when present, holds a value: `null` is refused like any other
 /// wrong type (the schema does not allow it, and `{"instruction": null}` must not pass for an
@@ -81,15 +83,11 @@ impl ImageFormat {
 #[schema(as = ActRequest)]
 pub struct ActIn {
     /// Omit to start a new episode; an unknown id with an instruction starts it under that id.
-    #[schema(nullable = false, pattern = "^[A-Za-z0-9._~-]{1,128}$")]
+    #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub episode_id: Option<String>,
     /// Required when the episode is new.
-    #[schema(
-        nullable = false,
-        min_length = 1,
-        pattern = r"[^\t\n\u000b\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
-    )]
+    #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub instruction: Option<String>,
     /// Required (a missing one is answered `missing_image`).
@@ -102,18 +100,14 @@ pub struct ActIn {
 }
 
 /// The `request` part of a multipart `/act` (the frame is the `image` part).
-#[derive(Deserialize, ToSchema)]
+#[derive(Deserialize, ToSchema, Default)]
 #[serde(deny_unknown_fields)]
 #[schema(as = ActMultipartRequest)]
 pub struct ActMeta {
-    #[schema(nullable = false, pattern = "^[A-Za-z0-9._~-]{1,128}$")]
+    #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub episode_id: Option<String>,
-    #[schema(
-        nullable = false,
-        min_length = 1,
-        pattern = r"[^\t\n\u000b\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
-    )]
+    #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub instruction: Option<String>,
     #[serde(default)]
@@ -142,13 +136,9 @@ pub struct ActMultipart {
 #[serde(deny_unknown_fields)]
 #[schema(as = CreateEpisodeRequest)]
 pub struct CreateIn {
-    #[schema(
-        min_length = 1,
-        pattern = r"[^\t\n\u000b\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
-    )]
     pub instruction: String,
     /// Chosen by the client (a balancer hashes it), or assigned.
-    #[schema(nullable = false, pattern = "^[A-Za-z0-9._~-]{1,128}$")]
+    #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub episode_id: Option<String>,
 }
@@ -294,7 +284,8 @@ pub struct ModelInfo {
 struct ApiDoc;
 
 /// The OpenAPI document for a server whose model takes instructions of up to `max_tokens`
-/// tokens. What utoipa's derive cannot state is added here: a new episode needs an
+/// tokens. What utoipa's derive cannot state is added here, once for the three requests that
+/// carry an instruction and an episode id (their patterns and lengths): a new episode needs an
 /// instruction and a running one an id (`anyOf` on the `/act` requests), a frame's width and
 /// height come together and rgb8 needs them, and the served model's token limit (JSON Schema
 /// has no way to count tokens, so it is stated in words).
@@ -303,11 +294,16 @@ pub fn openapi(max_tokens: usize) -> Value {
     let schemas = &mut doc["components"]["schemas"];
     for name in ["ActRequest", "ActMultipartRequest", "CreateEpisodeRequest"] {
         let s = &mut schemas[name];
-        s["properties"]["instruction"]["description"] = format!(
+        let instruction = &mut s["properties"]["instruction"];
+        instruction["minLength"] = 1.into();
+        instruction["pattern"] = INSTRUCTION_PATTERN.into();
+        instruction["description"] = format!(
             "At most {max_tokens} tokens (the served model's limit; 400 bad_instruction beyond it)"
         )
         .into();
-        s["properties"]["episode_id"]["maxLength"] = MAX_ID_LEN.into();
+        let id = &mut s["properties"]["episode_id"];
+        id["pattern"] = EPISODE_ID_PATTERN.into();
+        id["maxLength"] = MAX_ID_LEN.into();
         if name != "CreateEpisodeRequest" {
             s["anyOf"] = serde_json::json!([
                 {"required": ["instruction"]},

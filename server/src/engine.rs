@@ -265,15 +265,17 @@ impl Engine {
         if let Some(id) = id.as_deref().filter(|i| !valid_episode_id(i)) {
             return Err(EngineError::BadEpisodeId(id.to_string()));
         }
-        // An instruction is checked wherever it is given, also where a running episode keeps
-        // its own.
-        if let Some(i) = instruction {
-            self.agent.instruction_tokens(i)?;
-        }
         match id {
             None => self.create(None, instruction.ok_or_else(missing)?),
             Some(id) => match self.get(&id)? {
-                Some(s) if !reset => Ok(s),
+                // A running episode keeps its own instruction, but one that is sent is still
+                // checked (every other branch checks it by starting an episode with it).
+                Some(s) if !reset => {
+                    if let Some(i) = instruction {
+                        self.agent.instruction_tokens(i)?;
+                    }
+                    Ok(s)
+                }
                 Some(s) => {
                     let instr = match instruction {
                         Some(i) => i.to_string(),

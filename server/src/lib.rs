@@ -201,8 +201,7 @@ async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActRespons
                 episode_id: body.episode_id,
                 instruction: body.instruction,
                 reset: body.reset,
-                width: None,
-                height: None,
+                ..ActMeta::default()
             },
             frame,
         )
@@ -251,13 +250,7 @@ async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::R
             }
         }
     }
-    let meta = meta.unwrap_or(ActMeta {
-        episode_id: None,
-        instruction: None,
-        reset: false,
-        width: None,
-        height: None,
-    });
+    let meta = meta.unwrap_or_default();
     let image = image.ok_or_else(|| {
         ApiError::bad_request("missing_image", "multipart `/act` needs an `image` part")
     })?;

@@ -106,6 +106,18 @@ async fn episodes_route_creates_sessions_with_client_ids() {
     )
     .await;
     assert_eq!(s, StatusCode::OK, "{v}");
+    // The running episode keeps its instruction, but a blank one sent with it is refused.
+    let (s, v, _) = post_json(
+        &st,
+        "/act",
+        &json!({"episode_id": "habitat-17", "instruction": " ", "image": rgb_image(32, 1)}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_instruction"),
+        "{v}"
+    );
     let (s, v, _) = post_json(&st, "/v1/episodes", &json!({"episode_id": "x"})).await;
     assert_eq!((s, code(&v)), (StatusCode::BAD_REQUEST, "bad_json"), "{v}");
     let (s, v, _) = post_json(&st, "/v1/episodes", &json!({"instruction": "  "})).await;
