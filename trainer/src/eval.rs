@@ -219,6 +219,25 @@ fn expert_with_progress(
 }
 
 /// The PRM's alignment on the expert trajectories of `n` episodes of `split`.
+/// The ground truth at simulator step `step` of an expert path: the sub-instruction being
+/// carried out (the last one past the end) and k_true, the tokens done, interpolated linearly
+/// within it. `None` without sub-instructions.
+pub fn true_progress(
+    subs: &[pthink_sim::instruction::SubInstruction],
+    step: usize,
+) -> Option<(&pthink_sim::instruction::SubInstruction, f64)> {
+    let sub = subs
+        .iter()
+        .find(|x| step >= x.steps.0 && step < x.steps.1)
+        .or(subs.last())?;
+    let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
+    let within = ((step.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
+    Some((
+        sub,
+        sub.tokens.0 as f64 + within * (sub.tokens.1 - sub.tokens.0) as f64,
+    ))
+}
+
 pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment> {
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
@@ -242,23 +261,9 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             let p = p.clone().unwrap_or_default();
             let agree = p.iter().zip(&ids).take_while(|(x, y)| x == y).count();
             prefix += (agree == p.len()) as usize;
-            let s = traj.decisions[t];
-            let subs = &gt.sub_instructions;
-            let Some(j) = subs
-                .iter()
-                .position(|x| s >= x.steps.0 && s < x.steps.1)
-                .or(if subs.is_empty() {
-                    None
-                } else {
-                    Some(subs.len() - 1)
-                })
-            else {
+            let Some((sub, k_true)) = true_progress(&gt.sub_instructions, traj.decisions[t]) else {
                 continue;
             };
-            let sub = &subs[j];
-            let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
-            let within = ((s.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
-            let k_true = sub.tokens.0 as f64 + within * (sub.tokens.1 - sub.tokens.0) as f64;
             err += (agree as f64 - k_true).abs();
             inside += (agree >= sub.tokens.0 && agree <= sub.tokens.1) as usize;
             kh += agree as f64 / l as f64;

@@ -311,25 +311,16 @@ fn room_caption_ceiling() {
 fn time_oracle_alignment() {
     let ds = pthink_trainer::eval::dataset(pthink_sim::Split::ValSeen, 200).unwrap();
     let (mut n, mut inside, mut err) = (0usize, 0usize, 0.0f64);
-    let mut pairs = Vec::new();
     for ep in ds.episodes.iter().take(200) {
         let gt = &ds.ground_truth[&ep.episode_id];
         let subs = &gt.sub_instructions;
         let total = subs.last().unwrap().steps.1.max(1);
         let l = ep.instruction_tokens.len() as f64;
         for s in (0..total).step_by(3) {
-            let j = subs
-                .iter()
-                .position(|x| s >= x.steps.0 && s < x.steps.1)
-                .unwrap_or(subs.len() - 1);
-            let sub = &subs[j];
-            let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
-            let within = ((s.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
-            let k_true = sub.tokens.0 as f64 + within * (sub.tokens.1 - sub.tokens.0) as f64;
+            let (sub, k_true) = pthink_trainer::eval::true_progress(subs, s).unwrap();
             let k = (l * s as f64 / total as f64).round() as usize;
             inside += (k >= sub.tokens.0 && k <= sub.tokens.1) as usize;
             err += (k as f64 - k_true).abs();
-            pairs.push((k as f64, k_true));
             n += 1;
         }
     }
