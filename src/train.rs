@@ -54,6 +54,10 @@ pub struct TrainArgs {
     /// Named SAPP remedy: weight of the time prior on p(k) centred on L t / T (0: off).
     #[arg(long)]
     time_prior: Option<f64>,
+    /// Named decoding: the progress is the instruction prefix the PRM finds most likely
+    /// (argmin_k CE_k, one teacher-forced pass) instead of its free-running greedy text.
+    #[arg(long)]
+    prefix_progress: bool,
     /// Any other setting, as dotted-path=JSON (e.g. `pgpp.steps=800`, `dagger_rounds=0`).
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -278,6 +282,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
         cfg.train_vision |= a.train_vision;
         if let Some(w) = a.time_prior {
             cfg.time_prior = w;
+        }
+        if a.prefix_progress {
+            cfg.progress_decode = pthink_runtime::ProgressDecode::Prefix;
         }
         cfg = apply_sets(cfg, &a.sets)?;
         if let Some(n) = a.max_steps {

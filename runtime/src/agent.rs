@@ -4,8 +4,12 @@
 //! back to the frame checkpoint -> StepOutput.
 
 use crate::cache::{FrameCache, KvCache};
-use crate::config::{numeric_progress_text, HistoryMode, ModelConfig, ProgressKind};
-use crate::decode::{decode_actions, greedy_progress, speculative_progress, DecodedAction};
+use crate::config::{
+    numeric_progress_text, HistoryMode, ModelConfig, ProgressDecode, ProgressKind,
+};
+use crate::decode::{
+    decode_actions, greedy_progress, prefix_progress, speculative_progress, DecodedAction,
+};
 use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
@@ -500,6 +504,16 @@ impl Episode {
                     let f: Vec<f32> = agent.prm.progress_fraction(&h)?.flatten_all()?.to_vec1()?;
                     let text = numeric_progress_text(f.last().copied().unwrap_or(0.0));
                     agent.tokenizer.encode(&text)?
+                }
+                ProgressKind::Text if cfg.progress_decode == ProgressDecode::Prefix => {
+                    prefix_progress(
+                        &agent.prm,
+                        &mut self.prm.cache,
+                        sp.progress,
+                        &self.instruction,
+                        sp.eos,
+                        max,
+                    )?
                 }
                 ProgressKind::Text if opts.speculative => speculative_progress(
                     &agent.prm,

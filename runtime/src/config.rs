@@ -197,6 +197,21 @@ pub struct ModelConfig {
     /// completed fraction from its scalar head, given to the PG-VLA as text ("40 %").
     #[serde(default)]
     pub progress: ProgressKind,
+    /// How text progress is decoded (docs/METHOD.md, "Decoding the progress").
+    #[serde(default)]
+    pub progress_decode: ProgressDecode,
+}
+
+/// How the PRM's text progress is read out.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProgressDecode {
+    /// Free-running greedy decoding after the progress marker (the paper's).
+    #[default]
+    Greedy,
+    /// The instruction prefix the PRM finds most likely, argmin_k CE_k over k = 1..=L: the
+    /// quantity SAPP trains, read from one teacher-forced pass over the instruction.
+    Prefix,
 }
 
 /// The PRM's kind of output.
@@ -375,5 +390,6 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         max_instruction_tokens: 192,
         use_progress: true,
         progress: ProgressKind::Text,
+        progress_decode: ProgressDecode::Greedy,
     })
 }

@@ -1,6 +1,7 @@
 //! Decoding: greedy; seeded temperature / top-p sampling that returns log-probs (GRPO needs
 //! sequence log-probs); speculative prefix decoding for the PRM (the instruction is the draft,
-//! verified in one forward pass, output identical to greedy); constrained action decoding for
+//! verified in one forward pass, output identical to greedy); prefix decoding (the
+//! instruction prefix the PRM finds most likely, and its sampled form); constrained action decoding for
 //! the PG-VLA (exactly K tokens from the 10 actions).
 
 use crate::cache::KvCache;
@@ -117,11 +118,7 @@ pub fn speculative_progress(
 ) -> Result<Vec<u32>> {
     let base = cache.len();
     let draft = &draft[..draft.len().min(max)];
-    let mut input = Vec::with_capacity(draft.len() + 1);
-    input.push(marker);
-    input.extend_from_slice(draft);
-    let h = vlm.forward(&[Piece::Tokens(&input)], Some(cache), Mode::Infer)?;
-    let logits = vlm.logits(&h)?.squeeze(0)?; // [1 + L, vocab]
+    let logits = draft_logits(vlm, cache, marker, draft)?; // [1 + L, vocab]
     let preds: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
     let mut out = Vec::new();
     for (i, &g) in preds.iter().enumerate() {
@@ -147,6 +144,78 @@ pub fn speculative_progress(
         }
     }
     Ok(out)
+}
+
+/// -CE_k for k = 1..=L (`[L]`), the log-likelihood of the progress "w_1..w_k <eos>", from
+/// the logits `[L + 1, vocab]` after the marker and after each of the L `draft` tokens:
+/// CE_k = -(l_1 + .. + l_k + e_k) with l_i = log p(w_i | w_<i), e_k = log p(eos | w_1..w_k)
+/// (docs/METHOD.md, "Stage 1"). Empty when the draft is.
+pub fn prefix_loglik(logits: &Tensor, draft: &[u32], eos: u32) -> Result<Vec<f32>> {
+    let (rows, _) = logits.dims2()?;
+    if rows != draft.len() + 1 {
+        candle_core::bail!(
+            "prefix_loglik: {rows} logit rows for a draft of {} tokens",
+            draft.len()
+        );
+    }
+    let rows: Vec<Vec<f32>> = logits.to_vec2()?;
+    let mut out = Vec::with_capacity(draft.len());
+    let mut cum = 0f32;
+    for (i, &w) in draft.iter().enumerate() {
+        cum += log_softmax(&rows[i], 1.0)[w as usize];
+        out.push(cum + log_softmax(&rows[i + 1], 1.0)[eos as usize]);
+    }
+    Ok(out)
+}
+
+/// Logits `[1 + L, vocab]` after `marker` and each draft token, in one pass through the cache
+/// (left after the draft; the caller rolls it back).
+fn draft_logits(vlm: &Vlm, cache: &mut KvCache, marker: u32, draft: &[u32]) -> Result<Tensor> {
+    let mut input = Vec::with_capacity(draft.len() + 1);
+    input.push(marker);
+    input.extend_from_slice(draft);
+    let h = vlm.forward(&[Piece::Tokens(&input)], Some(cache), Mode::Infer)?;
+    vlm.logits(&h)?.squeeze(0)
+}
+
+/// Progress as the most likely prefix of the instruction: argmin_k CE_k over k = 1..=L
+/// (the first on ties), L the draft cut to `max` tokens, from one forward pass over marker +
+/// draft. Empty for an empty draft.
+pub fn prefix_progress(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    draft: &[u32],
+    eos: u32,
+    max: usize,
+) -> Result<Vec<u32>> {
+    let draft = &draft[..draft.len().min(max)];
+    if draft.is_empty() {
+        return Ok(Vec::new());
+    }
+    let ll = prefix_loglik(&draft_logits(vlm, cache, marker, draft)?, draft, eos)?;
+    Ok(draft[..argmax(&ll) + 1].to_vec())
+}
+
+/// A sampled prefix hypothesis (PPCF with prefix decoding): k drawn from
+/// softmax_k(-CE_k / temperature) over k = 1..=L. Returns the prefix; its sequence ends with
+/// eos, so its log-probability under the PRM is -CE_k.
+pub fn sample_prefix(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    draft: &[u32],
+    eos: u32,
+    max: usize,
+    sampler: &mut Sampler,
+) -> Result<Vec<u32>> {
+    let draft = &draft[..draft.len().min(max)];
+    if draft.is_empty() {
+        return Ok(Vec::new());
+    }
+    let ll = prefix_loglik(&draft_logits(vlm, cache, marker, draft)?, draft, eos)?;
+    let (k, _) = sampler.sample(&ll);
+    Ok(draft[..k + 1].to_vec())
 }
 
 /// Sampled progress text with per-token log-probs (for PPCF's hypotheses).

@@ -17,7 +17,8 @@ pub mod weights;
 
 pub use agent::{Agent, AgentOptions, ChosenAction, Episode, Progress, StepOutput, Timings};
 pub use config::{
-    numeric_progress_text, preset, HistoryMode, ModelConfig, ProgressKind, VlmConfig,
+    numeric_progress_text, preset, HistoryMode, ModelConfig, ProgressDecode, ProgressKind,
+    VlmConfig,
 };
 pub use error::{Result, RuntimeError};
 pub use model::{Mode, Piece, Vlm};

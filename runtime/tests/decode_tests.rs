@@ -1,7 +1,10 @@
 mod common;
 
 use pthink_runtime::cache::KvCache;
-use pthink_runtime::decode::{decode_actions, greedy_progress, speculative_progress, Sampler};
+use pthink_runtime::decode::{
+    decode_actions, greedy_progress, log_softmax, prefix_loglik, prefix_progress, sample_prefix,
+    speculative_progress, Sampler,
+};
 use pthink_runtime::{Mode, Piece};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -94,4 +97,110 @@ fn sampling_is_seeded_and_returns_log_probs() {
     // top_p small: only the argmax can be drawn.
     let mut s = Sampler::new(0, 1.0, 0.01);
     assert!((0..20).all(|_| s.sample(&logits).0 == 1));
+}
+
+/// The slow path: -CE_k of each prefix "w_1..w_k <eos>", each scored by its own uncached pass.
+fn slow_prefix_loglik(
+    vlm: &pthink_runtime::Vlm,
+    prompt: &[u32],
+    marker: u32,
+    draft: &[u32],
+    eos: u32,
+) -> Vec<f32> {
+    (1..=draft.len())
+        .map(|k| {
+            let mut input = prompt.to_vec();
+            input.push(marker);
+            input.extend_from_slice(&draft[..k]);
+            let h = vlm
+                .forward(&[Piece::Tokens(&input)], None, Mode::Infer)
+                .unwrap();
+            let rows: Vec<Vec<f32>> = vlm
+                .logits(&h)
+                .unwrap()
+                .squeeze(0)
+                .unwrap()
+                .to_vec2()
+                .unwrap();
+            let n = rows.len();
+            let mut ll = log_softmax(&rows[n - 1], 1.0)[eos as usize];
+            for (i, &w) in draft[..k].iter().enumerate() {
+                ll += log_softmax(&rows[n - 2 - k + 1 + i], 1.0)[w as usize];
+            }
+            ll
+        })
+        .collect()
+}
+
+#[test]
+fn prefix_decoding_picks_the_most_likely_prefix_on_50_prompts() {
+    let tok = common::tokenizer();
+    let cfg = common::config(&tok);
+    let sp = tok.special.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    for case in 0..50u64 {
+        let store = common::vars(&cfg, 2000 + case % 5);
+        let vlm = common::vlm(&cfg, &store);
+        let v = tok.vocab_size() as u32;
+        let prompt: Vec<u32> = (0..rng.random_range(3..12))
+            .map(|_| rng.random_range(0..v))
+            .collect();
+        let draft: Vec<u32> = (0..rng.random_range(1..16))
+            .map(|_| rng.random_range(0..v))
+            .collect();
+        let slow = slow_prefix_loglik(&vlm, &prompt, sp.progress, &draft, sp.eos);
+        // The one-pass scores equal the slow ones.
+        let mut input = prompt.clone();
+        input.push(sp.progress);
+        input.extend_from_slice(&draft);
+        let h = vlm
+            .forward(&[Piece::Tokens(&input)], None, Mode::Infer)
+            .unwrap();
+        let n = h.dim(1).unwrap();
+        let rows = vlm
+            .logits(&h.narrow(1, n - draft.len() - 1, draft.len() + 1).unwrap())
+            .unwrap()
+            .squeeze(0)
+            .unwrap();
+        let fast_ll = prefix_loglik(&rows, &draft, sp.eos).unwrap();
+        for (k, (a, b)) in fast_ll.iter().zip(&slow).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+                "case {case}, k {}: {a} vs {b}",
+                k + 1
+            );
+        }
+        // The cached decode picks the argmax of the slow scores.
+        let mut cache = KvCache::new(&cfg.prm.llm, 64).unwrap();
+        vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer)
+            .unwrap();
+        let ck = cache.len();
+        let fast = prefix_progress(&vlm, &mut cache, sp.progress, &draft, sp.eos, 24).unwrap();
+        let best = (0..slow.len()).fold(0, |b, k| if slow[k] > slow[b] { k } else { b });
+        assert_eq!(fast, draft[..best + 1].to_vec(), "case {case}");
+        // The cap: never longer than `max`, and the empty draft gives the empty progress.
+        cache.truncate(ck);
+        let capped = prefix_progress(&vlm, &mut cache, sp.progress, &draft, sp.eos, 2).unwrap();
+        assert!(!capped.is_empty() && capped.len() <= 2 && draft.starts_with(&capped));
+        cache.truncate(ck);
+        assert!(
+            prefix_progress(&vlm, &mut cache, sp.progress, &[], sp.eos, 24)
+                .unwrap()
+                .is_empty()
+        );
+        // Sampled hypotheses are prefixes of the draft.
+        let mut sampler = Sampler::new(case, 1.0, 1.0);
+        cache.truncate(ck);
+        let h = sample_prefix(
+            &vlm,
+            &mut cache,
+            sp.progress,
+            &draft,
+            sp.eos,
+            24,
+            &mut sampler,
+        )
+        .unwrap();
+        assert!(!h.is_empty() && draft.starts_with(&h), "case {case}: {h:?}");
+    }
 }

@@ -185,6 +185,11 @@ pub struct TrainConfig {
     /// centred on L * t / T (sigma = `time_prior_sigma` * L). 0 = off (the default).
     pub time_prior: f64,
     pub time_prior_sigma: f64,
+    /// How the PRM's text progress is read out, in training (stage 2's labels, stage 3's
+    /// hypotheses) and in the exported model: free-running greedy (the paper) or the most
+    /// likely instruction prefix (docs/METHOD.md, "Decoding the progress").
+    #[serde(default)]
+    pub progress_decode: pthink_runtime::ProgressDecode,
     /// DAgger: rounds of rollouts during PGPP (0: expert data only).
     pub dagger_rounds: usize,
     /// Episodes rolled out per round.
@@ -204,7 +209,7 @@ pub struct TrainConfig {
     pub length_beta: f64,
     pub temperature: f32,
     pub checkpoint_every: usize,
-    /// Episodes of val_unseen scored after each stage (0: none).
+    /// Episodes of val_seen scored after each stage (0: none).
     pub eval_episodes: usize,
     /// Houses of the train split (the sim makes more for free; val_unseen's never change).
     #[serde(default = "default_train_houses")]
@@ -220,6 +225,16 @@ pub struct TrainConfig {
     /// Loss weight of a decision point where the expert's action changes (VLN-CE: 3.2).
     #[serde(default = "default_inflection")]
     pub inflection_weight: f64,
+    /// Stage 1 logs the PRM's progress alignment on the expert trajectories of
+    /// `align_episodes` val_seen episodes every this many steps (0: never).
+    #[serde(default)]
+    pub align_every: usize,
+    #[serde(default = "default_align_episodes")]
+    pub align_episodes: usize,
+}
+
+fn default_align_episodes() -> usize {
+    30
 }
 
 fn default_train_houses() -> usize {
@@ -256,6 +271,7 @@ impl TrainConfig {
             start_anchor: false,
             time_prior: 0.0,
             time_prior_sigma: 0.15,
+            progress_decode: pthink_runtime::ProgressDecode::Greedy,
             dagger_rounds: 6,
             dagger_episodes: 150,
             dagger_beta: 0.5,
@@ -272,6 +288,8 @@ impl TrainConfig {
             train_vision: false,
             batch_trajectories: 16,
             inflection_weight: 3.2,
+            align_every: 100,
+            align_episodes: 30,
         };
         match preset {
             "small" => {}
@@ -287,6 +305,7 @@ impl TrainConfig {
                 c.eval_episodes = 2;
                 c.train_houses = 48;
                 c.batch_trajectories = 2;
+                c.align_every = 0;
             }
             other => {
                 return Err(TrainError::Config(format!(

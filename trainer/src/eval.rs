@@ -90,6 +90,9 @@ pub struct Alignment {
     pub mean_ktrue_frac: f64,
     /// Pearson correlation of k_hat / L with k_true / L.
     pub correlation: f64,
+    /// Spearman's rank correlation of k_hat with k_true (over all points).
+    #[serde(default)]
+    pub spearman: f64,
     /// Episodes skipped because the simulator's and the tokenizer's token counts differ.
     pub skipped: usize,
     /// One episode's curve (k_hat, k_true per decision point), for the plot.
@@ -243,7 +246,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
     let mut a = Alignment::default();
     let (mut err, mut inside, mut prefix, mut kh, mut kt) = (0.0, 0usize, 0usize, 0.0, 0.0);
-    let mut pairs = Vec::new();
+    let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
         let Some(gt) = ds.ground_truth.get(&ep.episode_id) else {
@@ -269,6 +272,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             kh += agree as f64 / l as f64;
             kt += k_true / l as f64;
             pairs.push((agree as f64 / l as f64, k_true / l as f64));
+            ranks.push((agree as f64, k_true));
             curve.push((t, agree, k_true));
             a.samples += 1;
         }
@@ -283,6 +287,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     a.mean_khat_frac = kh / n;
     a.mean_ktrue_frac = kt / n;
     a.correlation = pearson(&pairs);
+    a.spearman = spearman(&ranks);
     Ok(a)
 }
 
@@ -416,6 +421,33 @@ pub fn policy_probe(
     Ok(p)
 }
 
+/// Ranks from 1, ties given their mean rank.
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut r = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
+            j += 1;
+        }
+        let mean = (i + j) as f64 / 2.0 + 1.0;
+        for &o in &order[i..=j] {
+            r[o] = mean;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+/// Spearman's rank correlation: Pearson's on the ranks (ties averaged).
+pub fn spearman(v: &[(f64, f64)]) -> f64 {
+    let a = ranks(&v.iter().map(|p| p.0).collect::<Vec<_>>());
+    let b = ranks(&v.iter().map(|p| p.1).collect::<Vec<_>>());
+    pearson(&a.into_iter().zip(b).collect::<Vec<_>>())
+}
+
 fn pearson(v: &[(f64, f64)]) -> f64 {
     let n = v.len() as f64;
     if n < 2.0 {
@@ -441,6 +473,21 @@ fn pearson(v: &[(f64, f64)]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn spearman_matches_hand_computed_values() {
+        // Monotone but not linear: rank correlation 1, reversed -1.
+        let up: Vec<(f64, f64)> = (1..=6).map(|i| (i as f64, (i as f64).powi(3))).collect();
+        assert!((spearman(&up) - 1.0).abs() < 1e-12);
+        let down: Vec<(f64, f64)> = up.iter().map(|&(a, b)| (a, -b)).collect();
+        assert!((spearman(&down) + 1.0).abs() < 1e-12);
+        // Ties take their mean rank: x ranks [1.5, 1.5, 3], y ranks [1, 2, 3].
+        let tied = [(0.0, 1.0), (0.0, 2.0), (5.0, 3.0)];
+        let (rx, ry) = ([1.5, 1.5, 3.0], [1.0, 2.0, 3.0]);
+        let want = pearson(&rx.into_iter().zip(ry).collect::<Vec<_>>());
+        assert!((spearman(&tied) - want).abs() < 1e-12);
+        assert!((want - 0.8660254037844386).abs() < 1e-9);
+    }
 
     #[test]
     fn chunk_priors_match_hand_counts() {

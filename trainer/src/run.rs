@@ -124,6 +124,8 @@ pub struct PgppBench {
 
 /// Names of the vision tower's variables.
 const VISION_PREFIX: &str = "vision_tower.";
+/// Sequences per batched labelling pass of the frozen PRM (stage 2).
+const LABEL_BATCH: usize = 128;
 
 fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
     let mut x = seed
@@ -134,9 +136,11 @@ fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
 }
 
 /// The runtime model config of a variant.
-pub fn model_config(preset_name: &str, variant: Variant, vocab: usize) -> Result<ModelConfig> {
-    let mut m = preset(preset_name, vocab)?;
+pub fn model_config(train: &TrainConfig, vocab: usize) -> Result<ModelConfig> {
+    let variant = train.variant;
+    let mut m = preset(&train.preset, vocab)?;
     m.use_progress = variant.uses_progress();
+    m.progress_decode = train.progress_decode;
     if variant == Variant::NumericProgress {
         m.progress = ProgressKind::Numeric;
         m.prm.progress_head = true;
@@ -222,7 +226,7 @@ impl Trainer {
         }
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
         let tok = sim_tokenizer()?;
-        let model = model_config(&spec.train.preset, spec.train.variant, tok.vocab_size())?;
+        let model = model_config(&spec.train, tok.vocab_size())?;
         write_json(&dir.join("run.json"), &spec)?;
         write_json(&dir.join("config.json"), &model)?;
         write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
@@ -599,6 +603,10 @@ impl Trainer {
                 step,
                 metrics: &metrics,
             });
+            let every = self.spec.train.align_every;
+            if stage == Stage::Sapp && every > 0 && (step + 1) % every == 0 {
+                self.log_alignment(step, obs)?;
+            }
             if (step + 1) % self.spec.train.checkpoint_every == 0 || step + 1 == sched.steps {
                 self.checkpoint(prm_opt.as_ref(), pg_opt.as_ref())?;
             }
@@ -647,6 +655,29 @@ impl Trainer {
             seconds: secs,
         });
         Ok(false)
+    }
+
+    /// Logs the PRM's progress alignment on val_seen expert trajectories (stage 1's track).
+    fn log_alignment(&mut self, step: usize, obs: &mut dyn Observer) -> Result<()> {
+        let agent = module::agent(&self.model, &self.tok, &self.prm, &self.pg)?;
+        let a = eval::alignment(&agent, Split::ValSeen, self.spec.train.align_episodes)?;
+        obs.event(&Event::Info(format!(
+            "SAPP step {}: val_seen alignment inside {:.1}%, Spearman {:.2}, |k_hat - k_true| \
+             {:.2}, k_hat/L {:.2} (truth {:.2})",
+            step + 1,
+            a.inside_share,
+            a.spearman,
+            a.mean_abs_error_tokens,
+            a.mean_khat_frac,
+            a.mean_ktrue_frac
+        )));
+        self.log(
+            serde_json::json!({"event": "alignment", "stage": "sapp", "step": step,
+            "split": "val_seen", "samples": a.samples, "inside": a.inside_share,
+            "spearman": a.spearman, "pearson": a.correlation, "mae": a.mean_abs_error_tokens,
+            "khat_frac": a.mean_khat_frac, "ktrue_frac": a.mean_ktrue_frac,
+            "prefix_share": a.prefix_share}),
+        )
     }
 
     fn sapp_step(&mut self, rng: &mut ChaCha8Rng) -> Result<(Tensor, Metrics)> {
@@ -757,8 +788,11 @@ impl Trainer {
         frozen: &pthink_runtime::Vlm,
     ) -> Result<(Tensor, Metrics)> {
         let mut picked = Vec::new();
-        for _ in 0..self.spec.train.batch_trajectories {
-            let i = rng.random_range(0..self.base_len() + self.pool.len());
+        let idx: Vec<usize> = (0..self.spec.train.batch_trajectories)
+            .map(|_| rng.random_range(0..self.base_len() + self.pool.len()))
+            .collect();
+        self.label_many(&idx, frozen)?;
+        for i in idx {
             let steps: Vec<usize> = (0..self.stage2_trajectory(i)?.len()).collect();
             let traj = self.labelled(i, &steps, frozen)?;
             picked.push((traj, steps));
@@ -783,6 +817,40 @@ impl Trainer {
         } else {
             Ok(&mut self.pool[i - n])
         }
+    }
+
+    /// Labels every decision point of stage 2's trajectories `idx` that has no progress yet,
+    /// in batched passes (`stages::label_progress_batch`); the labels stay with them.
+    fn label_many(&mut self, idx: &[usize], frozen: &pthink_runtime::Vlm) -> Result<()> {
+        let mut need = Vec::new();
+        for &i in idx {
+            if self
+                .stage2_trajectory(i)?
+                .progress
+                .iter()
+                .any(Option::is_none)
+            {
+                need.push(i);
+            }
+        }
+        need.sort_unstable();
+        need.dedup();
+        if need.is_empty() {
+            return Ok(());
+        }
+        let mut copies = Vec::with_capacity(need.len());
+        for &i in &need {
+            copies.push(self.stage2_trajectory(i)?.clone());
+        }
+        {
+            let ctx = self.ctx();
+            let mut refs: Vec<&mut Trajectory> = copies.iter_mut().collect();
+            stages::label_progress_batch(frozen, &mut refs, &ctx, LABEL_BATCH)?;
+        }
+        for (i, c) in need.into_iter().zip(copies) {
+            self.stage2_trajectory(i)?.progress = c.progress;
+        }
+        Ok(())
     }
 
     /// A copy of stage 2's trajectory `i` with the frozen PRM's progress at `steps`; the

@@ -9,10 +9,11 @@ use crate::prompt::{self, FrameBank};
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
-    log_softmax as lsm_vec, sample_progress, speculative_progress, Sampler,
+    argmax, log_softmax as lsm_vec, prefix_loglik, prefix_progress, sample_prefix, sample_progress,
+    speculative_progress, Sampler,
 };
 use pthink_runtime::{
-    numeric_progress_text, Mode, ModelConfig, Piece, ProgressKind, Tokenizer, Vlm,
+    numeric_progress_text, Mode, ModelConfig, Piece, ProgressDecode, ProgressKind, Tokenizer, Vlm,
 };
 use std::collections::BTreeMap;
 
@@ -136,7 +137,8 @@ pub fn numeric(
 }
 
 /// The frozen PRM's progress at decision points `steps`, computed as the runtime computes it
-/// (speculative = greedy decoding, or the numeric head), stored in the trajectory.
+/// (speculative = greedy decoding, prefix decoding, or the numeric head), stored in the
+/// trajectory.
 pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &Ctx) -> Result<()> {
     let todo: Vec<usize> = steps
         .iter()
@@ -160,6 +162,16 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         let hist = prompt::history(ctx.model, t);
         prompt::prefill(prm, &bank, &pre, sp.image, &hist, &mut cache)?;
         let p = match ctx.model.progress {
+            ProgressKind::Text if ctx.model.progress_decode == ProgressDecode::Prefix => {
+                prefix_progress(
+                    prm,
+                    &mut cache,
+                    sp.progress,
+                    &traj.instruction,
+                    sp.eos,
+                    ctx.model.max_progress_tokens,
+                )?
+            }
             ProgressKind::Text => speculative_progress(
                 prm,
                 &mut cache,
@@ -182,6 +194,126 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         traj.progress[t] = Some(p);
     }
     Ok(())
+}
+
+/// Labels every decision point of many trajectories with the frozen PRM's progress: with prefix
+/// decoding (`ProgressDecode::Prefix`) all their points go
+/// through batched passes of at most `batch` sequences, each point's CE_k read from its rows
+/// as the runtime's `prefix_progress` reads them; otherwise each trajectory goes through
+/// [`label_progress`]. Points already labelled are skipped.
+pub fn label_progress_batch(
+    prm: &Vlm,
+    trajs: &mut [&mut Trajectory],
+    ctx: &Ctx,
+    batch: usize,
+) -> Result<()> {
+    let prefix = ctx.model.use_progress
+        && ctx.model.progress == ProgressKind::Text
+        && ctx.model.progress_decode == ProgressDecode::Prefix;
+    if !prefix {
+        for t in trajs.iter_mut() {
+            let steps: Vec<usize> = (0..t.len()).collect();
+            label_progress(prm, t, &steps, ctx)?;
+        }
+        return Ok(());
+    }
+    // Trajectories in runs whose sequences fill about one batch.
+    let mut start = 0;
+    while start < trajs.len() {
+        let mut end = start;
+        let mut seqs_est = 0;
+        while end < trajs.len() && (end == start || seqs_est + trajs[end].len() <= batch) {
+            seqs_est += trajs[end].len();
+            end += 1;
+        }
+        let chunk = &mut trajs[start..end];
+        start = end;
+        let todo: Vec<Vec<usize>> = chunk
+            .iter()
+            .map(|t| (0..t.len()).filter(|&i| t.progress[i].is_none()).collect())
+            .collect();
+        if todo.iter().all(|t| t.is_empty()) {
+            continue;
+        }
+        let items: Vec<(&Trajectory, Vec<usize>)> = chunk
+            .iter()
+            .zip(&todo)
+            .filter(|(_, s)| !s.is_empty())
+            .map(|(t, s)| (&**t, s.clone()))
+            .collect();
+        let which: Vec<usize> = (0..chunk.len()).filter(|&i| !todo[i].is_empty()).collect();
+        let mut out = Vec::new();
+        for (item, t, ll) in prefix_scores(prm, &items, ctx)? {
+            let draft = &items[item].0.instruction;
+            out.push((which[item], t, draft[..best(&ll)].to_vec()));
+        }
+        drop(items);
+        for (i, t, progress) in out {
+            chunk[i].progress[t] = Some(progress);
+        }
+    }
+    Ok(())
+}
+
+/// The length of the most likely prefix from its -CE_k scores (0 for none).
+fn best(ll: &[f32]) -> usize {
+    if ll.is_empty() {
+        0
+    } else {
+        argmax(ll) + 1
+    }
+}
+
+/// -CE_k (k = 1..=L, the instruction cut to `max_progress_tokens`) at each decision point of
+/// `items`, in batched passes, as `(item, step, scores)` in no particular order; the scores of
+/// one point equal the runtime's single-pass `prefix_loglik` on that point's prompt.
+pub fn prefix_scores(
+    prm: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    ctx: &Ctx,
+) -> Result<Vec<(usize, usize, Vec<f32>)>> {
+    let sp = &ctx.tok.special;
+    let max = ctx.model.max_progress_tokens;
+    let drafts: Vec<&[u32]> = items
+        .iter()
+        .map(|(t, _)| &t.instruction[..t.instruction.len().min(max)])
+        .collect();
+    let suffixes: Vec<Vec<Vec<u32>>> = items
+        .iter()
+        .zip(&drafts)
+        .map(|((_, steps), d)| {
+            let mut sfx = vec![sp.progress];
+            sfx.extend_from_slice(d);
+            vec![sfx; steps.len()]
+        })
+        .collect();
+    let (mut seqs, keys, placed) = layout(ctx, prm, items, &suffixes);
+    for (g, p) in placed.iter().enumerate() {
+        let mut toks = drafts[p.item].to_vec();
+        toks.push(sp.eos);
+        seqs[p.seq].targets(p.row, &toks, 1.0, g);
+    }
+    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
+    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Infer)?;
+    let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Infer)?;
+    // Each point's rows are consecutive in the scored order.
+    let mut first = vec![usize::MAX; placed.len()];
+    for (r, t) in scored.targets.iter().enumerate() {
+        if first[t.group] == usize::MAX {
+            first[t.group] = r;
+        }
+    }
+    let mut out = Vec::with_capacity(placed.len());
+    for (g, p) in placed.iter().enumerate() {
+        let d = drafts[p.item];
+        let ll = if d.is_empty() {
+            Vec::new()
+        } else {
+            prefix_loglik(&scored.rows.narrow(0, first[g], d.len() + 1)?, d, sp.eos)?
+        };
+        out.push((p.item, p.t, ll));
+    }
+    Ok(out)
 }
 
 /// The PG-VLA's suffix: `<progress> progress <actions>` (just `<actions>` without progress).
@@ -374,14 +506,28 @@ pub fn ppcf_sample(
         advantages: Vec::new(),
     };
     for _ in 0..ctx.cfg.group {
-        let (hyp, _, ended) = sample_progress(
-            prm,
-            &mut cp,
-            sp.progress,
-            sp.eos,
-            ctx.model.max_progress_tokens,
-            sampler,
-        )?;
+        let (hyp, ended) = if ctx.model.progress_decode == ProgressDecode::Prefix {
+            let hyp = sample_prefix(
+                prm,
+                &mut cp,
+                sp.progress,
+                &traj.instruction,
+                sp.eos,
+                ctx.model.max_progress_tokens,
+                sampler,
+            )?;
+            (hyp, true)
+        } else {
+            let (hyp, _, ended) = sample_progress(
+                prm,
+                &mut cp,
+                sp.progress,
+                sp.eos,
+                ctx.model.max_progress_tokens,
+                sampler,
+            )?;
+            (hyp, ended)
+        };
         cp.truncate(ckp);
         // Unconstrained chunk: K tokens from the whole vocabulary (r_fmt scores the format).
         let suffix = policy_suffix(ctx, &hyp);
@@ -454,6 +600,110 @@ pub fn ppcf_logprobs(
     Ok(Tensor::stack(&out, 0)?)
 }
 
+/// Where [`layout`] put one decision point: its item, step, sequence, and the row and length
+/// of its suffix.
+struct Placed {
+    item: usize,
+    t: usize,
+    seq: usize,
+    row: usize,
+    len: usize,
+}
+
+/// Batch sequences (without targets), the frame keys for `prompt::frame_tokens`, and where
+/// each decision point went.
+type Layout = (
+    Vec<crate::batch::Seq>,
+    Vec<(usize, Option<usize>)>,
+    Vec<Placed>,
+);
+
+/// Lays out decision points as batch sequences (`crate::batch`): each trajectory's points whose
+/// histories are runs of frames from the same first frame (the streaming window between two
+/// drops) nest, so they share one packed sequence with a branch per suffix; the others get one
+/// sequence each. `suffixes[i][j]` is the suffix of `items[i].1[j]`. Returns the sequences
+/// (without targets), the frame keys for `prompt::frame_tokens`, and every point's place, in
+/// no particular order.
+fn layout(
+    ctx: &Ctx,
+    vlm: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    suffixes: &[Vec<Vec<u32>>],
+) -> Layout {
+    use crate::batch::Seq;
+    let sp = &ctx.tok.special;
+    let per_frame = vlm.config().tokens_per_frame();
+    let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
+    let mut key_of = std::collections::HashMap::new();
+    let mut frame =
+        |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
+            *key_of.entry((ti, f)).or_insert_with(|| {
+                keys.push((ti, f));
+                keys.len() - 1
+            })
+        };
+    let mut seqs = Vec::new();
+    let mut placed = Vec::new();
+    for (ti, (traj, steps)) in items.iter().enumerate() {
+        let pre = prompt::prefix(sp.bos, &traj.instruction);
+        let mut sorted: Vec<(usize, usize)> = steps.iter().copied().zip(0..).collect();
+        sorted.sort_unstable();
+        sorted.dedup_by_key(|p| p.0);
+        let mut groups: std::collections::BTreeMap<usize, Vec<(usize, usize)>> = Default::default();
+        let mut single = Vec::new();
+        for &(t, j) in &sorted {
+            let h = prompt::history(ctx.model, t);
+            match h.first().copied().flatten() {
+                Some(s0) if h.iter().enumerate().all(|(i, f)| *f == Some(s0 + i)) => {
+                    groups.entry(s0).or_default().push((t, j))
+                }
+                _ => single.push((t, j)),
+            }
+        }
+        for (s0, points) in groups {
+            let last = points.last().expect("groups are never empty").0;
+            let mut q = Seq::new();
+            q.tokens(&pre);
+            let mut next = points.iter().peekable();
+            for f in s0..=last {
+                q.tokens(&[sp.image]);
+                q.frame(frame(&mut keys, ti, Some(f)), per_frame);
+                while let Some(&(t, j)) = next.next_if(|p| p.0 == f) {
+                    let sfx = &suffixes[ti][j];
+                    let row = q.branch(sfx);
+                    placed.push(Placed {
+                        item: ti,
+                        t,
+                        seq: seqs.len(),
+                        row,
+                        len: sfx.len(),
+                    });
+                }
+            }
+            seqs.push(q);
+        }
+        for (t, j) in single {
+            let mut q = Seq::new();
+            q.tokens(&pre);
+            for f in prompt::history(ctx.model, t) {
+                q.tokens(&[sp.image]);
+                q.frame(frame(&mut keys, ti, f), per_frame);
+            }
+            let sfx = &suffixes[ti][j];
+            let row = q.tokens(sfx);
+            placed.push(Placed {
+                item: ti,
+                t,
+                seq: seqs.len(),
+                row,
+                len: sfx.len(),
+            });
+            seqs.push(q);
+        }
+    }
+    (seqs, keys, placed)
+}
+
 /// PGPP over many trajectories in one batched pass (`crate::batch`): each trajectory's decision
 /// points whose history starts at frame 0 share one packed sequence, the others get one each;
 /// the loss is the mean over decision points of the chunk NLL, weighted by
@@ -465,83 +715,39 @@ pub fn pgpp_batch(
     ctx: &Ctx,
     inflection_weight: f64,
 ) -> Result<(Tensor, Metrics)> {
-    use crate::batch::Seq;
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
-    let per_frame = pg.config().tokens_per_frame();
-    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
-    let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
-    let mut key_of = std::collections::HashMap::new();
-    let mut frame =
-        |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
-            *key_of.entry((ti, f)).or_insert_with(|| {
-                keys.push((ti, f));
-                keys.len() - 1
-            })
-        };
-    let mut seqs = Vec::new();
-    let mut weights = Vec::new();
     let mut m = Metrics::new();
-    let mut group = 0;
-    for (ti, (traj, steps)) in items.iter().enumerate() {
-        let pre = prompt::prefix(sp.bos, &traj.instruction);
-        let mut sorted = steps.clone();
-        sorted.sort_unstable();
-        sorted.dedup();
-        // Points whose histories are runs of frames from the same first frame (the streaming
-        // window between two drops) nest, so each such group packs into one sequence.
-        let mut groups: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
-        let mut single = Vec::new();
-        for &t in &sorted {
-            let h = prompt::history(ctx.model, t);
-            match h.first().copied().flatten() {
-                Some(s0) if h.iter().enumerate().all(|(j, f)| *f == Some(s0 + j)) => {
-                    groups.entry(s0).or_default().push(t)
-                }
-                _ => single.push(t),
-            }
-        }
-        let mut add_point = |q: &mut Seq, t: usize, row_of: &dyn Fn(&mut Seq, &[u32]) -> usize| {
-            let progress = traj.progress[t].clone().unwrap_or_default();
-            let targets: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
-            let mut suffix = policy_suffix(ctx, &progress);
-            suffix.extend_from_slice(&targets[..k - 1]);
-            let row = row_of(q, &suffix);
-            let w = if traj.inflection(t) {
-                add(&mut m, "inflections", 1.0);
-                inflection_weight
-            } else {
-                1.0
-            };
-            q.targets(row + suffix.len() - k, &targets, w as f32, group);
-            weights.push(w);
-            group += 1;
+    let mut weights = Vec::new();
+    let suffixes: Vec<Vec<Vec<u32>>> = items
+        .iter()
+        .map(|(traj, steps)| {
+            steps
+                .iter()
+                .map(|&t| {
+                    let progress = traj.progress[t].clone().unwrap_or_default();
+                    let mut suffix = policy_suffix(ctx, &progress);
+                    suffix.extend(traj.labels[t][..k - 1].iter().map(|&i| sp.action[i]));
+                    suffix
+                })
+                .collect()
+        })
+        .collect();
+    let (mut seqs, keys, placed) = layout(ctx, pg, items, &suffixes);
+    for (group, p) in placed.iter().enumerate() {
+        let traj = items[p.item].0;
+        let targets: Vec<u32> = traj.labels[p.t].iter().map(|&i| sp.action[i]).collect();
+        let w = if traj.inflection(p.t) {
+            add(&mut m, "inflections", 1.0);
+            inflection_weight
+        } else {
+            1.0
         };
-        for (s0, points) in groups {
-            let last = *points.last().expect("groups are never empty");
-            let mut q = Seq::new();
-            q.tokens(&pre);
-            let mut next = points.iter().peekable();
-            for j in s0..=last {
-                q.tokens(&[sp.image]);
-                q.frame(frame(&mut keys, ti, Some(j)), per_frame);
-                while let Some(&t) = next.next_if(|&&t| t == j) {
-                    add_point(&mut q, t, &|q, s| q.branch(s));
-                }
-            }
-            seqs.push(q);
-        }
-        for t in single {
-            let mut q = Seq::new();
-            q.tokens(&pre);
-            for f in prompt::history(ctx.model, t) {
-                q.tokens(&[sp.image]);
-                q.frame(frame(&mut keys, ti, f), per_frame);
-            }
-            add_point(&mut q, t, &|q, s| q.tokens(s));
-            seqs.push(q);
-        }
+        seqs[p.seq].targets(p.row + p.len - k, &targets, w as f32, group);
+        weights.push(w);
     }
+    let group = placed.len();
+    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
     let frames = prompt::frame_tokens(pg, &trajs, &keys, Mode::Train)?;
     let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
     let loss = scored.weighted_nll(weights.iter().sum())?;

@@ -5,7 +5,7 @@
 
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
-use pthink_runtime::{preset, Tokenizer};
+use pthink_runtime::{preset, Mode, Tokenizer};
 use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
 use pthink_trainer::config::{TrainConfig, Variant};
 use pthink_trainer::data::{self, Driver, Trajectory};
@@ -455,4 +455,75 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
         weighted.to_scalar::<f32>().unwrap(),
         cached.to_scalar::<f32>().unwrap()
     );
+}
+
+#[test]
+fn batched_prefix_labels_equal_the_runtime_agents() {
+    let mut s = setup();
+    s.model.progress_decode = pthink_runtime::ProgressDecode::Prefix;
+    let (prm, pg) = modules(&s);
+    let ctx = s.ctx();
+    let frozen = prm.snapshot().unwrap();
+    // Every point's batched scores equal its own single pass (packed and windowed points).
+    let items: Vec<(&Trajectory, Vec<usize>)> = s
+        .trajs
+        .iter()
+        .map(|t| (t, (0..t.len()).collect()))
+        .collect();
+    assert!(s.trajs.iter().any(|t| t.len() > s.model.window));
+    let sp = &s.tok.special;
+    let scores = stages::prefix_scores(&frozen, &items, &ctx).unwrap();
+    assert_eq!(scores.len(), s.trajs.iter().map(|t| t.len()).sum::<usize>());
+    for (i, t, ll) in &scores {
+        let traj = &s.trajs[*i];
+        let hist = pthink_trainer::prompt::history(&s.model, *t);
+        let bank =
+            pthink_trainer::prompt::FrameBank::encode(&frozen, traj, hist.clone(), Mode::Infer)
+                .unwrap();
+        let pre = pthink_trainer::prompt::prefix(sp.bos, &traj.instruction);
+        let mut suffix = vec![sp.progress];
+        suffix.extend_from_slice(&traj.instruction);
+        let h = pthink_trainer::prompt::forward(
+            &frozen,
+            &bank,
+            &pre,
+            sp.image,
+            &hist,
+            &suffix,
+            Mode::Infer,
+        )
+        .unwrap();
+        let n = h.dim(1).unwrap();
+        let l = traj.instruction.len();
+        let rows = frozen
+            .logits(&h.narrow(1, n - l - 1, l + 1).unwrap())
+            .unwrap();
+        let one = pthink_runtime::decode::prefix_loglik(
+            &rows.squeeze(0).unwrap(),
+            &traj.instruction,
+            sp.eos,
+        )
+        .unwrap();
+        assert_eq!(ll.len(), l);
+        for (a, b) in ll.iter().zip(&one) {
+            assert!(
+                (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+                "trajectory {i}, point {t}: {a} vs {b}"
+            );
+        }
+    }
+    // The labels, in batches of 5 sequences, equal the agent's progress step by step.
+    let mut trajs = s.trajs.clone();
+    let mut refs: Vec<&mut Trajectory> = trajs.iter_mut().collect();
+    stages::label_progress_batch(&frozen, &mut refs, &ctx, 5).unwrap();
+    let agent = module::agent(&s.model, &s.tok, &prm, &pg).unwrap();
+    for t in &trajs {
+        let mut ep = agent.start(&t.instruction_text).unwrap();
+        for (i, f) in t.frames.iter().enumerate() {
+            let out = ep.step(f, t.frame_size.0, t.frame_size.1).unwrap();
+            let label = t.progress[i].clone().unwrap();
+            assert_eq!(out.progress.ids, label, "progress at decision point {i}");
+            assert!(!label.is_empty() && t.instruction.starts_with(&label));
+        }
+    }
 }
