@@ -2,8 +2,8 @@
 # Installs what the tests need beyond cargo, only what is missing (safe to run again):
 #   - rustup: rustfmt, clippy, the wasm32-unknown-unknown target;
 #   - Debian packages (as root, with apt-get): chromium (the headless browser test), binaryen
-#     (wasm-opt), nodejs + npm. Elsewhere install them yourself, or point CHROMIUM at a
-#     Chromium/Chrome binary;
+#     (wasm-opt), nodejs + npm, nginx (the replica test; NGINX=/path/to/nginx for another).
+#     Elsewhere install them yourself, or point CHROMIUM at a Chromium/Chrome binary;
 #   - playwright-core from npm (wasm/package-lock.json; it drives that Chromium, downloads
 #     no browser);
 #   - wasm-bindgen-cli at the version Cargo.lock pins is installed by wasm/build.sh.
@@ -16,6 +16,7 @@ rustup target add wasm32-unknown-unknown >/dev/null
 pkgs=()
 if [ -z "${CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1; then pkgs+=(chromium); fi
 command -v wasm-opt >/dev/null 2>&1 || pkgs+=(binaryen)
+[ -n "${NGINX:-}" ] || command -v nginx >/dev/null 2>&1 || [ -x /usr/sbin/nginx ] || pkgs+=(nginx)
 command -v node >/dev/null 2>&1 || pkgs+=(nodejs)
 command -v npm >/dev/null 2>&1 || pkgs+=(npm)
 if [ ${#pkgs[@]} -gt 0 ]; then
@@ -24,6 +25,8 @@ if [ ${#pkgs[@]} -gt 0 ]; then
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq
     apt-get install -y -qq --no-install-recommends "${pkgs[@]}" >/dev/null
+    # Debian's package may start its default site; the tests run their own nginx.
+    if [[ " ${pkgs[*]} " == *" nginx "* ]]; then /usr/sbin/nginx -s quit 2>/dev/null || true; fi
   else
     echo "scripts/setup.sh: please install ${pkgs[*]} (Debian/Ubuntu: sudo apt-get install ${pkgs[*]}), or set CHROMIUM=/path/to/chromium" >&2
     exit 1

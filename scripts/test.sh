@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The project's test command (README): formatting, lints, the test suites, the benches in
-# test mode (each runs once, no timing), the wasm build, its bindings under Node and the browser
+# The project's test command (README): formatting, lints, the test suites, the replica test
+# behind nginx, the benches in test mode (each runs once, no timing), the wasm build, its bindings under Node and the browser
 # demo in headless Chromium. Installs what it needs first (scripts/setup.sh); safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +20,9 @@ cargo clippy -p pthink-wasm --target wasm32-unknown-unknown --all-targets --rele
 
 step "cargo test --release"
 cargo test --workspace --all-features --release
+
+step "two replicas behind nginx (tests/replicas.rs, deploy/nginx.conf)"
+cargo test --release -p pthink --test replicas -- --ignored
 
 step "benches in test mode"
 cargo test --workspace --all-features --release --benches

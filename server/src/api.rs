@@ -272,6 +272,7 @@ pub struct ModelInfo {
     ),
     paths(
         crate::act,
+        crate::episode_act,
         crate::create_episode,
         crate::delete_episode,
         crate::model,
@@ -313,6 +314,21 @@ pub fn openapi(max_tokens: usize) -> Value {
     }
     // The multipart body has exactly its two parts.
     schemas["ActMultipart"]["additionalProperties"] = false.into();
+    // `/v1/episodes/{id}/act` carries the id in its path, so its bodies need neither field:
+    // copies of the `/act` requests without the anyOf.
+    for (from, to) in [
+        ("ActRequest", "EpisodeActRequest"),
+        ("ActMultipartRequest", "EpisodeActMultipartRequest"),
+        ("ActMultipart", "EpisodeActMultipart"),
+    ] {
+        let mut s = schemas[from].clone();
+        if let Some(o) = s.as_object_mut() {
+            o.remove("anyOf");
+        }
+        schemas[to] = s;
+    }
+    schemas["EpisodeActMultipart"]["properties"]["request"] =
+        serde_json::json!({"$ref": "#/components/schemas/EpisodeActMultipartRequest"});
     // Give both sizes or neither; rgb8 needs them.
     for name in ["Image", "ActMultipartRequest"] {
         schemas[name]["dependentRequired"] =
@@ -320,5 +336,13 @@ pub fn openapi(max_tokens: usize) -> Value {
     }
     schemas["Image"]["if"] = serde_json::json!({"properties": {"format": {"const": "rgb8"}}});
     schemas["Image"]["then"] = serde_json::json!({"required": ["width", "height"]});
+    let content = &mut doc["paths"]["/v1/episodes/{id}/act"]["post"]["requestBody"]["content"];
+    content["application/json"]["schema"] =
+        serde_json::json!({"$ref": "#/components/schemas/EpisodeActRequest"});
+    content["multipart/form-data"]["schema"] =
+        serde_json::json!({"$ref": "#/components/schemas/EpisodeActMultipart"});
+    let path_id = &mut doc["paths"]["/v1/episodes/{id}/act"]["post"]["parameters"][0]["schema"];
+    path_id["pattern"] = EPISODE_ID_PATTERN.into();
+    path_id["maxLength"] = MAX_ID_LEN.into();
     doc
 }

@@ -61,6 +61,7 @@ pub fn app(state: AppState) -> Router {
         .route("/act", post(act))
         .route("/v1/episodes", post(create_episode))
         .route("/v1/episodes/{id}", delete(delete_episode))
+        .route("/v1/episodes/{id}/act", post(episode_act))
         .route("/v1/model", get(model))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
@@ -179,38 +180,88 @@ async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiEr
     )
 )]
 async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActResponse>, ApiError> {
+    let (meta, frame) = read_act(&st, req).await?;
+    let session =
+        st.engine
+            .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
+    let acted = st.engine.step(session, frame).await?;
+    Ok(Json(ActResponse::new(&acted)))
+}
+
+/// One decision of the episode named in the path: `/act` with the id where a balancer can
+/// hash it (deploy/nginx.conf), so that every call of an episode reaches the replica holding
+/// its caches. The client chooses the id; an unknown id starts an episode when the body
+/// carries `instruction`, else it is a 404 `unknown_episode` (also what the calls of an
+/// episode get after its replica died and the balancer moved them).
+#[utoipa::path(
+    post,
+    path = "/v1/episodes/{id}/act",
+    params(("id" = String, Path, description = "The episode id, chosen by the client (1 to 128 of A-Z a-z 0-9 . _ ~ -)")),
+    request_body(
+        description = "As for `/act`; an `episode_id` in the body, if any, must equal the path's",
+        content(
+            (ActIn = "application/json"),
+            (api::ActMultipart = "multipart/form-data")
+        )
+    ),
+    responses(
+        (status = 200, description = "The actions to execute", body = ActResponse),
+        (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, bad_instruction, bad_episode_id (also when the body's id differs from the path's), bad_multipart", body = ErrorOut),
+        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
+        (status = 404, description = "unknown_episode: expired, deleted, never started, or held by a replica that is gone; send `instruction` to start it again", body = ErrorOut),
+        (status = 409, description = "episode_busy", body = ErrorOut),
+        (status = 413, description = "payload_too_large", body = ErrorOut),
+        (status = 503, description = "overloaded (queue full; see Retry-After) or shutting_down", body = ErrorOut),
+        (status = 504, description = "timeout", body = ErrorOut)
+    )
+)]
+async fn episode_act(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    req: Request,
+) -> Result<Json<ActResponse>, ApiError> {
+    let (meta, frame) = read_act(&st, req).await?;
+    if let Some(body_id) = meta.episode_id.as_deref().filter(|b| *b != id) {
+        return Err(ApiError::bad_request(
+            "bad_episode_id",
+            format!("the body's episode_id {body_id:?} differs from the path's {id:?}"),
+        ));
+    }
+    let session = st
+        .engine
+        .session_for(Some(id), meta.instruction.as_deref(), meta.reset)?;
+    let acted = st.engine.step(session, frame).await?;
+    Ok(Json(ActResponse::new(&acted)))
+}
+
+/// The request of an `/act` call, JSON with an inline image or multipart.
+async fn read_act(st: &AppState, req: Request) -> Result<(ActMeta, image::Rgb), ApiError> {
     let ctype = req
         .headers()
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("")
         .to_string();
-    let (meta, frame) = if ctype.starts_with("multipart/form-data") {
-        multipart_act(&st, req).await?
-    } else {
-        let bytes = read_body(&st, req.into_body()).await?;
-        let body: ActIn = parse_json(&bytes)?;
-        let img = body
-            .image
-            .ok_or_else(|| ApiError::bad_request("missing_image", "`image` is required"))?;
-        let raw = image::decode_base64(&img.data)?;
-        let declared = declared_size(img.width, img.height)?;
-        let frame = image::decode(img.format.name(), &raw, declared)?;
-        (
-            ActMeta {
-                episode_id: body.episode_id,
-                instruction: body.instruction,
-                reset: body.reset,
-                ..ActMeta::default()
-            },
-            frame,
-        )
-    };
-    let session =
-        st.engine
-            .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
-    let acted = st.engine.step(session, frame).await?;
-    Ok(Json(ActResponse::new(&acted)))
+    if ctype.starts_with("multipart/form-data") {
+        return multipart_act(st, req).await;
+    }
+    let bytes = read_body(st, req.into_body()).await?;
+    let body: ActIn = parse_json(&bytes)?;
+    let img = body
+        .image
+        .ok_or_else(|| ApiError::bad_request("missing_image", "`image` is required"))?;
+    let raw = image::decode_base64(&img.data)?;
+    let declared = declared_size(img.width, img.height)?;
+    let frame = image::decode(img.format.name(), &raw, declared)?;
+    Ok((
+        ActMeta {
+            episode_id: body.episode_id,
+            instruction: body.instruction,
+            reset: body.reset,
+            ..ActMeta::default()
+        },
+        frame,
+    ))
 }
 
 async fn multipart_act(st: &AppState, req: Request) -> Result<(ActMeta, image::Rgb), ApiError> {

@@ -301,6 +301,7 @@ async fn model_health_metrics_and_openapi() {
         "/act",
         "/v1/episodes",
         "/v1/episodes/{id}",
+        "/v1/episodes/{id}/act",
         "/v1/model",
         "/healthz",
         "/metrics",
@@ -318,6 +319,19 @@ async fn model_health_metrics_and_openapi() {
             "{name}"
         );
     }
+    // The path route's bodies need neither field, and its id has the pattern.
+    let ep = &v["paths"]["/v1/episodes/{id}/act"]["post"];
+    for (ctype, name) in [
+        ("application/json", "EpisodeActRequest"),
+        ("multipart/form-data", "EpisodeActMultipart"),
+    ] {
+        assert_eq!(
+            ep["requestBody"]["content"][ctype]["schema"]["$ref"],
+            json!(format!("#/components/schemas/{name}"))
+        );
+        assert!(schemas[name].is_object() && schemas[name].get("anyOf").is_none());
+    }
+    assert!(ep["parameters"][0]["schema"]["pattern"].is_string());
     let create = &schemas["CreateEpisodeRequest"];
     assert_eq!(create["additionalProperties"], json!(false));
     assert_eq!(create["properties"]["instruction"]["minLength"], json!(1));
@@ -410,4 +424,81 @@ async fn web_directory_is_served_without_a_token_and_the_api_still_needs_one() {
     assert_eq!(s, StatusCode::UNAUTHORIZED, "API routes keep their token");
     let (s, _, _) = call(&st, "GET", "/v1/model", None, vec![], Some("k")).await;
     assert_eq!(s, StatusCode::OK);
+}
+
+#[tokio::test]
+async fn the_episode_path_route_acts_like_act_with_the_id_in_the_path() {
+    let st = state(Limits::default(), None);
+    // Unknown id, no instruction: the episode is gone (or never was).
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes/robot-3/act",
+        &json!({"image": rgb_image(32, 1)}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::NOT_FOUND, "unknown_episode"),
+        "{v}"
+    );
+    assert!(v["error"]["message"].as_str().unwrap().contains("robot-3"));
+    // With the instruction it starts under the client's id, then continues without it.
+    let mut via_path = Vec::new();
+    for k in 0..3u64 {
+        let mut body = json!({"image": rgb_image(32, 10 + k)});
+        if k == 0 {
+            body["instruction"] = json!(INSTRUCTION);
+        }
+        let (s, v, _) = post_json(&st, "/v1/episodes/robot-3/act", &body).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+        assert_eq!(
+            (v["episode_id"].as_str(), v["step"].as_u64()),
+            (Some("robot-3"), Some(k + 1))
+        );
+        via_path.push(v["actions"].clone());
+    }
+    // The same frames through /act give the same actions.
+    let mut id = None;
+    for k in 0..3u64 {
+        let mut body = json!({"image": rgb_image(32, 10 + k)});
+        match &id {
+            None => body["instruction"] = json!(INSTRUCTION),
+            Some(i) => body["episode_id"] = json!(i),
+        }
+        let (s, v, _) = post_json(&st, "/act", &body).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+        id = v["episode_id"].as_str().map(String::from);
+        assert_eq!(v["actions"], via_path[k as usize], "step {k}");
+    }
+    // A body id that differs from the path's, and an id no balancer could hash, are refused.
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes/robot-3/act",
+        &json!({"episode_id": "robot-4", "image": rgb_image(32, 1)}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_episode_id"),
+        "{v}"
+    );
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes/a%20b/act",
+        &json!({"instruction": INSTRUCTION, "image": rgb_image(32, 1)}),
+    )
+    .await;
+    assert_eq!(
+        (s, code(&v)),
+        (StatusCode::BAD_REQUEST, "bad_episode_id"),
+        "{v}"
+    );
+    // Reset through the path restarts it.
+    let (s, v, _) = post_json(
+        &st,
+        "/v1/episodes/robot-3/act",
+        &json!({"reset": true, "image": rgb_image(32, 1)}),
+    )
+    .await;
+    assert_eq!((s, v["step"].as_u64()), (StatusCode::OK, Some(1)), "{v}");
 }
