@@ -17,9 +17,8 @@ fn env(name: &str, default: usize) -> usize {
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--test") {
-        return; // `cargo test --benches`: nothing to check here.
-    }
+    // `cargo test --benches` runs it too (cargo passes no `--bench` then): the same bounded
+    // run, as a smoke check that every answer is a 200.
     let clients = env("PTHINK_LOAD_CLIENTS", 8);
     let steps = env("PTHINK_LOAD_STEPS", 20);
     let workers = env("PTHINK_LOAD_WORKERS", 2);
