@@ -98,7 +98,7 @@ fn client(k: u64, base: String, size: usize, stop: Arc<AtomicBool>, win: Arc<Mut
     let mut rng = ChaCha8Rng::seed_from_u64(k);
     let mut abandoned: Vec<String> = Vec::new();
     let mut n = 0u64;
-    let mut record = |status: Option<u16>, ms: f64| {
+    let record = |status: Option<u16>, ms: f64| {
         let mut w = win.lock().unwrap();
         match status {
             Some(200..=299) => w.latency_ms.push(ms),

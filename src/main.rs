@@ -6,7 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::weights::{self as weights, io as wio, nvila};
-use pthink_runtime::{Agent, ModelConfig, Precision, Tokenizer};
+use pthink_runtime::{Agent, ModelConfig, ModelDir, Module, Precision, Tokenizer, Vlm};
 use pthink_sim::map::{top_down, Image};
 use pthink_sim::{
     Camera, Dataset, DatasetConfig, Episode, Evaluation, ExpertPolicy, ForwardPolicy, Policy,
@@ -670,7 +670,7 @@ fn bundled_model() -> Option<PathBuf> {
         }
     }
     c.push(Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL));
-    c.into_iter().find(|p| p.join("config.json").exists())
+    c.into_iter().find(|p| ModelDir::open(p).is_ok())
 }
 
 /// Plays one episode with the agent, recording the frame and the progress at each call.
@@ -897,19 +897,11 @@ impl Policy for ModelPolicy {
     }
 }
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}
-
-fn write_model_dir(out: &Path, cfg: &ModelConfig, tok: &Tokenizer) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    write_file(
-        &out.join("config.json"),
-        serde_json::to_string_pretty(cfg)?.as_bytes(),
-    )?;
-    write_file(&out.join("tokenizer.json"), tok.to_json().as_bytes())
+fn write_model_dir(out: &Path, cfg: &ModelConfig, tok: &Tokenizer) -> Result<ModelDir> {
+    let d = ModelDir::create(out)?;
+    d.write_config(cfg)?;
+    d.write_tokenizer(tok)?;
+    Ok(d)
 }
 
 fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()> {
@@ -917,17 +909,14 @@ fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()>
     let texts = pthink_trainer::data::sim_instruction_texts()?;
     let tok = Tokenizer::word_level(texts.iter().map(|s| s.as_str()))?;
     let cfg = pthink_runtime::preset(preset, tok.vocab_size())?;
-    write_model_dir(out, &cfg, &tok)?;
-    for (k, (module, vcfg)) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)]
+    let d = write_model_dir(out, &cfg, &tok)?;
+    for (k, (module, vcfg)) in [(Module::Prm, &cfg.prm), (Module::PgVla, &cfg.pgvla)]
         .into_iter()
         .enumerate()
     {
         bar.set_message(format!("{module}: random {precision} weights"));
         let bytes = weights::random_module_bytes(vcfg, seed.wrapping_add(k as u64), precision)?;
-        write_file(
-            &out.join(pthink_runtime::agent::weights_file(module, precision)),
-            &bytes,
-        )?;
+        d.write_weights(module, precision, &bytes)?;
     }
     bar.finish_and_clear();
     eprintln!(
@@ -937,52 +926,27 @@ fn init(preset: &str, precision: Precision, out: &Path, seed: u64) -> Result<()>
     Ok(())
 }
 
-/// The most precise weights file of a module in a model directory.
-fn best_source(dir: &Path, module: &str) -> Result<(PathBuf, Precision)> {
-    for p in [Precision::F32, Precision::F16, Precision::Int8] {
-        let path = dir.join(pthink_runtime::agent::weights_file(module, p));
-        if path.exists() {
-            return Ok((path, p));
-        }
-    }
-    bail!(
-        "{}: no {module}.{{f32,f16,int8}}.safetensors",
-        dir.display()
-    )
-}
-
-fn read_config(dir: &Path) -> Result<(ModelConfig, Vec<u8>)> {
-    let p = dir.join("config.json");
-    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-    let cfg: ModelConfig =
-        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?;
-    cfg.validate()
-        .with_context(|| format!("checking {}", p.display()))?;
-    Ok((cfg, bytes))
-}
-
 fn quantize(model: &Path, precision: Precision, out: &Path) -> Result<()> {
-    let (cfg, cfg_bytes) = read_config(model)?;
-    let tok_path = model.join("tokenizer.json");
-    let tok =
-        std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    for (module, vcfg) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
-        let (src, from) = best_source(model, module)?;
-        let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
-        let store = wio::deserialize(&src.display().to_string(), &bytes, false)?;
+    let src = ModelDir::open(model)?;
+    let cfg = src.config()?;
+    let dst = ModelDir::create(out)?;
+    for (module, vcfg) in [(Module::Prm, &cfg.prm), (Module::PgVla, &cfg.pgvla)] {
+        let from = src.most_precise(module)?;
+        let path = src.weights_path(module, from);
+        let bytes = src.read_weights(module, from)?;
+        let store = wio::deserialize(&path.display().to_string(), &bytes, false)?;
         let encoded = weights::module_bytes(vcfg, &store, precision)?;
-        let dst = out.join(pthink_runtime::agent::weights_file(module, precision));
-        write_file(&dst, &encoded)?;
+        dst.write_weights(module, precision, &encoded)?;
         eprintln!(
             "{module}: {} ({from}) -> {} ({precision})",
-            src.display(),
-            dst.display()
+            path.display(),
+            dst.weights_path(module, precision).display()
         );
     }
-    if out != model {
-        write_file(&out.join("config.json"), &cfg_bytes)?;
-        write_file(&out.join("tokenizer.json"), &tok)?;
+    if dst != src {
+        for name in [ModelDir::CONFIG, ModelDir::TOKENIZER] {
+            dst.write_raw(name, &src.read(name)?)?;
+        }
     }
     Ok(())
 }
@@ -995,14 +959,11 @@ fn import_nvila(from: &Path, out: &Path, precision: Precision) -> Result<()> {
     cfg.prm = imported.config.clone();
     cfg.pgvla = imported.config.clone();
     cfg.validate()?;
-    write_model_dir(out, &cfg, &imported.tokenizer)?;
+    let d = write_model_dir(out, &cfg, &imported.tokenizer)?;
     // Both modules start from the same NVILA checkpoint, as in the paper.
     let bytes = weights::module_bytes(&imported.config, &imported.store, precision)?;
-    for module in ["prm", "pgvla"] {
-        write_file(
-            &out.join(pthink_runtime::agent::weights_file(module, precision)),
-            &bytes,
-        )?;
+    for module in Module::ALL {
+        d.write_weights(module, precision, &bytes)?;
     }
     bar.finish_and_clear();
     eprintln!(
@@ -1016,7 +977,7 @@ fn import_nvila(from: &Path, out: &Path, precision: Precision) -> Result<()> {
 fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
     let cfg = match (model, preset) {
         (Some(m), _) => {
-            let (cfg, _) = read_config(m)?;
+            let cfg = ModelDir::open(m)?.config()?;
             println!("model: {}  (preset {})", m.display(), cfg.preset);
             cfg
         }
@@ -1034,7 +995,8 @@ fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
     );
     // Both modules' int8 files, their tensors once loaded, and their KV caches.
     let (mut file, mut resident, mut kv) = (0, 0, 0);
-    for (module, v) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
+    let mut bad = Vec::new();
+    for (module, v) in [(Module::Prm, &cfg.prm), (Module::PgVla, &cfg.pgvla)] {
         let specs = weights::specs(v);
         let count = |p: &str| {
             specs
@@ -1094,13 +1056,42 @@ fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
         resident += int8_resident_bytes(v);
         kv += module_kv;
         if let Some(model) = model {
-            for p in Precision::ALL {
-                let f = model.join(pthink_runtime::agent::weights_file(module, p));
-                if let Ok(m) = std::fs::metadata(&f) {
-                    println!("  file: {} ({})", f.display(), bytes_h(m.len() as usize));
+            let d = ModelDir::at(model);
+            for p in d.precisions(module) {
+                let f = d.weights_path(module, p);
+                let len = std::fs::metadata(&f).map(|m| m.len() as usize).unwrap_or(0);
+                // The header and every tensor, checked by loading the module as the runtime
+                // does: a truncated or mismatched file is reported here, not at serve time.
+                let checked = d.read_weights(module, p).and_then(|bytes| {
+                    let store =
+                        wio::deserialize(&f.display().to_string(), &bytes, p == Precision::Int8)?;
+                    Vlm::load(v, &weights::Loader::new(&store), cfg.max_sequence(v))?;
+                    Ok(weights::specs(v).len())
+                });
+                match checked {
+                    Ok(n) => println!(
+                        "  file: {} ({}): {n} tensors, loads",
+                        f.display(),
+                        bytes_h(len)
+                    ),
+                    Err(e) => {
+                        println!(
+                            "  file: {} ({}): DOES NOT LOAD: {e}",
+                            f.display(),
+                            bytes_h(len)
+                        );
+                        bad.push(e.to_string());
+                    }
                 }
             }
         }
+    }
+    if !bad.is_empty() {
+        bail!(
+            "{} weights file(s) do not load:\n  {}",
+            bad.len(),
+            bad.join("\n  ")
+        );
     }
     // The browser: int8 weights with f32 activations in one 4 GiB wasm32 address space.
     let (load, run) = (file + resident, resident + kv);
@@ -1162,7 +1153,7 @@ fn serve(args: ServeArgs) -> Result<()> {
         .clone()
         .or_else(bundled_model)
         .unwrap_or_else(|| PathBuf::from(BUNDLED_MODEL));
-    if !dir.join("config.json").exists() {
+    if ModelDir::open(&dir).is_err() {
         bail!(
             "no model at {} (pass --model DIR: a directory from `pthink export` or `pthink init`)",
             dir.display()

@@ -4,7 +4,7 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use pthink_runtime::{Agent, Precision};
+use pthink_runtime::{Agent, ModelDir, Precision};
 use pthink_sim::Split;
 use pthink_trainer::config::{Stage, TrainConfig, Variant};
 use pthink_trainer::run::{Event, Observer, RunSpec, Trainer};
@@ -391,19 +391,12 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 PathBuf::from(r),
             ),
         };
-        let mdir = if dir.join("config.json").exists() && dir.join("prm.f32.safetensors").exists()
-            || dir
-                .join(pthink_runtime::agent::weights_file("prm", a.precision))
-                .exists()
-        {
+        let mdir = if ModelDir::has(&dir, Precision::F32) || ModelDir::has(&dir, a.precision) {
             dir.clone()
         } else {
             texport::run_model_dir(&dir)?
         };
-        let mdir = if mdir
-            .join(pthink_runtime::agent::weights_file("prm", a.precision))
-            .exists()
-        {
+        let mdir = if ModelDir::has(&mdir, a.precision) {
             mdir
         } else {
             // A run's f32 model: quantise on the fly by exporting next to the report.

@@ -465,3 +465,31 @@ fn demo_runs_the_bundled_trained_model() {
     let html = std::fs::read_to_string(d.path().join("index.html")).unwrap();
     assert!(html.contains("progress (PRM)") && html.contains("_map.png"));
 }
+
+#[test]
+fn info_loads_every_weights_file_and_names_a_truncated_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m");
+    let ms = m.to_str().unwrap();
+    pthink_ok(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--precision",
+        "int8",
+        "--out",
+        ms,
+    ]);
+    let out = pthink_ok(&["info", "--model", ms]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text.matches("tensors, loads").count(), 2, "{text}");
+    // Cut the PRM's file short: info fails, naming it.
+    let f = m.join("prm.int8.safetensors");
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() / 2]).unwrap();
+    let err = pthink_err(&["info", "--model", ms]);
+    assert!(
+        err.contains("prm.int8.safetensors") && err.contains("do not load"),
+        "{err}"
+    );
+}

@@ -13,11 +13,12 @@ use crate::decode::{
 use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
+use crate::model_dir::{ModelDir, Module};
 use crate::tokenizer::{Tokenizer, ACTION_NAMES};
 use crate::weights::{io, Loader, Precision, Store};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use web_time::Instant;
 
@@ -91,65 +92,20 @@ pub struct Agent {
     pub options: AgentOptions,
 }
 
-/// File name of a module's weights in a model directory.
-pub fn weights_file(module: &str, precision: Precision) -> String {
-    format!("{module}.{}.safetensors", precision.name())
-}
-
-/// When `name` (one module's weights at `precision`) is missing from a model directory, says
-/// at which precisions that module is there, so the user knows what to load or export.
-fn missing_weights_hint(dir: &Path, name: &str, precision: Precision) -> String {
-    let Some(module) = ["prm", "pgvla"]
-        .into_iter()
-        .find(|m| name == weights_file(m, precision))
-    else {
-        return String::new();
-    };
-    let present: Vec<&str> = Precision::ALL
-        .into_iter()
-        .filter(|&p| p != precision && dir.join(weights_file(module, p)).is_file())
-        .map(Precision::name)
-        .collect();
-    if present.is_empty() {
-        format!(" (no {module} weights at any precision in this directory)")
-    } else {
-        format!(
-            " (this directory has {module} weights at {} only; load that precision, or export {})",
-            present.join(", "),
-            precision.name()
-        )
-    }
-}
-
 impl Agent {
-    /// Loads `config.json`, `tokenizer.json`, `prm.<p>.safetensors` and
-    /// `pgvla.<p>.safetensors` from a model directory.
+    /// Loads a model directory ([`ModelDir`]: config, tokenizer, both modules at `precision`).
     pub fn load(dir: &Path, precision: Precision) -> Result<Agent> {
-        let read = |name: &str| {
-            let p = dir.join(name);
-            std::fs::read(&p).map_err(|e| {
-                let mut message = e.to_string();
-                if e.kind() == std::io::ErrorKind::NotFound {
-                    message.push_str(&missing_weights_hint(dir, name, precision));
-                }
-                RuntimeError::File {
-                    path: p.display().to_string(),
-                    message,
-                }
-            })
-        };
-        let cfg = read("config.json")?;
-        let tok = read("tokenizer.json")?;
-        let prm_name = weights_file("prm", precision);
-        let pg_name = weights_file("pgvla", precision);
-        let prm = read(&prm_name)?;
-        let pg = read(&pg_name)?;
-        let path = |n: &str| dir.join(n).display().to_string();
+        let d = ModelDir::at(dir);
+        let cfg = d.read(ModelDir::CONFIG)?;
+        let tok = d.read(ModelDir::TOKENIZER)?;
+        let prm = d.read_weights(Module::Prm, precision)?;
+        let pg = d.read_weights(Module::PgVla, precision)?;
+        let name = |p: PathBuf| p.display().to_string();
         Agent::from_bytes(
-            (&path("config.json"), &cfg),
-            (&path("tokenizer.json"), &tok),
-            (&path(&prm_name), &prm),
-            (&path(&pg_name), &pg),
+            (&name(d.config_path()), &cfg),
+            (&name(d.tokenizer_path()), &tok),
+            (&name(d.weights_path(Module::Prm, precision)), &prm),
+            (&name(d.weights_path(Module::PgVla, precision)), &pg),
             precision,
         )
     }

@@ -12,6 +12,7 @@ pub mod decode;
 mod error;
 pub mod history;
 pub mod model;
+pub mod model_dir;
 pub mod tokenizer;
 pub mod weights;
 
@@ -22,5 +23,6 @@ pub use config::{
 };
 pub use error::{Result, RuntimeError};
 pub use model::{Mode, Piece, Vlm};
+pub use model_dir::{ModelDir, Module};
 pub use tokenizer::{ActionSpec, Tokenizer, ACTIONS, ACTION_NAMES};
 pub use weights::Precision;

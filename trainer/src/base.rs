@@ -22,7 +22,8 @@ use crate::optim::AdamW;
 use crate::run::{self, read_json, sim_tokenizer, write_json, Event, Observer};
 use candle_core::Tensor;
 use pthink_runtime::agent::preprocess;
-use pthink_runtime::{preset, Mode, ModelConfig, Precision, Tokenizer};
+use pthink_runtime::model_dir::safetensors_name;
+use pthink_runtime::{preset, Mode, ModelConfig, ModelDir, Precision, Tokenizer};
 use pthink_sim::world::Material;
 use pthink_sim::{Action, Dataset, DatasetConfig, Pose, Renderer, Split, World};
 use rand::{Rng, SeedableRng};
@@ -597,12 +598,11 @@ pub struct Pretrainer {
 
 /// The model directory a `--base` argument names: a base run (its `model/`) or a model
 /// directory itself.
-pub fn base_model_dir(dir: &Path) -> Result<PathBuf> {
-    if dir.join("model").join("config.json").exists() {
-        return Ok(dir.join("model"));
-    }
-    if dir.join("config.json").exists() {
-        return Ok(dir.to_path_buf());
+pub fn base_model_dir(dir: &Path) -> Result<ModelDir> {
+    for d in [dir.join("model"), dir.to_path_buf()] {
+        if let Ok(d) = ModelDir::open(d) {
+            return Ok(d);
+        }
     }
     Err(file_err(
         dir,
@@ -630,7 +630,7 @@ impl Pretrainer {
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             p.state = read_json(&ck.join("state.json"))?;
-            p.base.load(&ck.join("base.safetensors"))?;
+            p.base.load(&ck.join(safetensors_name("base")))?;
         }
         Ok(p)
     }
@@ -778,7 +778,7 @@ impl Pretrainer {
         let ck = self.dir.join("checkpoint");
         let mut opt = AdamW::new(self.base.vars())?;
         if self.state.step > 0 {
-            opt.load(&ck.join("adam.safetensors"), self.state.step)?;
+            opt.load(&ck.join(safetensors_name("adam")), self.state.step)?;
         }
         let from = self.state.step;
         obs.event(&Event::BaseStart {
@@ -854,8 +854,8 @@ impl Pretrainer {
     fn checkpoint(&self, opt: &AdamW) -> Result<()> {
         let ck = self.dir.join("checkpoint");
         std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
-        self.base.save(&ck.join("base.safetensors"))?;
-        opt.save(&ck.join("adam.safetensors"))?;
+        self.base.save(&ck.join(safetensors_name("base")))?;
+        opt.save(&ck.join(safetensors_name("adam")))?;
         write_json(&ck.join("state.json"), &self.state)
     }
 

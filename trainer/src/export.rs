@@ -5,7 +5,7 @@ use crate::data::{self, Driver};
 use crate::error::{file_err, Result, TrainError};
 use crate::eval;
 use pthink_runtime::weights::io;
-use pthink_runtime::{Agent, Precision};
+use pthink_runtime::{Agent, ModelDir, Module, Precision};
 use pthink_sim::{Runner, Split};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -33,17 +33,13 @@ pub struct ExportReport {
 /// The model directory of a run: its final `model/`, else the latest `after_<stage>/`; or
 /// `run` itself when it is an f32 model directory.
 pub fn run_model_dir(run: &Path) -> Result<PathBuf> {
-    if run.join("config.json").exists()
-        && run
-            .join(pthink_runtime::agent::weights_file("prm", Precision::F32))
-            .exists()
-    {
+    if ModelDir::has(run, Precision::F32) {
         // A model directory itself (e.g. a run's after_pgpp/).
         return Ok(run.to_path_buf());
     }
     for d in ["model", "after_ppcf", "after_pgpp", "after_sapp"] {
         let p = run.join(d);
-        if p.join("config.json").exists() {
+        if ModelDir::open(&p).is_ok() {
             return Ok(p);
         }
     }
@@ -57,32 +53,28 @@ pub fn run_model_dir(run: &Path) -> Result<PathBuf> {
 /// of `run`, and measures int8 against f32 on `episodes` val_unseen episodes.
 pub fn export(run: &Path, out: &Path, episodes: usize) -> Result<ExportReport> {
     let src = run_model_dir(run)?;
-    std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
+    let (from, to) = (ModelDir::open(&src)?, ModelDir::create(out)?);
     let mut files = Vec::new();
-    for name in ["config.json", "tokenizer.json"] {
-        let (a, b) = (src.join(name), out.join(name));
-        if a != b {
-            std::fs::copy(&a, &b).map_err(|e| file_err(&a, e))?;
-        }
-        files.push((
-            name.to_string(),
-            std::fs::metadata(&b).map_err(|e| file_err(&b, e))?.len(),
-        ));
-    }
-    let cfg: pthink_runtime::ModelConfig = {
-        let p = src.join("config.json");
-        serde_json::from_slice(&std::fs::read(&p).map_err(|e| file_err(&p, e))?)
-            .map_err(|e| file_err(&p, e))?
+    let size = |p: &Path| {
+        std::fs::metadata(p)
+            .map(|m| m.len())
+            .map_err(|e| file_err(p, e))
     };
-    for (module, vcfg) in [("prm", &cfg.prm), ("pgvla", &cfg.pgvla)] {
-        let p = src.join(pthink_runtime::agent::weights_file(module, Precision::F32));
-        let bytes = std::fs::read(&p).map_err(|e| file_err(&p, e))?;
+    for name in [ModelDir::CONFIG, ModelDir::TOKENIZER] {
+        if from != to {
+            to.write_raw(name, &from.read(name)?)?;
+        }
+        files.push((name.to_string(), size(&to.path().join(name))?));
+    }
+    let cfg = from.config()?;
+    for (module, vcfg) in [(Module::Prm, &cfg.prm), (Module::PgVla, &cfg.pgvla)] {
+        let p = from.weights_path(module, Precision::F32);
+        let bytes = from.read_weights(module, Precision::F32)?;
         let store = io::deserialize(&p.display().to_string(), &bytes, false)?;
         for prec in [Precision::F16, Precision::Int8] {
             let b = pthink_runtime::weights::module_bytes(vcfg, &store, prec)?;
-            let name = pthink_runtime::agent::weights_file(module, prec);
-            crate::module::write_atomic(&out.join(&name), &b)?;
-            files.push((name, b.len() as u64));
+            to.write_weights(module, prec, &b)?;
+            files.push((ModelDir::weights_name(module, prec), b.len() as u64));
         }
     }
     let f32_agent = Arc::new(Agent::load(&src, Precision::F32)?);

@@ -131,11 +131,10 @@ pub fn agent_of(cfg: &ModelConfig, tok: &Tokenizer, prm: Vlm, pgvla: Vlm) -> Res
     )?))
 }
 
+/// The runtime's atomic write, creating the parent directory first.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).map_err(|e| file_err(d, e))?;
     }
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| file_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
+    Ok(pthink_runtime::model_dir::write_atomic(path, bytes)?)
 }

@@ -18,7 +18,8 @@ use crate::optim::AdamW;
 use crate::stages::{self, Ctx, Metrics};
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
-use pthink_runtime::{preset, ModelConfig, Precision, ProgressKind, Tokenizer};
+use pthink_runtime::model_dir::safetensors_name;
+use pthink_runtime::{preset, ModelConfig, ModelDir, Module, Precision, ProgressKind, Tokenizer};
 use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
 use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
@@ -184,17 +185,12 @@ pub fn write_model_dir(
     pg: &TrainModule,
     precisions: &[Precision],
 ) -> Result<()> {
-    write_json(&dir.join("config.json"), model)?;
-    write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
+    let d = ModelDir::create(dir)?;
+    d.write_config(model)?;
+    d.write_tokenizer(tok)?;
     for &p in precisions {
-        write_atomic(
-            &dir.join(pthink_runtime::agent::weights_file("prm", p)),
-            &prm.to_bytes(p)?,
-        )?;
-        write_atomic(
-            &dir.join(pthink_runtime::agent::weights_file("pgvla", p)),
-            &pg.to_bytes(p)?,
-        )?;
+        d.write_weights(Module::Prm, p, &prm.to_bytes(p)?)?;
+        d.write_weights(Module::PgVla, p, &pg.to_bytes(p)?)?;
     }
     Ok(())
 }
@@ -228,8 +224,9 @@ impl Trainer {
         let tok = sim_tokenizer()?;
         let model = model_config(&spec.train, tok.vocab_size())?;
         write_json(&dir.join("run.json"), &spec)?;
-        write_json(&dir.join("config.json"), &model)?;
-        write_atomic(&dir.join("tokenizer.json"), tok.to_json().as_bytes())?;
+        let d = ModelDir::at(dir);
+        d.write_config(&model)?;
+        d.write_tokenizer(&tok)?;
         let t = Trainer::open(dir, spec, model, tok)?;
         t.initialise()?;
         Ok(t)
@@ -238,16 +235,15 @@ impl Trainer {
     /// Continues the run in `dir` from its last checkpoint (or from the start if it has none).
     pub fn resume(dir: &Path) -> Result<Trainer> {
         let spec: RunSpec = read_json(&dir.join("run.json"))?;
-        let model: ModelConfig = read_json(&dir.join("config.json"))?;
-        let tp = dir.join("tokenizer.json");
-        let bytes = std::fs::read(&tp).map_err(|e| file_err(&tp, e))?;
-        let tok = Tokenizer::from_bytes(&tp.display().to_string(), &bytes)?;
+        let d = ModelDir::open(dir)?;
+        let model = d.config()?;
+        let tok = d.tokenizer()?;
         let mut t = Trainer::open(dir, spec, model, tok)?;
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             t.state = read_json(&ck.join("state.json"))?;
-            t.prm.load(&ck.join("prm.safetensors"))?;
-            t.pg.load(&ck.join("pgvla.safetensors"))?;
+            t.prm.load(&ck.join(safetensors_name(Module::Prm.name())))?;
+            t.pg.load(&ck.join(safetensors_name(Module::PgVla.name())))?;
             let mut runner = Runner::new(&t.train, t.camera());
             let mut pool = Vec::with_capacity(t.state.pool.len());
             for r in &t.state.pool {
@@ -268,15 +264,16 @@ impl Trainer {
         if let Some(base) = &self.spec.base {
             let dir = crate::base::base_model_dir(base)?;
             // The base has no numeric-progress head: that one starts from its random init.
-            let f = dir.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32));
+            let f = dir.weights_path(Module::PgVla, Precision::F32);
             self.prm.load_matching(&f, &["progress_head"])?;
             self.pg.load_matching(&f, &["progress_head"])?;
         }
         if let Some(init) = &self.spec.init {
+            let init = ModelDir::at(init);
             self.prm
-                .load(&init.join(pthink_runtime::agent::weights_file("prm", Precision::F32)))?;
+                .load(&init.weights_path(Module::Prm, Precision::F32))?;
             self.pg
-                .load(&init.join(pthink_runtime::agent::weights_file("pgvla", Precision::F32)))?;
+                .load(&init.weights_path(Module::PgVla, Precision::F32))?;
         }
         if !self.spec.train.train_vision {
             self.prm.copy_vision_from(&self.pg)?;
@@ -397,13 +394,15 @@ impl Trainer {
     fn checkpoint(&self, prm_opt: Option<&AdamW>, pg_opt: Option<&AdamW>) -> Result<()> {
         let ck = self.dir.join("checkpoint");
         std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
-        self.prm.save(&ck.join("prm.safetensors"))?;
-        self.pg.save(&ck.join("pgvla.safetensors"))?;
+        self.prm
+            .save(&ck.join(safetensors_name(Module::Prm.name())))?;
+        self.pg
+            .save(&ck.join(safetensors_name(Module::PgVla.name())))?;
         if let Some(o) = prm_opt {
-            o.save(&ck.join("adam_prm.safetensors"))?;
+            o.save(&ck.join(safetensors_name("adam_prm")))?;
         }
         if let Some(o) = pg_opt {
-            o.save(&ck.join("adam_pgvla.safetensors"))?;
+            o.save(&ck.join(safetensors_name("adam_pgvla")))?;
         }
         // The state last: a checkpoint counts only once its weights are written.
         write_json(&ck.join("state.json"), &self.state)
@@ -522,10 +521,16 @@ impl Trainer {
         };
         if resuming && self.state.step > 0 {
             if let Some(o) = prm_opt.as_mut() {
-                o.load(&ck.join("adam_prm.safetensors"), self.state.opt_steps[0])?;
+                o.load(
+                    &ck.join(safetensors_name("adam_prm")),
+                    self.state.opt_steps[0],
+                )?;
             }
             if let Some(o) = pg_opt.as_mut() {
-                o.load(&ck.join("adam_pgvla.safetensors"), self.state.opt_steps[1])?;
+                o.load(
+                    &ck.join(safetensors_name("adam_pgvla")),
+                    self.state.opt_steps[1],
+                )?;
             }
         }
         let from = self.state.step;

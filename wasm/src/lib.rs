@@ -9,8 +9,8 @@ mod navigation;
 
 pub use navigation::{prefix_highlight, rgba, Call, Navigator};
 
-use pthink_runtime::agent::weights_file;
 use pthink_runtime::{Agent, Precision, RuntimeError};
+use pthink_runtime::{ModelDir, Module};
 use pthink_sim::{Dataset, EpisodeMetrics, SimError, Split, Summary};
 use serde::Serialize;
 use std::sync::Arc;
@@ -52,10 +52,10 @@ pub fn load_agent(
 ) -> Result<Agent, Error> {
     let p: Precision = precision.parse()?;
     Ok(Agent::from_bytes(
-        ("config.json", config),
-        ("tokenizer.json", tokenizer),
-        (&weights_file("prm", p), prm),
-        (&weights_file("pgvla", p), pgvla),
+        (ModelDir::CONFIG, config),
+        (ModelDir::TOKENIZER, tokenizer),
+        (&ModelDir::weights_name(Module::Prm, p), prm),
+        (&ModelDir::weights_name(Module::PgVla, p), pgvla),
         p,
     )?)
 }
