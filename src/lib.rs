@@ -1,4 +1,4 @@
 //! The `pthink` package's library: glue that needs both the simulator and the runtime (the
-//! CLI in `main.rs` only parses arguments and prints).
+//! CLI: `main.rs` parses the arguments, `cli/` holds each command's room).
 
 pub mod bench;

@@ -501,3 +501,11 @@ pub fn report(a: ReportArgs) -> Result<()> {
     println!("reports and plots: {}", a.out.display());
     Ok(())
 }
+
+/// `pthink plot`: a run's loss curves.
+pub fn plot(run: &std::path::Path, out: &std::path::Path) -> Result<()> {
+    for f in pthink_trainer::plots::loss_curves(run, out)? {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
