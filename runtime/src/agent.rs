@@ -461,8 +461,14 @@ impl Episode {
                     let text = numeric_progress_text(f.last().copied().unwrap_or(0.0));
                     agent.tokenizer.encode(&text)?
                 }
-                ProgressKind::Text if cfg.progress_decode == ProgressDecode::Prefix => {
-                    prefix_progress(
+                ProgressKind::Text
+                    if opts.speculative || cfg.progress_decode == ProgressDecode::Prefix =>
+                {
+                    let decode = match cfg.progress_decode {
+                        ProgressDecode::Prefix => prefix_progress,
+                        ProgressDecode::Greedy => speculative_progress,
+                    };
+                    decode(
                         &agent.prm,
                         &mut self.prm.cache,
                         sp.progress,
@@ -471,14 +477,6 @@ impl Episode {
                         max,
                     )?
                 }
-                ProgressKind::Text if opts.speculative => speculative_progress(
-                    &agent.prm,
-                    &mut self.prm.cache,
-                    sp.progress,
-                    &self.instruction,
-                    sp.eos,
-                    max,
-                )?,
                 ProgressKind::Text => {
                     greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
                 }

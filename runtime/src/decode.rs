@@ -189,12 +189,11 @@ pub fn prefix_progress(
     eos: u32,
     max: usize,
 ) -> Result<Vec<u32>> {
-    let draft = &draft[..draft.len().min(max)];
-    if draft.is_empty() {
-        return Ok(Vec::new());
-    }
-    let ll = prefix_loglik(&draft_logits(vlm, cache, marker, draft)?, draft, eos)?;
-    Ok(draft[..argmax(&ll) + 1].to_vec())
+    let (draft, ll) = scored_draft(vlm, cache, marker, draft, eos, max)?;
+    Ok(match ll.is_empty() {
+        true => Vec::new(),
+        false => draft[..argmax(&ll) + 1].to_vec(),
+    })
 }
 
 /// A sampled prefix hypothesis (PPCF with prefix decoding): k drawn from
@@ -209,13 +208,28 @@ pub fn sample_prefix(
     max: usize,
     sampler: &mut Sampler,
 ) -> Result<Vec<u32>> {
+    let (draft, ll) = scored_draft(vlm, cache, marker, draft, eos, max)?;
+    Ok(match ll.is_empty() {
+        true => Vec::new(),
+        false => draft[..sampler.sample(&ll).0 + 1].to_vec(),
+    })
+}
+
+/// The draft cut to `max` tokens and its -CE_k (empty for an empty draft, without a pass).
+fn scored_draft<'a>(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    marker: u32,
+    draft: &'a [u32],
+    eos: u32,
+    max: usize,
+) -> Result<(&'a [u32], Vec<f32>)> {
     let draft = &draft[..draft.len().min(max)];
     if draft.is_empty() {
-        return Ok(Vec::new());
+        return Ok((draft, Vec::new()));
     }
     let ll = prefix_loglik(&draft_logits(vlm, cache, marker, draft)?, draft, eos)?;
-    let (k, _) = sampler.sample(&ll);
-    Ok(draft[..k + 1].to_vec())
+    Ok((draft, ll))
 }
 
 /// Sampled progress text with per-token log-probs (for PPCF's hypotheses).

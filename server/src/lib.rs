@@ -181,9 +181,19 @@ async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiEr
 )]
 async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActResponse>, ApiError> {
     let (meta, frame) = read_act(&st, req).await?;
-    let session =
-        st.engine
-            .session_for(meta.episode_id, meta.instruction.as_deref(), meta.reset)?;
+    step(&st, meta.episode_id.clone(), meta, frame).await
+}
+
+/// Resolves the episode (`id`) of an `/act` request and runs its step.
+async fn step(
+    st: &AppState,
+    id: Option<String>,
+    meta: ActMeta,
+    frame: image::Rgb,
+) -> Result<Json<ActResponse>, ApiError> {
+    let session = st
+        .engine
+        .session_for(id, meta.instruction.as_deref(), meta.reset)?;
     let acted = st.engine.step(session, frame).await?;
     Ok(Json(ActResponse::new(&acted)))
 }
@@ -227,11 +237,7 @@ async fn episode_act(
             format!("the body's episode_id {body_id:?} differs from the path's {id:?}"),
         ));
     }
-    let session = st
-        .engine
-        .session_for(Some(id), meta.instruction.as_deref(), meta.reset)?;
-    let acted = st.engine.step(session, frame).await?;
-    Ok(Json(ActResponse::new(&acted)))
+    step(&st, Some(id), meta, frame).await
 }
 
 /// The request of an `/act` call, JSON with an inline image or multipart.

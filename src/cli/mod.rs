@@ -50,14 +50,21 @@ pub(crate) fn spinner(msg: &str) -> ProgressBar {
     bar
 }
 
-pub(crate) fn progress(n: usize, msg: &str) -> ProgressBar {
-    let bar = ProgressBar::new(n as u64);
+/// A bar of `len` units drawn with `template` (indicatif's syntax; `{bar:30}` is the bar).
+pub(crate) fn bar(len: usize, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len as u64);
     bar.set_style(
-        ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
+        ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+pub(crate) fn progress(n: usize, msg: &str) -> ProgressBar {
+    let bar = bar(
+        n,
+        "{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
     );
     bar.set_message(msg.to_string());
     bar

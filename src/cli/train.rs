@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use pthink_runtime::{Agent, ModelDir, Precision};
 use pthink_sim::Split;
 use pthink_trainer::config::{Stage, TrainConfig, Variant};
@@ -206,13 +206,9 @@ impl Observer for Bars {
 
 impl Bars {
     fn start(&mut self, prefix: &str, steps: usize, from: usize) {
-        let b = ProgressBar::new(steps as u64);
-        b.set_style(
-            ProgressStyle::with_template(
-                "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        let b = super::bar(
+            steps,
+            "stage {prefix} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta}) {msg}",
         );
         b.set_prefix(prefix.to_string());
         b.set_position(from as u64);
@@ -412,13 +408,9 @@ pub fn report(a: ReportArgs) -> Result<()> {
             Agent::load(&mdir, a.precision)
                 .with_context(|| format!("loading {}", mdir.display()))?,
         );
-        let bar = ProgressBar::new((a.episodes + a.rxr_episodes) as u64);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        let bar = super::bar(
+            a.episodes + a.rxr_episodes,
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
         );
         bar.set_prefix(name.clone());
         let mut val = eval::evaluate(&agent, Split::ValUnseen, a.episodes, &mut |_| bar.inc(1))?;

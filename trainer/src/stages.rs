@@ -162,8 +162,12 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         let hist = prompt::history(ctx.model, t);
         prompt::prefill(prm, &bank, &pre, sp.image, &hist, &mut cache)?;
         let p = match ctx.model.progress {
-            ProgressKind::Text if ctx.model.progress_decode == ProgressDecode::Prefix => {
-                prefix_progress(
+            ProgressKind::Text => {
+                let decode = match ctx.model.progress_decode {
+                    ProgressDecode::Prefix => prefix_progress,
+                    ProgressDecode::Greedy => speculative_progress,
+                };
+                decode(
                     prm,
                     &mut cache,
                     sp.progress,
@@ -172,14 +176,6 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
                     ctx.model.max_progress_tokens,
                 )?
             }
-            ProgressKind::Text => speculative_progress(
-                prm,
-                &mut cache,
-                sp.progress,
-                &traj.instruction,
-                sp.eos,
-                ctx.model.max_progress_tokens,
-            )?,
             ProgressKind::Numeric => {
                 let h = prm.forward(
                     &[Piece::Tokens(&[sp.progress])],
@@ -610,6 +606,18 @@ struct Placed {
     len: usize,
 }
 
+impl Placed {
+    fn at(item: usize, t: usize, seq: usize, row: usize, len: usize) -> Placed {
+        Placed {
+            item,
+            t,
+            seq,
+            row,
+            len,
+        }
+    }
+}
+
 /// Batch sequences (without targets), the frame keys for `prompt::frame_tokens`, and where
 /// each decision point went.
 type Layout = (
@@ -670,14 +678,7 @@ fn layout(
                 q.frame(frame(&mut keys, ti, Some(f)), per_frame);
                 while let Some(&(t, j)) = next.next_if(|p| p.0 == f) {
                     let sfx = &suffixes[ti][j];
-                    let row = q.branch(sfx);
-                    placed.push(Placed {
-                        item: ti,
-                        t,
-                        seq: seqs.len(),
-                        row,
-                        len: sfx.len(),
-                    });
+                    placed.push(Placed::at(ti, t, seqs.len(), q.branch(sfx), sfx.len()));
                 }
             }
             seqs.push(q);
@@ -690,14 +691,7 @@ fn layout(
                 q.frame(frame(&mut keys, ti, f), per_frame);
             }
             let sfx = &suffixes[ti][j];
-            let row = q.tokens(sfx);
-            placed.push(Placed {
-                item: ti,
-                t,
-                seq: seqs.len(),
-                row,
-                len: sfx.len(),
-            });
+            placed.push(Placed::at(ti, t, seqs.len(), q.tokens(sfx), sfx.len()));
             seqs.push(q);
         }
     }
