@@ -98,6 +98,23 @@ pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
         s.sr,
         s.spl
     );
+    // The PRM's progress against the truth on the expert paths of the first episodes.
+    if agent.config.use_progress && agent.config.progress == pthink_runtime::ProgressKind::Text {
+        let n = pthink_trainer::eval::PLOTTED_EPISODES;
+        let al = pthink_trainer::eval::alignment(&agent, split, n)?;
+        if !al.examples.is_empty() {
+            // The plot needs a system font; without one the numbers are still reported.
+            let img =
+                match pthink_trainer::plots::progress_curve(&al, &args.out.join("progress.png")) {
+                    Ok(()) => "<img src=\"progress.png\" style=\"max-width:800px\">".to_string(),
+                    Err(e) => format!("<p>(no plot: {})</p>", html_escape(&e.to_string())),
+                };
+            html.push_str(&format!(
+                "<h2>Progress against the truth</h2><p>The PRM's progress k_hat (instruction tokens done) and the simulator's k_true along the expert paths of the first {n} episodes: the prefix ends inside the sub-instruction being carried out at {:.1}% of {} decision points, Spearman {:.2}, mean |k_hat - k_true| {:.1} tokens.</p>{img}",
+                al.inside_share, al.samples, al.spearman, al.mean_abs_error_tokens
+            ));
+        }
+    }
     // A few episodes in detail: the first successes and failures.
     let mut shown = 0;
     for want in [true, false] {

@@ -427,7 +427,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
         bar.finish_and_clear();
         if agent.config.use_progress && a.alignment_episodes > 0 {
             let al = eval::alignment(&agent, Split::ValUnseen, a.alignment_episodes)?;
-            if !al.example.is_empty() && agent.config.progress == pthink_runtime::ProgressKind::Text
+            if !al.examples.is_empty()
+                && agent.config.progress == pthink_runtime::ProgressKind::Text
             {
                 plots::progress_curve(&al, &a.out.join(format!("{name}_progress.png")))?;
             }

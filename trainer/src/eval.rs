@@ -95,8 +95,9 @@ pub struct Alignment {
     pub spearman: f64,
     /// Episodes skipped because the simulator's and the tokenizer's token counts differ.
     pub skipped: usize,
-    /// One episode's curve (k_hat, k_true per decision point), for the plot.
-    pub example: Vec<(usize, usize, f64)>,
+    /// The first episodes' curves ((decision point, k_hat, k_true) per point), for the plot.
+    #[serde(default)]
+    pub examples: Vec<Vec<(usize, usize, f64)>>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -241,6 +242,9 @@ pub fn true_progress(
     ))
 }
 
+/// Episodes whose progress curves an [`Alignment`] keeps for its plot.
+pub const PLOTTED_EPISODES: usize = 3;
+
 pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment> {
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
@@ -276,8 +280,8 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             curve.push((t, agree, k_true));
             a.samples += 1;
         }
-        if a.example.is_empty() {
-            a.example = curve;
+        if a.examples.len() < PLOTTED_EPISODES && !curve.is_empty() {
+            a.examples.push(curve);
         }
     }
     let n = a.samples.max(1) as f64;

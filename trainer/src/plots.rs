@@ -143,20 +143,21 @@ pub fn loss_curves(run: &Path, out: &Path) -> Result<Vec<std::path::PathBuf>> {
     Ok(files)
 }
 
-/// k_hat against the ground-truth completed prefix over one episode.
+/// k_hat against the ground-truth completed prefix over the first few episodes.
 pub fn progress_curve(a: &Alignment, path: &Path) -> Result<()> {
-    let kh: Vec<(f64, f64)> = a
-        .example
-        .iter()
-        .map(|(t, k, _)| (*t as f64, *k as f64))
-        .collect();
-    let kt: Vec<(f64, f64)> = a.example.iter().map(|(t, _, k)| (*t as f64, *k)).collect();
+    let mut series = Vec::new();
+    for (i, ep) in a.examples.iter().enumerate() {
+        let kh = ep.iter().map(|(t, k, _)| (*t as f64, *k as f64)).collect();
+        let kt = ep.iter().map(|(t, _, k)| (*t as f64, *k)).collect();
+        series.push((format!("episode {}: k_hat (PRM)", i + 1), kh));
+        series.push((format!("episode {}: k_true (sim)", i + 1), kt));
+    }
     lines(
         path,
-        "PRM progress over one val_unseen episode",
+        &format!("PRM progress over {} val_unseen episodes", a.examples.len()),
         "decision point",
         "instruction tokens done",
-        &[("k_hat (PRM)".into(), kh), ("k_true (sim)".into(), kt)],
+        &series,
     )
 }
 
