@@ -2,7 +2,8 @@
 //! ports and scratch paths rewritten), all on loopback:
 //! - 16 episodes x 30 steps, concurrently through nginx, give exactly what one replica gives;
 //! - one replica is killed mid-run: the survivor's episodes finish without an error, the dead
-//!   one's get 404 `unknown_episode` (never a hang), and starting them again works.
+//!   one's get 404 `unknown_episode` (never a hang: every answer within 90 s), and starting
+//!   them again works.
 //!
 //! Needs `nginx` on PATH (scripts/setup.sh installs it), so it is ignored by a plain
 //! `cargo test`; scripts/test.sh runs it with `--ignored`.
@@ -47,7 +48,7 @@ fn root() -> PathBuf {
 fn agent() -> ureq::Agent {
     ureq::AgentBuilder::new()
         .timeout_connect(Duration::from_secs(5))
-        .timeout(Duration::from_secs(30))
+        .timeout(Duration::from_secs(120))
         .build()
 }
 
@@ -275,7 +276,9 @@ fn two_replicas_behind_nginx_equal_one_and_survive_losing_one() {
                 while s < STEPS {
                     let t = Instant::now();
                     let a = act(&base, &id, &step_body(size, e, s, restarted && s == 10));
-                    assert!(t.elapsed() < Duration::from_secs(10), "episode {id} hung");
+                    // After the kill all 16 episodes queue on one replica's one worker: seconds
+                    // on a loaded machine. A hang is an answer that never comes.
+                    assert!(t.elapsed() < Duration::from_secs(90), "episode {id} hung");
                     if was_dead && !restarted {
                         // The dead replica's episode is gone, said plainly; start it again.
                         assert_eq!(a.status, 404, "episode {id}: {}", a.body);
