@@ -265,7 +265,8 @@ impl TrainConfig {
             steps_per_episode: 4,
             sapp: sched(300, 1e-3, 30),
             pgpp: sched(2000, 1e-3, 50),
-            ppcf: sched(100, 5e-5, 5),
+            // 5e-5 undid stage 2 of `full` from the base (docs/RESULTS.md); 1e-6 is the paper's.
+            ppcf: sched(100, 1e-6, 5),
             tau: 1.0,
             mono_weight: 1.0,
             start_anchor: false,
