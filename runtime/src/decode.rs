@@ -158,14 +158,28 @@ pub fn prefix_loglik(logits: &Tensor, draft: &[u32], eos: u32) -> Result<Vec<f32
             draft.len()
         );
     }
-    let rows: Vec<Vec<f32>> = logits.to_vec2()?;
+    let lsm: Vec<Vec<f32>> = logits
+        .to_vec2::<f32>()?
+        .iter()
+        .map(|r| log_softmax(r, 1.0))
+        .collect();
     let mut out = Vec::with_capacity(draft.len());
     let mut cum = 0f32;
     for (i, &w) in draft.iter().enumerate() {
-        cum += log_softmax(&rows[i], 1.0)[w as usize];
-        out.push(cum + log_softmax(&rows[i + 1], 1.0)[eos as usize]);
+        cum += lsm[i][w as usize];
+        out.push(cum + lsm[i + 1][eos as usize]);
     }
     Ok(out)
+}
+
+/// The length of the most likely prefix from its -CE_k scores ([`prefix_loglik`]): argmax + 1,
+/// the first on ties; 0 when there are none.
+pub fn most_likely_prefix_len(ll: &[f32]) -> usize {
+    if ll.is_empty() {
+        0
+    } else {
+        argmax(ll) + 1
+    }
 }
 
 /// Logits `[1 + L, vocab]` after `marker` and each draft token, in one pass through the cache
@@ -190,10 +204,7 @@ pub fn prefix_progress(
     max: usize,
 ) -> Result<Vec<u32>> {
     let (draft, ll) = scored_draft(vlm, cache, marker, draft, eos, max)?;
-    Ok(match ll.is_empty() {
-        true => Vec::new(),
-        false => draft[..argmax(&ll) + 1].to_vec(),
-    })
+    Ok(draft[..most_likely_prefix_len(&ll)].to_vec())
 }
 
 /// A sampled prefix hypothesis (PPCF with prefix decoding): k drawn from

@@ -131,7 +131,7 @@ impl ModelDir {
         self.path.join(ModelDir::weights_name(module, precision))
     }
 
-    pub fn has_weights(&self, module: Module, precision: Precision) -> bool {
+    fn has_weights(&self, module: Module, precision: Precision) -> bool {
         self.weights_path(module, precision).is_file()
     }
 
@@ -153,18 +153,6 @@ impl ModelDir {
                 message: format!(
                     "no {module} weights at any precision ({module}.{{f32,f16,int8}}.safetensors)"
                 ),
-            })
-    }
-
-    /// The fastest precision at which both modules are present (int8, then f16, then f32): what
-    /// inference loads by default.
-    pub fn fastest(&self) -> Result<Precision> {
-        [Precision::Int8, Precision::F32, Precision::F16]
-            .into_iter()
-            .find(|&p| Module::ALL.iter().all(|&m| self.has_weights(m, p)))
-            .ok_or_else(|| RuntimeError::File {
-                path: self.path.display().to_string(),
-                message: "no precision at which both prm and pgvla weights are present".into(),
             })
     }
 

@@ -9,8 +9,8 @@ use crate::prompt::{self, FrameBank};
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
-    argmax, log_softmax as lsm_vec, prefix_loglik, prefix_progress, sample_prefix, sample_progress,
-    speculative_progress, Sampler,
+    log_softmax as lsm_vec, most_likely_prefix_len, prefix_loglik, prefix_progress, sample_prefix,
+    sample_progress, speculative_progress, Sampler,
 };
 use pthink_runtime::{
     numeric_progress_text, Mode, ModelConfig, Piece, ProgressDecode, ProgressKind, Tokenizer, Vlm,
@@ -193,8 +193,9 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
 }
 
 /// Labels every decision point of many trajectories with the frozen PRM's progress: with prefix
-/// decoding (`ProgressDecode::Prefix`) all their points go
-/// through batched passes of at most `batch` sequences, each point's CE_k read from its rows
+/// decoding (`ProgressDecode::Prefix`) all their points go through batched passes of runs of
+/// trajectories holding about `batch` decision points (one trajectory at least), each point's
+/// CE_k read from its rows
 /// as the runtime's `prefix_progress` reads them; otherwise each trajectory goes through
 /// [`label_progress`]. Points already labelled are skipped.
 pub fn label_progress_batch(
@@ -241,7 +242,11 @@ pub fn label_progress_batch(
         let mut out = Vec::new();
         for (item, t, ll) in prefix_scores(prm, &items, ctx)? {
             let draft = &items[item].0.instruction;
-            out.push((which[item], t, draft[..best(&ll)].to_vec()));
+            out.push((
+                which[item],
+                t,
+                draft[..most_likely_prefix_len(&ll)].to_vec(),
+            ));
         }
         drop(items);
         for (i, t, progress) in out {
@@ -249,15 +254,6 @@ pub fn label_progress_batch(
         }
     }
     Ok(())
-}
-
-/// The length of the most likely prefix from its -CE_k scores (0 for none).
-fn best(ll: &[f32]) -> usize {
-    if ll.is_empty() {
-        0
-    } else {
-        argmax(ll) + 1
-    }
 }
 
 /// -CE_k (k = 1..=L, the instruction cut to `max_progress_tokens`) at each decision point of
