@@ -14,6 +14,7 @@ use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
 use crate::model_dir::{ModelDir, Module};
+use crate::prompt;
 use crate::tokenizer::{Tokenizer, ACTION_NAMES};
 use crate::weights::{io, Loader, Precision, Store};
 use candle_core::{Device, Tensor};
@@ -206,8 +207,7 @@ impl Agent {
                 self.config.chunk, self.options.executed
             )));
         }
-        let mut prefix = vec![self.tokenizer.special.bos];
-        prefix.extend_from_slice(&ids);
+        let prefix = prompt::prefix(&self.tokenizer.special, &ids);
         Ok(Episode {
             agent: self.clone(),
             prm: ModuleState::new(
@@ -289,19 +289,18 @@ impl ModuleState {
         }
         let new = &history[keep..];
         if !new.is_empty() {
-            let marker = [image];
-            let mut pieces = Vec::with_capacity(new.len() * 2);
-            for f in new {
-                let t = match f {
+            let frames = new
+                .iter()
+                .map(|f| match f {
                     Some(i) => self
                         .frames
                         .get(*i)
-                        .ok_or_else(|| RuntimeError::Invalid(format!("frame {i} not encoded")))?,
-                    None => black,
-                };
-                pieces.push(Piece::Tokens(&marker));
-                pieces.push(Piece::Frame(t));
-            }
+                        .ok_or_else(|| RuntimeError::Invalid(format!("frame {i} not encoded"))),
+                    None => Ok(black),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let marker = [image];
+            let pieces = prompt::frame_pieces(&marker, frames);
             vlm.forward(&pieces, Some(&mut self.cache), Mode::Infer)?;
             self.in_cache.extend_from_slice(new);
         }
@@ -453,7 +452,7 @@ impl Episode {
             let p = match cfg.progress {
                 ProgressKind::Numeric => {
                     let h = agent.prm.forward(
-                        &[Piece::Tokens(&[sp.progress])],
+                        &[Piece::Tokens(&prompt::prm_suffix(sp))],
                         Some(&mut self.prm.cache),
                         Mode::Infer,
                     )?;
@@ -492,16 +491,11 @@ impl Episode {
         let ck = self
             .pgvla
             .sync(&agent.pgvla, &history, sp.image, &black_pg, reuse)?;
-        let mut prompt = Vec::with_capacity(progress.len() + 2);
-        if cfg.use_progress {
-            prompt.push(sp.progress);
-            prompt.extend_from_slice(&progress);
-        }
-        prompt.push(sp.actions);
+        let suffix = prompt::policy_suffix(sp, cfg.use_progress, &progress);
         let chunk = decode_actions(
             &agent.pgvla,
             &mut self.pgvla.cache,
-            &prompt,
+            &suffix,
             &sp.action,
             cfg.chunk,
             None,

@@ -113,8 +113,10 @@ impl Baseline {
     }
 
     pub fn start(&self, instruction: &str) -> Result<BaselineEpisode> {
-        let mut prefix = vec![self.tokenizer.special.bos];
-        prefix.extend(self.tokenizer.encode(instruction)?);
+        let prefix = crate::prompt::prefix(
+            &self.tokenizer.special,
+            &self.tokenizer.encode(instruction)?,
+        );
         Ok(BaselineEpisode {
             prefix,
             pixels: Vec::new(),

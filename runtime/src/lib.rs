@@ -13,6 +13,7 @@ mod error;
 pub mod history;
 pub mod model;
 pub mod model_dir;
+pub mod prompt;
 pub mod tokenizer;
 pub mod weights;
 

@@ -32,5 +32,5 @@ pub use episode::{
 pub use error::SimError;
 pub use house::House;
 pub use metrics::{EpisodeMetrics, Summary};
-pub use render::{Camera, Frame, Renderer};
+pub use render::{Camera, Dense, Frame, Label, Renderer};
 pub use world::{DistanceField, World};

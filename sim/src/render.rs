@@ -72,12 +72,36 @@ enum Shape {
     Cylinder { cx: f32, cy: f32, r: f32 },
 }
 
+/// What one pixel shows: the renderer's semantic label (the base model's dense target).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Label {
+    Ceiling,
+    Floor,
+    /// A wall, with the room (index into `House::rooms`) whose side of it the camera sees;
+    /// `None` for the outer boundary seen from outside every room.
+    Wall(Option<usize>),
+    /// A doorway's wooden frame or lintel.
+    Door,
+    /// A landmark.
+    Object(Category),
+}
+
+/// A frame with its depth map and its per-pixel labels (row-major, `height x width`).
+#[derive(Clone, Debug)]
+pub struct Dense {
+    pub frame: Frame,
+    /// Distance along the view axis of what each pixel shows, metres.
+    pub depth: Vec<f32>,
+    pub labels: Vec<Label>,
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Part {
     shape: Shape,
     z0: f32,
     z1: f32,
     rgb: [f32; 3],
+    label: Label,
     /// Bounding circle for culling.
     bx: f32,
     by: f32,
@@ -135,10 +159,28 @@ impl Renderer {
     /// metres, row-major `height x width` (what a depth camera gives; the base model's dense
     /// target).
     pub fn render_depth(&self, world: &World, pose: &Pose) -> (Frame, Vec<f32>) {
+        let d = self.render_dense(world, pose);
+        (d.frame, d.depth)
+    }
+
+    /// The frame, its depth map and what each pixel shows (the scene state behind it: the
+    /// base model's dense targets; a real robot has no such labels).
+    pub fn render_dense(&self, world: &World, pose: &Pose) -> Dense {
+        let n = (self.camera.width * self.camera.height) as usize;
         let mut frame = Frame::black(self.camera.width, self.camera.height);
-        let mut depth = vec![0f32; (self.camera.width * self.camera.height) as usize];
-        self.render_full(world, pose, &mut frame.data, Some(&mut depth));
-        (frame, depth)
+        let mut depth = vec![0f32; n];
+        let mut labels = vec![Label::Ceiling; n];
+        self.render_full(
+            world,
+            pose,
+            &mut frame.data,
+            Some((&mut depth, &mut labels)),
+        );
+        Dense {
+            frame,
+            depth,
+            labels,
+        }
     }
 
     fn render_full(
@@ -146,7 +188,7 @@ impl Renderer {
         world: &World,
         pose: &Pose,
         out: &mut [u8],
-        mut depth: Option<&mut [f32]>,
+        mut dense: Option<(&mut [f32], &mut [Label])>,
     ) {
         let (w, h) = (self.camera.width as usize, self.camera.height as usize);
         debug_assert_eq!(out.len(), w * h * 3);
@@ -156,6 +198,7 @@ impl Renderer {
         let f = self.focal;
         let mut zbuf = vec![f32::INFINITY; h];
         let mut col = vec![[0f32; 3]; h];
+        let mut lab = vec![Label::Ceiling; h];
         // Parts in front of the camera only.
         let visible: Vec<&Part> = self
             .parts
@@ -176,10 +219,15 @@ impl Renderer {
                 (bottom.min(h as f32).ceil() as usize).min(h),
             );
             let shade = shade_dist(t) * if hit.side == 0 { 0.86 } else { 1.0 };
+            let wall = match hit.material {
+                Material::Frame => Label::Door,
+                _ => Label::Wall(room_of(hit.from)),
+            };
             for r in r0.min(h)..r1 {
                 let z = CAMERA_HEIGHT - (r as f32 + 0.5 - half) * t / f;
                 col[r] = scale(wall_texel(world, &hit, z), shade);
                 zbuf[r] = t;
+                lab[r] = wall;
             }
             // Floor and ceiling outside the wall slice.
             for r in 0..h {
@@ -194,6 +242,7 @@ impl Renderer {
                         shade_dist(tf),
                     );
                     zbuf[r] = tf;
+                    lab[r] = Label::Floor;
                 } else {
                     let tc = f * (CEILING_HEIGHT - CAMERA_HEIGHT) / -v;
                     col[r] = scale(
@@ -201,6 +250,7 @@ impl Renderer {
                         shade_dist(tc),
                     );
                     zbuf[r] = tc;
+                    lab[r] = Label::Ceiling;
                 }
             }
             // Door lintels between the camera and the wall.
@@ -211,12 +261,11 @@ impl Renderer {
                 let a = half - f * (CEILING_HEIGHT - CAMERA_HEIGHT) / lt;
                 let b = half - f * (LINTEL_Z - CAMERA_HEIGHT) / lt;
                 paint(
-                    &mut col,
-                    &mut zbuf,
-                    a,
-                    b,
+                    (&mut col, &mut zbuf, &mut lab),
+                    (a, b),
                     lt,
                     scale(FRAME_RGB, shade_dist(lt)),
+                    Label::Door,
                 );
             }
             // Objects.
@@ -231,35 +280,31 @@ impl Renderer {
                 let side = scale(p.rgb, shade_dist(tin) * lit);
                 let a = half - f * (p.z1 - CAMERA_HEIGHT) / tin;
                 let b = half - f * (p.z0 - CAMERA_HEIGHT) / tin;
-                paint(&mut col, &mut zbuf, a, b, tin, side);
+                paint((&mut col, &mut zbuf, &mut lab), (a, b), tin, side, p.label);
                 if CAMERA_HEIGHT > p.z1 {
                     // Top face: rows between the far and near edges, depth from the plane.
                     let a = half + f * (CAMERA_HEIGHT - p.z1) / tout.min(t);
                     let b = half + f * (CAMERA_HEIGHT - p.z1) / tin;
                     let top = scale(p.rgb, 1.08);
                     paint_plane(
-                        &mut col,
-                        &mut zbuf,
-                        a,
-                        b,
-                        half,
-                        f,
+                        (&mut col, &mut zbuf, &mut lab),
+                        (a, b),
+                        (half, f),
                         CAMERA_HEIGHT - p.z1,
                         top,
+                        p.label,
                     );
                 } else if CAMERA_HEIGHT < p.z0 {
                     let a = half - f * (p.z0 - CAMERA_HEIGHT) / tin;
                     let b = half - f * (p.z0 - CAMERA_HEIGHT) / tout.min(t);
                     let under = scale(p.rgb, 0.6);
                     paint_plane(
-                        &mut col,
-                        &mut zbuf,
-                        a,
-                        b,
-                        half,
-                        f,
+                        (&mut col, &mut zbuf, &mut lab),
+                        (a, b),
+                        (half, f),
                         p.z0 - CAMERA_HEIGHT,
                         under,
+                        p.label,
                     );
                 }
             }
@@ -269,16 +314,21 @@ impl Renderer {
                     out[o + k] = rgb[k].clamp(0.0, 255.0) as u8;
                 }
             }
-            if let Some(d) = depth.as_deref_mut() {
-                for (r, z) in zbuf.iter().enumerate() {
-                    d[r * w + c] = *z;
+            if let Some((d, l)) = dense.as_mut() {
+                for r in 0..h {
+                    d[r * w + c] = zbuf[r];
+                    l[r * w + c] = lab[r];
                 }
             }
         }
     }
 }
 
-fn paint(col: &mut [[f32; 3]], zbuf: &mut [f32], a: f32, b: f32, depth: f32, rgb: [f32; 3]) {
+/// One column's colour, depth and label buffers.
+type Column<'a> = (&'a mut [[f32; 3]], &'a mut [f32], &'a mut [Label]);
+
+/// Paints rows `a..b` at one depth where nothing nearer is.
+fn paint((col, zbuf, lab): Column, (a, b): (f32, f32), depth: f32, rgb: [f32; 3], label: Label) {
     let h = col.len();
     let r0 = a.max(0.0).ceil() as usize;
     let r1 = (b.min(h as f32).ceil().max(0.0) as usize).min(h);
@@ -286,21 +336,19 @@ fn paint(col: &mut [[f32; 3]], zbuf: &mut [f32], a: f32, b: f32, depth: f32, rgb
         if depth < zbuf[r] {
             zbuf[r] = depth;
             col[r] = rgb;
+            lab[r] = label;
         }
     }
 }
 
 /// Paints rows `a..b` of a horizontal plane `dz` metres from the eye (depth varies per row).
-#[allow(clippy::too_many_arguments)]
 fn paint_plane(
-    col: &mut [[f32; 3]],
-    zbuf: &mut [f32],
-    a: f32,
-    b: f32,
-    half: f32,
-    f: f32,
+    (col, zbuf, lab): Column,
+    (a, b): (f32, f32),
+    (half, f): (f32, f32),
     dz: f32,
     rgb: [f32; 3],
+    label: Label,
 ) {
     let h = col.len();
     let r0 = a.max(0.0).ceil() as usize;
@@ -311,6 +359,7 @@ fn paint_plane(
         if depth < zbuf[r] {
             zbuf[r] = depth;
             col[r] = scale(rgb, shade_dist(depth));
+            lab[r] = label;
         }
     }
 }
@@ -591,12 +640,12 @@ fn object_parts(o: &Object) -> Vec<Part> {
             2 => (o.x1 - v1 * w, o.y0 + u0 * d, o.x1 - v0 * w, o.y0 + u1 * d),
             _ => (o.x0 + u0 * w, o.y1 - v1 * d, o.x0 + u1 * w, o.y1 - v0 * d),
         };
-        part(Shape::Box { x0, y0, x1, y1 }, z0, z1, rgb)
+        part(Shape::Box { x0, y0, x1, y1 }, z0, z1, rgb, o.category)
     };
     let (cx, cy) = o.centre();
     let r = (o.x1 - o.x0).min(o.y1 - o.y0) * 0.5;
     let cyl = |rr: f32, z0: f32, z1: f32, rgb: [f32; 3]| {
-        part(Shape::Cylinder { cx, cy, r: rr }, z0, z1, rgb)
+        part(Shape::Cylinder { cx, cy, r: rr }, z0, z1, rgb, o.category)
     };
     match o.category {
         Sofa => vec![
@@ -703,7 +752,7 @@ fn object_parts(o: &Object) -> Vec<Part> {
     }
 }
 
-fn part(shape: Shape, z0: f32, z1: f32, rgb: [f32; 3]) -> Part {
+fn part(shape: Shape, z0: f32, z1: f32, rgb: [f32; 3], category: Category) -> Part {
     let (bx, by, br) = match shape {
         Shape::Box { x0, y0, x1, y1 } => (
             (x0 + x1) * 0.5,
@@ -717,6 +766,7 @@ fn part(shape: Shape, z0: f32, z1: f32, rgb: [f32; 3]) -> Part {
         z0,
         z1,
         rgb,
+        label: Label::Object(category),
         bx,
         by,
         br,

@@ -87,6 +87,10 @@ pub struct PretrainArgs {
     /// Caps the run at N optimiser steps.
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Continue pretraining from this base (a base run or a model directory), e.g. to add a
+    /// task to a finished base; the schedule starts again.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Any other setting, as dotted-path=JSON (e.g. `schedule.steps=2000`, `captions=16`).
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -238,21 +242,29 @@ fn apply_sets<T: serde::Serialize + serde::de::DeserializeOwned>(
 pub fn pretrain(a: PretrainArgs) -> Result<()> {
     use pthink_trainer::base::{BaseConfig, Pretrainer};
     let t0 = std::time::Instant::now();
+    if a.resume && a.init.is_some() {
+        anyhow::bail!("--init starts a new base run; --resume continues {} from its own checkpoint (drop one of them)", a.out.display());
+    }
     let mut p = if a.resume {
         Pretrainer::resume(&a.out)
             .with_context(|| format!("resuming the base run in {}", a.out.display()))?
     } else {
         let mut cfg = apply_sets(BaseConfig::new(&a.preset, a.seed)?, &a.sets)?;
+        cfg.init = a.init.clone();
         if let Some(n) = a.max_steps {
             cfg.schedule.steps = cfg.schedule.steps.min(n);
             cfg.schedule.warmup = cfg.schedule.warmup.min(n.max(1));
         }
         eprintln!(
-            "pretraining the {} base (seed {}, {} train houses, {} steps) -> {}",
+            "pretraining the {} base (seed {}, {} train houses, {} steps{}) -> {}",
             cfg.preset,
             cfg.seed,
             cfg.train_houses,
             cfg.schedule.steps,
+            cfg.init
+                .as_ref()
+                .map(|i| format!(", from {}", i.display()))
+                .unwrap_or_default(),
             a.out.display()
         );
         Pretrainer::create(&a.out, cfg)?

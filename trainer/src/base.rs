@@ -4,6 +4,9 @@
 //! boundaries:
 //! - frame captions from the scene state: the room the camera is in, each visible landmark
 //!   (category, colour, side, distance band) nearest first, and the visible doorways;
+//! - dense targets at every image token of a captioned frame: the depth band of its region,
+//!   and what its region shows (a landmark's category, `door`, `floor`, the room whose wall it
+//!   is, or `none`), both from the renderer's scene state;
 //! - inverse dynamics: the action between two consecutive frames;
 //! - text: language modelling of train-split instructions, and copying a random prefix of
 //!   one after `<progress>` (a copy skill, never paired with a trajectory).
@@ -22,10 +25,10 @@ use crate::optim::AdamW;
 use crate::run::{self, read_json, sim_tokenizer, write_json, Event, Observer};
 use candle_core::Tensor;
 use pthink_runtime::agent::preprocess;
-use pthink_runtime::model_dir::safetensors_name;
+use pthink_runtime::model_dir::{safetensors_name, Module};
 use pthink_runtime::{preset, Mode, ModelConfig, ModelDir, Precision, Tokenizer};
 use pthink_sim::world::Material;
-use pthink_sim::{Action, Dataset, DatasetConfig, Pose, Renderer, Split, World};
+use pthink_sim::{Action, Dataset, DatasetConfig, Label, Pose, Renderer, Split, World};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -54,6 +57,15 @@ pub struct BaseConfig {
     /// (runs made before it existed).
     #[serde(default)]
     pub depth_weight: f64,
+    /// Weight of the dense semantic task: each image token of a captioned frame names what its
+    /// region shows ([`semantic_word`]), in a sequence of its own that starts `<bos> look`.
+    /// 0: off (runs made before it existed).
+    #[serde(default)]
+    pub semantic_weight: f64,
+    /// Continue pretraining from this base (a base run or a model directory) rather than from
+    /// random weights; the schedule (warm-up included) starts again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
     /// Measure on val_unseen houses every this many steps (and at the end).
     pub eval_every: usize,
     /// Samples of each task in a measurement.
@@ -81,6 +93,8 @@ impl BaseConfig {
                 texts: 16,
                 lm_weight: 0.5,
                 depth_weight: 1.0,
+                semantic_weight: 1.0,
+                init: None,
                 eval_every: 250,
                 eval_samples: 200,
                 checkpoint_every: 100,
@@ -95,6 +109,8 @@ impl BaseConfig {
                 texts: 2,
                 lm_weight: 0.5,
                 depth_weight: 1.0,
+                semantic_weight: 1.0,
+                init: None,
                 eval_every: 3,
                 eval_samples: 8,
                 checkpoint_every: 2,
@@ -337,6 +353,8 @@ pub enum Sample {
         caption: Caption,
         /// Depth per pixel, metres (row-major).
         depth: Vec<f32>,
+        /// What each image token's region shows ([`semantic_words`]).
+        semantic: Vec<&'static str>,
     },
     Dynamics {
         before: Vec<u8>,
@@ -345,15 +363,75 @@ pub enum Sample {
     },
 }
 
-fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
+fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize) -> Sample {
     let (i, pose) = h.pose(rng);
     let (w, r) = &h.worlds[i];
-    let (frame, depth) = r.render_depth(w, &pose);
+    let d = r.render_dense(w, &pose);
+    let size = r.camera().width as usize;
     Sample::Caption {
-        frame: frame.data,
+        frame: d.frame.data,
         caption: caption(w, &pose),
-        depth,
+        semantic: semantic_words(w, &d.labels, size, grid),
+        depth: d.depth,
     }
+}
+
+/// The word the dense semantic task names a label by: a landmark's category, `door` (a
+/// doorway's frame or lintel), `floor`, the room kind whose wall it is (its first word:
+/// `living` for the living room), or `none` (the ceiling, a wall of no room). Every such word
+/// is one token of the sim's tokenizer, and no two labels share one.
+pub fn semantic_word(world: &World, label: Label) -> &'static str {
+    let first = |s: &'static str| s.split(' ').next().unwrap_or(s);
+    match label {
+        Label::Object(c) => first(c.name()),
+        Label::Door => "door",
+        Label::Floor => "floor",
+        Label::Wall(Some(r)) => first(world.house.rooms[r].kind.name()),
+        Label::Wall(None) | Label::Ceiling => "none",
+    }
+}
+
+/// What each image token's region shows (row-major tokens, each covering a square of
+/// `size / grid` pixels): the label with the most pixels, where landmark and door pixels
+/// count three times, so that a landmark covering a quarter of a region names it rather than
+/// the wall behind.
+pub fn semantic_words(
+    world: &World,
+    labels: &[Label],
+    size: usize,
+    grid: usize,
+) -> Vec<&'static str> {
+    let cell = size / grid;
+    let mut out = Vec::with_capacity(grid * grid);
+    let mut counts: Vec<(Label, u32)> = Vec::new();
+    for ty in 0..grid {
+        for tx in 0..grid {
+            counts.clear();
+            for y in ty * cell..(ty + 1) * cell {
+                for x in tx * cell..(tx + 1) * cell {
+                    let l = labels[y * size + x];
+                    let w = if matches!(l, Label::Object(_) | Label::Door) {
+                        3
+                    } else {
+                        1
+                    };
+                    match counts.iter_mut().find(|(k, _)| *k == l) {
+                        Some((_, n)) => *n += w,
+                        None => counts.push((l, w)),
+                    }
+                }
+            }
+            // The first of the most frequent (pixel order breaks ties: deterministic).
+            let mut best = counts[0];
+            for &c in &counts[1..] {
+                if c.1 > best.1 {
+                    best = c;
+                }
+            }
+            out.push(semantic_word(world, best.0));
+        }
+    }
+    out
 }
 
 fn dynamics_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
@@ -383,13 +461,20 @@ fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
 
 /// `n` caption and `n` dynamics samples (`tag` separates steps and the evaluation set),
 /// rendered in parallel; deterministic in (seed, tag).
-fn samples(h: &Houses, seed: u64, tag: u64, captions: usize, dynamics: usize) -> Vec<Sample> {
+/// `grid`: image tokens a side.
+fn samples(
+    h: &Houses,
+    (seed, tag): (u64, u64),
+    captions: usize,
+    dynamics: usize,
+    grid: usize,
+) -> Vec<Sample> {
     (0..captions + dynamics)
         .into_par_iter()
         .map(|i| {
             let mut rng = sample_rng(seed, tag, i as u64);
             if i < captions {
-                caption_sample(h, &mut rng)
+                caption_sample(h, &mut rng, grid)
             } else {
                 dynamics_sample(h, &mut rng)
             }
@@ -409,6 +494,8 @@ struct Built {
 enum Task {
     Caption,
     Depth,
+    /// A token of the dense semantic task; `true` where its region shows a landmark.
+    Semantic(bool),
     Dynamics,
     Lm,
     Copy,
@@ -442,18 +529,45 @@ fn depth_bands(depth: &[f32], size: usize, grid: usize) -> Vec<&'static str> {
     out
 }
 
+/// The weights of the tasks whose weight is configurable.
+#[derive(Clone, Copy)]
+struct Weights {
+    lm: f32,
+    depth: f32,
+    semantic: f32,
+}
+
+impl Weights {
+    fn of(c: &BaseConfig) -> Weights {
+        Weights {
+            lm: c.lm_weight as f32,
+            depth: c.depth_weight as f32,
+            semantic: c.semantic_weight as f32,
+        }
+    }
+}
+
+/// Image tokens a side of one frame.
+fn grid(model: &ModelConfig) -> usize {
+    (model.pgvla.tokens_per_frame() as f64).sqrt().round() as usize
+}
+
 fn build(
     samples: &[Sample],
     texts: &[(Vec<u32>, usize)],
     tok: &Tokenizer,
     model: &ModelConfig,
-    lm_weight: f32,
-    depth_weight: f32,
+    weights: Weights,
 ) -> Result<Built> {
     let sp = &tok.special;
     let size = model.pgvla.vision.image_size;
     let per_frame = model.pgvla.tokens_per_frame();
     let caption_marker = tok.encode("caption")?;
+    let look = tok.encode("look")?;
+    let categories: Vec<u32> = pthink_sim::house::Category::ALL
+        .iter()
+        .map(|c| Ok(tok.encode(c.name())?[0]))
+        .collect::<Result<_>>()?;
     let mut b = Built {
         seqs: Vec::new(),
         pixels: Vec::new(),
@@ -470,16 +584,31 @@ fn build(
                 frame: f,
                 caption,
                 depth,
+                semantic,
             } => {
                 let fi = frame(&mut b, f)?;
+                if weights.semantic > 0.0 {
+                    // Its own sequence: the depth task scores the same rows of the caption's.
+                    let mut s = Seq::new();
+                    s.tokens(&[sp.bos]);
+                    s.tokens(&look);
+                    s.tokens(&[sp.image]);
+                    let at = s.frame(fi, per_frame);
+                    for (j, word) in semantic.iter().enumerate() {
+                        let id = tok.encode(word)?[0];
+                        s.targets(at + j, &[id], weights.semantic / per_frame as f32, 0);
+                        b.kinds
+                            .push((Task::Semantic(categories.contains(&id)), None));
+                    }
+                    b.seqs.push(s);
+                }
                 q.tokens(&[sp.bos, sp.image]);
                 let at = q.frame(fi, per_frame);
-                if depth_weight > 0.0 {
-                    let grid = (per_frame as f64).sqrt().round() as usize;
-                    let bands = depth_bands(depth, size, grid);
+                if weights.depth > 0.0 {
+                    let bands = depth_bands(depth, size, grid(model));
                     for (j, band) in bands.iter().enumerate() {
                         let id = tok.encode(band)?;
-                        q.targets(at + j, &id[..1], depth_weight / per_frame as f32, 0);
+                        q.targets(at + j, &id[..1], weights.depth / per_frame as f32, 0);
                         b.kinds.push((Task::Depth, None));
                     }
                 }
@@ -522,7 +651,7 @@ fn build(
         let mut q = Seq::new();
         let row = q.tokens(&[sp.bos]);
         q.tokens(ins);
-        let lm = lm_weight / ins.len().max(1) as f32;
+        let lm = weights.lm / ins.len().max(1) as f32;
         q.targets(row, ins, lm, 0);
         b.kinds.extend(ins.iter().map(|_| (Task::Lm, None)));
         let mut copy = vec![sp.progress];
@@ -551,6 +680,12 @@ pub struct BaseEval {
     /// Share of image tokens whose depth band is predicted right (when the task is on).
     #[serde(default)]
     pub depth_accuracy: f64,
+    /// Share of image tokens whose semantic word is predicted right, over all tokens and over
+    /// the tokens that show a landmark (when the task is on).
+    #[serde(default)]
+    pub semantic_accuracy: f64,
+    #[serde(default)]
+    pub semantic_landmark_accuracy: f64,
     pub samples: usize,
     pub split: String,
 }
@@ -559,7 +694,7 @@ impl BaseEval {
     pub fn summary(&self) -> String {
         let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
         format!(
-            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%",
+            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
@@ -571,7 +706,9 @@ impl BaseEval {
             c("door"),
             self.dynamics_accuracy * 100.0,
             self.copy_accuracy * 100.0,
-            self.depth_accuracy * 100.0
+            self.depth_accuracy * 100.0,
+            self.semantic_accuracy * 100.0,
+            self.semantic_landmark_accuracy * 100.0
         )
     }
 }
@@ -647,6 +784,11 @@ impl Pretrainer {
         let size = model.pgvla.vision.image_size;
         let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
         let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
+        if let Some(init) = &cfg.init {
+            // Before any checkpoint: `resume` overwrites these with the run's own.
+            let f = base_model_dir(init)?.weights_path(Module::PgVla, Precision::F32);
+            base.load(&f)?;
+        }
         Ok(Pretrainer {
             dir: dir.to_path_buf(),
             cfg,
@@ -698,7 +840,7 @@ impl Pretrainer {
         let houses = if seen { &self.train } else { &self.unseen };
         let n = self.cfg.eval_samples;
         let tag = 0xE7A1_0000 + seen as u64;
-        let all = samples(houses, self.cfg.seed, tag, n, n);
+        let all = samples(houses, (self.cfg.seed, tag), n, n, grid(&self.model));
         let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
         let texts = self.texts(houses, &mut rng, n.min(100))?;
         let mut hits: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
@@ -706,17 +848,12 @@ impl Pretrainer {
             (0.0, 0.0, 0.0, 0.0, 0.0);
         let (mut copy_hit, mut copy_n) = (0.0, 0.0);
         let (mut depth_hit, mut depth_n) = (0.0, 0.0);
+        // (hits, tokens) over all semantic tokens and over landmark tokens.
+        let mut sem = [(0.0, 0.0); 2];
         let chunk = 64;
         for (ci, part) in all.chunks(chunk).enumerate() {
             let tx = if ci == 0 { &texts[..] } else { &[][..] };
-            let built = build(
-                part,
-                tx,
-                &self.tok,
-                &self.model,
-                self.cfg.lm_weight as f32,
-                self.cfg.depth_weight as f32,
-            )?;
+            let built = build(part, tx, &self.tok, &self.model, Weights::of(&self.cfg))?;
             let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
             let stats = scored.target_stats(&[])?;
             let actions = scored.target_stats(&self.tok.special.action)?;
@@ -744,6 +881,12 @@ impl Pretrainer {
                         depth_hit += *ok as u8 as f64;
                         depth_n += 1.0;
                     }
+                    Task::Semantic(landmark) => {
+                        for s in &mut sem[..1 + *landmark as usize] {
+                            s.0 += *ok as u8 as f64;
+                            s.1 += 1.0;
+                        }
+                    }
                     Task::Lm => {}
                 }
             }
@@ -762,6 +905,8 @@ impl Pretrainer {
             dynamics_nll: dyn_nll / f64::max(dyn_n, 1.0),
             copy_accuracy: copy_hit / f64::max(copy_n, 1.0),
             depth_accuracy: depth_hit / f64::max(depth_n, 1.0),
+            semantic_accuracy: sem[0].0 / f64::max(sem[0].1, 1.0),
+            semantic_landmark_accuracy: sem[1].0 / f64::max(sem[1].1, 1.0),
             samples: n,
             split: if seen {
                 "train houses"
@@ -797,19 +942,26 @@ impl Pretrainer {
             }
             let ts = Instant::now();
             let c = &self.cfg;
-            let all = samples(&self.train, c.seed, step as u64 + 1, c.captions, c.dynamics);
+            let all = samples(
+                &self.train,
+                (c.seed, step as u64 + 1),
+                c.captions,
+                c.dynamics,
+                grid(&self.model),
+            );
             let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
             let texts = self.texts(&self.train, &mut rng, c.texts)?;
             // One pass per task: their sequence lengths differ, and padding them to the longest
             // costs more than the extra passes.
             let (caps, dyns) = all.split_at(c.captions);
-            let (lm, dw) = (c.lm_weight as f32, c.depth_weight as f32);
+            let w = Weights::of(c);
             let parts = [
-                build(caps, &[], &self.tok, &self.model, lm, dw)?,
-                build(dyns, &[], &self.tok, &self.model, lm, dw)?,
-                build(&[], &texts, &self.tok, &self.model, lm, dw)?,
+                build(caps, &[], &self.tok, &self.model, w)?,
+                build(dyns, &[], &self.tok, &self.model, w)?,
+                build(&[], &texts, &self.tok, &self.model, w)?,
             ];
-            let total: usize = parts.iter().map(|b| b.seqs.len()).sum();
+            // Per sample, not per sequence: a caption's semantic sequence is part of its sample.
+            let total = c.captions + c.dynamics + texts.len();
             let t_data = ts.elapsed().as_secs_f64();
             let mut terms = Vec::new();
             for b in parts.iter().filter(|b| !b.seqs.is_empty()) {

@@ -1,7 +1,7 @@
-//! Prompts exactly as the runtime's agent builds them (METHOD.md):
-//! `[bos] instruction ([image] frame-tokens)*` for the history that `history_frames` gives,
-//! then the per-step suffix (`<progress> progress <actions> a1 a2 a3`). The runtime prefills
-//! the same sequence in pieces through its KV cache; positions are the same.
+//! The trainer's passes over prompts. The layout itself is `pthink_runtime::prompt`'s (the
+//! agent's own builder, re-exported here): `[bos] instruction ([image] frame-tokens)*` for the
+//! history that `history_frames` gives, then the per-step suffix. The runtime prefills the
+//! same sequence in pieces through its KV cache; positions are the same.
 
 use crate::data::Trajectory;
 use crate::error::Result;
@@ -11,6 +11,8 @@ use pthink_runtime::cache::KvCache;
 use pthink_runtime::history::history_frames;
 use pthink_runtime::{Mode, ModelConfig, Piece, Vlm};
 use std::collections::BTreeMap;
+
+pub use pthink_runtime::prompt::{frame_pieces, policy_suffix, prefix, prm_suffix};
 
 /// The frames seen at decision point `t` (0-based): the history of the call after t + 1
 /// frames. `None` is a black frame.
@@ -107,14 +109,6 @@ pub fn black_features(vlm: &Vlm) -> Result<Tensor> {
     Ok(vlm.vision_features(&px, Mode::Infer)?.squeeze(0)?.detach())
 }
 
-/// The token ids that open every prompt: bos and the instruction.
-pub fn prefix(bos: u32, instruction: &[u32]) -> Vec<u32> {
-    let mut p = Vec::with_capacity(instruction.len() + 1);
-    p.push(bos);
-    p.extend_from_slice(instruction);
-    p
-}
-
 /// Hidden states `[1, n, hidden]` of prefix + history frames + `suffix` (no cache).
 pub fn forward(
     vlm: &Vlm,
@@ -170,12 +164,8 @@ fn run(
         .map(|f| bank.get(*f))
         .collect::<Result<Vec<_>>>()?;
     let marker = [image];
-    let mut pieces = Vec::with_capacity(2 * frames.len() + 2);
-    pieces.push(Piece::Tokens(prefix));
-    for f in &frames {
-        pieces.push(Piece::Tokens(&marker));
-        pieces.push(Piece::Frame(f));
-    }
+    let mut pieces = vec![Piece::Tokens(prefix)];
+    pieces.extend(frame_pieces(&marker, &frames));
     pieces.push(Piece::Tokens(suffix));
     Ok(vlm.forward(&pieces, cache, mode)?)
 }
@@ -226,8 +216,7 @@ pub fn forward_packed(
     let mut ends = Vec::with_capacity(suffixes.len());
     let mut next = suffixes.iter().enumerate().peekable();
     for (j, f) in frames.iter().enumerate() {
-        pieces.push(Piece::Tokens(&marker));
-        pieces.push(Piece::Frame(f));
+        pieces.extend(frame_pieces(&marker, [f]));
         let at = (p + j * (tpf + 1)) as u32;
         positions.extend(at..at + (tpf + 1) as u32);
         owner.extend(std::iter::repeat_n(None, tpf + 1));

@@ -49,9 +49,9 @@ pub fn sapp(
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let l = traj.instruction.len();
-    let mut suffix = vec![sp.progress];
+    let mut suffix = prompt::prm_suffix(sp).to_vec();
     suffix.extend_from_slice(&traj.instruction);
     let mut total = Vec::new();
     let mut k_hats = Vec::new();
@@ -108,7 +108,7 @@ pub fn numeric(
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
     for &t in steps {
@@ -119,7 +119,7 @@ pub fn numeric(
             &pre,
             sp.image,
             &hist,
-            &[sp.progress],
+            &prompt::prm_suffix(sp),
             Mode::Train,
         )?;
         let n = h.dim(1)?;
@@ -156,7 +156,7 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         return Ok(());
     }
     let bank = FrameBank::encode(prm, traj, needed(ctx, &todo), Mode::Infer)?;
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let mut cache = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
     for t in todo {
         let hist = prompt::history(ctx.model, t);
@@ -178,7 +178,7 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
             }
             ProgressKind::Numeric => {
                 let h = prm.forward(
-                    &[Piece::Tokens(&[sp.progress])],
+                    &[Piece::Tokens(&prompt::prm_suffix(sp))],
                     Some(&mut cache),
                     Mode::Infer,
                 )?;
@@ -274,7 +274,7 @@ pub fn prefix_scores(
         .iter()
         .zip(&drafts)
         .map(|((_, steps), d)| {
-            let mut sfx = vec![sp.progress];
+            let mut sfx = prompt::prm_suffix(sp).to_vec();
             sfx.extend_from_slice(d);
             vec![sfx; steps.len()]
         })
@@ -310,14 +310,7 @@ pub fn prefix_scores(
 
 /// The PG-VLA's suffix: `<progress> progress <actions>` (just `<actions>` without progress).
 pub fn policy_suffix(ctx: &Ctx, progress: &[u32]) -> Vec<u32> {
-    let sp = &ctx.tok.special;
-    let mut s = Vec::with_capacity(progress.len() + 2 + ctx.model.chunk);
-    if ctx.model.use_progress {
-        s.push(sp.progress);
-        s.extend_from_slice(progress);
-    }
-    s.push(sp.actions);
-    s
+    prompt::policy_suffix(&ctx.tok.special, ctx.model.use_progress, progress)
 }
 
 /// PGPP: -log pi(a*_t..a*_{t+K-1} | history, instruction, progress), summed over the samples
@@ -348,7 +341,7 @@ fn pgpp_with(
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let bank = FrameBank::encode(pg, traj, needed(ctx, steps), Mode::Train)?;
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
     let suffix_of = |t: usize| -> (Vec<u32>, Vec<u32>) {
@@ -438,7 +431,7 @@ pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(
         })
         .collect();
     let bank = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
-    let mut suffix = vec![sp.progress];
+    let mut suffix = prompt::prm_suffix(sp).to_vec();
     suffix.extend_from_slice(&traj.instruction);
     let mut targets = traj.instruction.clone();
     targets.push(sp.eos);
@@ -482,7 +475,7 @@ pub fn ppcf_sample(
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let hist = prompt::history(ctx.model, t);
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Infer)?;
     let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Infer)?;
     let mut cp = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
@@ -560,12 +553,12 @@ pub fn ppcf_logprobs(
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let hist = prompt::history(ctx.model, g.t);
-    let pre = prompt::prefix(sp.bos, &traj.instruction);
+    let pre = prompt::prefix(sp, &traj.instruction);
     let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Train)?;
     let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
     let mut out = Vec::with_capacity(g.hypotheses.len());
     for ((hyp, ended), chunk) in g.hypotheses.iter().zip(&g.chunks) {
-        let mut suffix = vec![sp.progress];
+        let mut suffix = prompt::prm_suffix(sp).to_vec();
         suffix.extend_from_slice(hyp);
         let h = prompt::forward(prm, &bank_p, &pre, sp.image, &hist, &suffix, Mode::Train)?;
         let mut targets = hyp.clone();
@@ -649,7 +642,7 @@ fn layout(
     let mut seqs = Vec::new();
     let mut placed = Vec::new();
     for (ti, (traj, steps)) in items.iter().enumerate() {
-        let pre = prompt::prefix(sp.bos, &traj.instruction);
+        let pre = prompt::prefix(sp, &traj.instruction);
         let mut sorted: Vec<(usize, usize)> = steps.iter().copied().zip(0..).collect();
         sorted.sort_unstable();
         sorted.dedup_by_key(|p| p.0);

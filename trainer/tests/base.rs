@@ -5,7 +5,9 @@
 use candle_core::Tensor;
 use pthink_runtime::{preset, Mode, Piece, Tokenizer};
 use pthink_sim::{House, Pose, World};
-use pthink_trainer::base::{caption, Attribute, BaseConfig, Pretrainer};
+use pthink_trainer::base::{
+    caption, semantic_word, semantic_words, Attribute, BaseConfig, Pretrainer,
+};
 use pthink_trainer::batch::{self, Seq};
 use pthink_trainer::module::TrainModule;
 use pthink_trainer::run::Quiet;
@@ -180,6 +182,66 @@ fn batched_pass_equals_one_pass_per_prompt() {
 }
 
 #[test]
+fn every_semantic_word_is_one_token_of_its_own() {
+    use pthink_sim::house::{Category, RoomKind};
+    use pthink_sim::Label;
+    let tok = pthink_trainer::run::sim_tokenizer().unwrap();
+    let world = World::new(House::generate(3).unwrap());
+    let mut labels: Vec<Label> = Category::ALL.iter().map(|c| Label::Object(*c)).collect();
+    labels.extend([Label::Door, Label::Floor, Label::Ceiling]);
+    let mut ids = std::collections::BTreeMap::new();
+    for l in labels {
+        let w = semantic_word(&world, l);
+        let id = tok.encode(w).unwrap();
+        assert_eq!(id.len(), 1, "`{w}` ({l:?}) is {} tokens", id.len());
+        assert!(ids.insert(id[0], l).is_none(), "`{w}` names two labels");
+    }
+    // Walls name their room's kind; distinct kinds, distinct words, none shared with above.
+    let mut kinds = std::collections::BTreeSet::new();
+    for k in RoomKind::ALL {
+        let first = k.name().split(' ').next().unwrap();
+        let id = tok.encode(first).unwrap();
+        assert_eq!(id.len(), 1);
+        assert!(!ids.contains_key(&id[0]), "{k:?}'s wall word is a label's");
+        kinds.insert(id[0]);
+    }
+    assert_eq!(kinds.len(), RoomKind::ALL.len());
+}
+
+#[test]
+fn semantic_tokens_name_the_landmark_in_front() {
+    let world = World::new(House::generate(3).unwrap());
+    let r = pthink_sim::Renderer::new(&world, pthink_trainer::data::camera(64));
+    let mut checked = 0;
+    for o in &world.house.objects {
+        let (cx, cy) = o.centre();
+        for (dx, dy) in [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+            let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
+            let (x, y) = (cx + dx * (half + 0.9), cy + dy * (half + 0.9));
+            if !world.is_navigable(x, y) || world.room_at(x, y) != Some(o.room) {
+                continue;
+            }
+            let d = r.render_dense(&world, &Pose::new(x, y, (-dy).atan2(-dx)));
+            let words = semantic_words(&world, &d.labels, 64, 4);
+            assert_eq!(words.len(), 16);
+            let name = o.category.name().split(' ').next().unwrap();
+            // The two centre columns of the 4x4 grid, below the top row (a lamp's shade is above
+            // the camera, a bed below it).
+            assert!(
+                [5, 6, 9, 10, 13, 14].iter().any(|&i| words[i] == name),
+                "no token names the {} in front: {words:?}",
+                o.label()
+            );
+            // The top row shows the ceiling or a wall, never the floor.
+            assert!(words[..4].iter().all(|w| *w != "floor"), "{words:?}");
+            checked += 1;
+            break;
+        }
+    }
+    assert!(checked >= 3, "only {checked} landmarks could be checked");
+}
+
+#[test]
 fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = BaseConfig::new("tiny", 0).unwrap();
@@ -207,6 +269,7 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
             .unwrap();
     assert!(e.caption.contains_key("room") && e.caption.contains_key("category"));
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
+    assert!((0.0..=1.0).contains(&e.semantic_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
 }
 

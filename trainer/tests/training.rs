@@ -202,7 +202,7 @@ fn training_prompts_equal_the_runtime_agents() {
             pthink_runtime::Mode::Train,
         )
         .unwrap();
-        let pre = pthink_trainer::prompt::prefix(sp.bos, &t.instruction);
+        let pre = pthink_trainer::prompt::prefix(sp, &t.instruction);
         let suffix = stages::policy_suffix(&ctx, &out.progress.ids);
         let h = pthink_trainer::prompt::forward(
             &pg.vlm,
@@ -480,7 +480,7 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
         let bank =
             pthink_trainer::prompt::FrameBank::encode(&frozen, traj, hist.clone(), Mode::Infer)
                 .unwrap();
-        let pre = pthink_trainer::prompt::prefix(sp.bos, &traj.instruction);
+        let pre = pthink_trainer::prompt::prefix(sp, &traj.instruction);
         let mut suffix = vec![sp.progress];
         suffix.extend_from_slice(&traj.instruction);
         let h = pthink_trainer::prompt::forward(
