@@ -50,10 +50,6 @@ fn main() {
             t.pgvla_ms / 1e3,
             t.total_ms / 1e3
         );
-        for a in &out.actions {
-            if let Some(act) = pthink_sim::Action::from_name(&a.name) {
-                env.step(act);
-            }
-        }
+        pthink_bridge::execute(&mut env, &out).expect("the model's actions");
     }
 }

@@ -44,13 +44,7 @@ pub(crate) fn demo_episode(
             ));
         }
         k += 1;
-        for a in &o.actions {
-            let a = pthink_sim::Action::from_index(a.index)
-                .with_context(|| format!("unknown action {}", a.name))?;
-            if env.step(a) {
-                break;
-            }
-        }
+        pthink_bridge::execute(&mut env, &o)?;
     }
     let m = env.metrics();
     let overlay = env.overlay();

@@ -151,10 +151,7 @@ pub fn rollout(
                         .filter_map(|&i| Action::from_index(i))
                         .collect()
                 } else {
-                    out.actions
-                        .iter()
-                        .filter_map(|a| Action::from_index(a.index))
-                        .collect()
+                    pthink_bridge::actions(&out)?
                 }
             }
             _ => labels[..executed]

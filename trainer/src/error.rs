@@ -7,6 +7,8 @@ pub enum TrainError {
     Runtime(#[from] pthink_runtime::RuntimeError),
     #[error(transparent)]
     Sim(#[from] pthink_sim::SimError),
+    #[error(transparent)]
+    Bridge(#[from] pthink_bridge::BridgeError),
     #[error("{path}: {message}")]
     File { path: String, message: String },
     #[error("config: {0}")]

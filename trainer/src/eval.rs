@@ -7,55 +7,13 @@ use crate::error::Result;
 use crate::stages::{self, Ctx};
 use crate::{TrainConfig, Variant};
 use pthink_runtime::Agent;
-use pthink_sim::{BoxError, Dataset, Episode, Observation, Policy, Runner, Split, Summary};
+use pthink_sim::{Dataset, Episode, Runner, Split, Summary};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// The runtime's agent as a sim policy.
-pub struct AgentPolicy {
-    agent: Arc<Agent>,
-    episode: Option<pthink_runtime::Episode>,
-    /// Progress text at each call of the current episode.
-    pub progress: Vec<String>,
-}
-
-impl AgentPolicy {
-    pub fn new(agent: Arc<Agent>) -> AgentPolicy {
-        AgentPolicy {
-            agent,
-            episode: None,
-            progress: Vec::new(),
-        }
-    }
-}
-
-impl Policy for AgentPolicy {
-    fn reset(&mut self, episode: &Episode) -> std::result::Result<(), BoxError> {
-        self.episode = Some(self.agent.start(&episode.instruction_text)?);
-        self.progress.clear();
-        Ok(())
-    }
-
-    fn act(
-        &mut self,
-        obs: &Observation<'_>,
-    ) -> std::result::Result<Vec<pthink_sim::Action>, BoxError> {
-        let ep = self.episode.as_mut().ok_or("act before reset")?;
-        let f = obs.frame();
-        let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
-        self.progress.push(out.progress.text.clone());
-        out.actions
-            .iter()
-            .map(|a| {
-                pthink_sim::Action::from_index(a.index).ok_or_else(|| {
-                    format!("the model produced an unknown action `{}`", a.name).into()
-                })
-            })
-            .collect()
-    }
-}
+pub use pthink_bridge::AgentPolicy;
 
 /// One episode's outcome, with what the granularity analysis buckets by.
 #[derive(Clone, Debug, Serialize, Deserialize)]

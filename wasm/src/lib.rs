@@ -25,8 +25,8 @@ pub enum Error {
     Sim(#[from] SimError),
     #[error("{0}")]
     Invalid(String),
-    #[error("the model chose action index {0}, which the simulator does not have")]
-    UnknownAction(usize),
+    #[error(transparent)]
+    Bridge(#[from] pthink_bridge::BridgeError),
     #[error("{what}: {message}")]
     Json { what: String, message: String },
 }

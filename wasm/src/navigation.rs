@@ -5,7 +5,7 @@ use crate::Error;
 use pthink_runtime::tokenizer::pre_tokenize_spans;
 use pthink_runtime::{Agent, ChosenAction, Timings};
 use pthink_sim::map::{top_down, Image};
-use pthink_sim::{Action, Camera, Dataset, Env, EpisodeMetrics, Frame};
+use pthink_sim::{Camera, Dataset, Env, EpisodeMetrics, Frame};
 use serde::Serialize;
 use std::cell::OnceCell;
 use std::sync::Arc;
@@ -88,14 +88,11 @@ impl Navigator {
         let out = self
             .episode
             .step(&f.data, f.width as usize, f.height as usize)?;
-        let mut executed = Vec::new();
-        for a in &out.actions {
-            let action = Action::from_index(a.index).ok_or(Error::UnknownAction(a.index))?;
-            executed.push(action.to_string());
-            if self.env.step(action) {
-                break;
-            }
-        }
+        let executed = pthink_bridge::execute(&mut self.env, &out)?
+            .actions
+            .iter()
+            .map(|a| a.to_string())
+            .collect();
         self.calls += 1;
         let (prefix_tokens, prefix_end) = prefix_highlight(self.instruction(), &out.progress.text);
         Ok(Call {
