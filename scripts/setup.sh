@@ -2,7 +2,8 @@
 # Installs what the tests need beyond cargo, only what is missing (safe to run again):
 #   - rustup: rustfmt, clippy, the wasm32-unknown-unknown target;
 #   - Debian packages (as root, with apt-get): chromium (the headless browser test), binaryen
-#     (wasm-opt), nodejs + npm, nginx (the replica test; NGINX=/path/to/nginx for another).
+#     (wasm-opt), nodejs + npm, nginx (the replica test; NGINX=/path/to/nginx for another),
+#     python3-venv (schemathesis, from pip, in its own environment under target/).
 #     Elsewhere install them yourself, or point CHROMIUM at a Chromium/Chrome binary;
 #   - playwright-core from npm (wasm/package-lock.json; it drives that Chromium, downloads
 #     no browser);
@@ -19,6 +20,8 @@ command -v wasm-opt >/dev/null 2>&1 || pkgs+=(binaryen)
 [ -n "${NGINX:-}" ] || command -v nginx >/dev/null 2>&1 || [ -x /usr/sbin/nginx ] || pkgs+=(nginx)
 command -v node >/dev/null 2>&1 || pkgs+=(nodejs)
 command -v npm >/dev/null 2>&1 || pkgs+=(npm)
+# The schemathesis run (server/tests/schemathesis/run.sh) makes a virtual environment.
+python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || pkgs+=(python3-venv)
 if [ ${#pkgs[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "==> apt-get install ${pkgs[*]}"

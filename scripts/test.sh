@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The project's test command (README): formatting, lints, the test suites, the replica test
-# behind nginx, the benches in test mode (each runs once, no timing), the wasm build, its bindings under Node and the browser
-# demo in headless Chromium. Installs what it needs first (scripts/setup.sh); safe to run again.
+# behind nginx, schemathesis against a live server, the benches in test mode (each runs once,
+# no timing), the wasm build, its bindings under Node and the browser demo in headless
+# Chromium. Installs what it needs first (scripts/setup.sh); safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -23,6 +24,9 @@ cargo test --workspace --all-features --release
 
 step "two replicas behind nginx (tests/replicas.rs, deploy/nginx.conf)"
 cargo test --release -p pthink --test replicas -- --ignored
+
+step "schemathesis against a live server (server/tests/schemathesis/run.sh, about 2 minutes)"
+bash server/tests/schemathesis/run.sh
 
 step "benches in test mode"
 cargo test --workspace --all-features --release --benches

@@ -90,8 +90,9 @@ pub struct ActIn {
     #[schema(nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub instruction: Option<String>,
-    /// Required (a missing one is answered `missing_image`).
-    #[schema(required = true)]
+    /// Required (a missing one is answered `missing_image`; `null` is refused like any other
+    /// null field).
+    #[schema(required = true, nullable = false)]
     #[serde(default, deserialize_with = "present")]
     pub image: Option<ImageIn>,
     /// Restart the episode (with this instruction, or its old one).
@@ -325,12 +326,18 @@ pub fn openapi(max_tokens: usize) -> Value {
         if let Some(o) = s.as_object_mut() {
             o.remove("anyOf");
         }
+        if let Some(p) = s["properties"].as_object_mut() {
+            p.remove("episode_id");
+        }
         schemas[to] = s;
     }
     schemas["EpisodeActMultipart"]["properties"]["request"] =
         serde_json::json!({"$ref": "#/components/schemas/EpisodeActMultipartRequest"});
+    // A running episode named in the path needs only its frame: the request part is optional
+    // there (on `/act` a missing one leaves neither an instruction nor an id).
+    schemas["EpisodeActMultipart"]["required"] = serde_json::json!(["image"]);
     // Give both sizes or neither; rgb8 needs them.
-    for name in ["Image", "ActMultipartRequest"] {
+    for name in ["Image", "ActMultipartRequest", "EpisodeActMultipartRequest"] {
         schemas[name]["dependentRequired"] =
             serde_json::json!({"width": ["height"], "height": ["width"]});
     }

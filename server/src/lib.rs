@@ -208,7 +208,7 @@ async fn step(
     path = "/v1/episodes/{id}/act",
     params(("id" = String, Path, description = "The episode id, chosen by the client (1 to 128 of A-Z a-z 0-9 . _ ~ -)")),
     request_body(
-        description = "As for `/act`; an `episode_id` in the body, if any, must equal the path's",
+        description = "As for `/act`, without `episode_id`: the path carries it",
         content(
             (ActIn = "application/json"),
             (api::ActMultipart = "multipart/form-data")
@@ -216,7 +216,7 @@ async fn step(
     ),
     responses(
         (status = 200, description = "The actions to execute", body = ActResponse),
-        (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, bad_instruction, bad_episode_id (also when the body's id differs from the path's), bad_multipart", body = ErrorOut),
+        (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, bad_instruction, bad_episode_id (also for an episode_id in the body), bad_multipart", body = ErrorOut),
         (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
         (status = 404, description = "unknown_episode: expired, deleted, never started, or held by a replica that is gone; send `instruction` to start it again", body = ErrorOut),
         (status = 409, description = "episode_busy", body = ErrorOut),
@@ -231,10 +231,13 @@ async fn episode_act(
     req: Request,
 ) -> Result<Json<ActResponse>, ApiError> {
     let (meta, frame) = read_act(&st, req).await?;
-    if let Some(body_id) = meta.episode_id.as_deref().filter(|b| *b != id) {
+    if let Some(body_id) = meta.episode_id.as_deref() {
         return Err(ApiError::bad_request(
             "bad_episode_id",
-            format!("the body's episode_id {body_id:?} differs from the path's {id:?}"),
+            format!(
+                "this route takes the episode id from its path ({id:?}); drop episode_id \
+                 ({body_id:?}) from the body"
+            ),
         ));
     }
     step(&st, Some(id), meta, frame).await

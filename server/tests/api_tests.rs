@@ -470,18 +470,20 @@ async fn the_episode_path_route_acts_like_act_with_the_id_in_the_path() {
         id = v["episode_id"].as_str().map(String::from);
         assert_eq!(v["actions"], via_path[k as usize], "step {k}");
     }
-    // A body id that differs from the path's, and an id no balancer could hash, are refused.
-    let (s, v, _) = post_json(
-        &st,
-        "/v1/episodes/robot-3/act",
-        &json!({"episode_id": "robot-4", "image": rgb_image(32, 1)}),
-    )
-    .await;
-    assert_eq!(
-        (s, code(&v)),
-        (StatusCode::BAD_REQUEST, "bad_episode_id"),
-        "{v}"
-    );
+    // An id in the body (the path carries it), and an id no balancer could hash, are refused.
+    for body_id in ["robot-4", "robot-3"] {
+        let (s, v, _) = post_json(
+            &st,
+            "/v1/episodes/robot-3/act",
+            &json!({"episode_id": body_id, "image": rgb_image(32, 1)}),
+        )
+        .await;
+        assert_eq!(
+            (s, code(&v)),
+            (StatusCode::BAD_REQUEST, "bad_episode_id"),
+            "{v}"
+        );
+    }
     let (s, v, _) = post_json(
         &st,
         "/v1/episodes/a%20b/act",

@@ -18,6 +18,7 @@ import zlib
 
 import schemathesis
 from schemathesis.core.parameters import ParameterLocation
+from schemathesis.transport.serialization import Binary
 
 MAX_TOKENS = int(os.environ.get("PTHINK_MAX_TOKENS", "192"))
 # The word-level tokenizer's pre-tokenizer (HF `Whitespace`).
@@ -75,7 +76,9 @@ def with_frames(body):
         wh = size(meta) if isinstance(meta, dict) else None
         if wh is not None:
             meta["width"], meta["height"] = wh
-        body["image"] = png(*(wh or (4, 4)))
+        # As schemathesis's own binary strings: the case is revalidated after the hook, and
+        # plain bytes are not a JSON Schema string (the case would count as negative).
+        body["image"] = Binary(png(*(wh or (4, 4))))
     return body
 
 
@@ -99,7 +102,14 @@ def map_case(context, case):
         meta.generation.mode.is_negative or meta.is_negative_at(ParameterLocation.BODY)
     )
     if not negative:
+        binary = isinstance(case.body, dict) and not isinstance(case.body.get("image"), dict)
         case.body = with_frames(case.body)
+        if binary:
+            # schemathesis revalidates an edited body, and one holding binary data can never
+            # pass its validator (`contains_binary`), so a positive multipart case would count
+            # as negative. The new frame is as schema-valid as the one it replaces: keep the
+            # case's generation-time verdict.
+            case._record_starting_state()
     return case
 
 

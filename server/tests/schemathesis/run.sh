@@ -8,11 +8,16 @@ bin="${PTHINK_BIN:-target/release/pthink}"
 port="${PTHINK_PORT:-18080}"
 work="$(mktemp -d)"
 trap 'kill "$server" 2>/dev/null || true; rm -rf "$work"' EXIT
-command -v schemathesis >/dev/null || pip install -q "schemathesis>=4.3,<5"
+# Its own virtual environment under target/ (Debian's Python refuses a system-wide pip).
+venv="$(pwd)/target/schemathesis-venv"
+if [ ! -x "$venv/bin/schemathesis" ]; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install -q "schemathesis==4.32.5"
+fi
 "$bin" init --preset tiny --out "$work/model" >/dev/null
 "$bin" serve --model "$work/model" --addr "127.0.0.1:$port" >"$work/serve.log" 2>&1 &
 server=$!
 cd "$work"
-SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" timeout 180 schemathesis run \
+SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" timeout 180 "$venv/bin/schemathesis" run \
   "http://127.0.0.1:$port/openapi.json" --wait-for-schema 30 \
   --checks all --max-examples 50 --max-time 120 --seed 1
