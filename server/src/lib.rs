@@ -440,8 +440,21 @@ async fn metrics(State(st): State<AppState>, _h: HeaderMap) -> impl IntoResponse
     )
 }
 
+/// Hands the allocator's free pages back to the system. glibc keeps what expired episodes'
+/// caches freed in its arenas, and under steady churn the resident set grew 16% in an hour of
+/// the soak bench (docs/BENCHMARKS.md) with nothing leaked: `malloc_trim(0)` on the live
+/// server gave back 16 MiB of its 106. Elsewhere a no-op.
+fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks and trims the allocator's own free lists; it takes the
+    // arena locks itself and is safe to call from any thread at any time.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// Serves until `shutdown` resolves, then drains the requests in flight. Sweeps expired
-/// sessions every few seconds.
+/// sessions every few seconds, and gives freed memory back to the system every 30 s.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     state: AppState,
@@ -450,9 +463,12 @@ pub async fn serve(
     let engine = state.engine.clone();
     let sweeper = tokio::spawn(async move {
         let mut tick = tokio::time::interval(std::time::Duration::from_secs(5));
-        loop {
+        for n in 0u64.. {
             tick.tick().await;
             engine.sweep();
+            if n % 6 == 5 {
+                let _ = tokio::task::spawn_blocking(release_free_memory).await;
+            }
         }
     });
     let r = axum::serve(listener, app(state))
