@@ -208,6 +208,17 @@ pub fn caption_vocabulary() -> String {
     w.join(" ")
 }
 
+/// The caption's distance band of `d` metres (also the dense depth task's).
+fn distance_band(d: f32) -> &'static str {
+    if d < 1.5 {
+        "near"
+    } else if d < 3.0 {
+        "mid"
+    } else {
+        "far"
+    }
+}
+
 fn side_and_band(pose: &Pose, p: (f32, f32)) -> Option<(f32, &'static str, &'static str)> {
     let (fx, fy) = pose.dir();
     let (dx, dy) = (p.0 - pose.x, p.1 - pose.y);
@@ -225,14 +236,7 @@ fn side_and_band(pose: &Pose, p: (f32, f32)) -> Option<(f32, &'static str, &'sta
     } else {
         "ahead"
     };
-    let band = if dist < 1.5 {
-        "near"
-    } else if dist < 3.0 {
-        "mid"
-    } else {
-        "far"
-    };
-    Some((dist, side, band))
+    Some((dist, side, distance_band(dist)))
 }
 
 /// Whether walls leave the line of sight from the camera to `p` open (sampled every 5 cm;
@@ -351,8 +355,8 @@ pub enum Sample {
     Caption {
         frame: Vec<u8>,
         caption: Caption,
-        /// Depth per pixel, metres (row-major).
-        depth: Vec<f32>,
+        /// Each image token's depth band ([`depth_bands`]).
+        depth: Vec<&'static str>,
         /// What each image token's region shows ([`semantic_words`]).
         semantic: Vec<&'static str>,
     },
@@ -372,7 +376,7 @@ fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize) -> Sample {
         frame: d.frame.data,
         caption: caption(w, &pose),
         semantic: semantic_words(w, &d.labels, size, grid),
-        depth: d.depth,
+        depth: depth_bands(&d.depth, size, grid),
     }
 }
 
@@ -401,24 +405,20 @@ pub fn semantic_words(
     size: usize,
     grid: usize,
 ) -> Vec<&'static str> {
-    let cell = size / grid;
-    let mut out = Vec::with_capacity(grid * grid);
     let mut counts: Vec<(Label, u32)> = Vec::new();
-    for ty in 0..grid {
-        for tx in 0..grid {
+    token_regions(size, grid)
+        .map(|region| {
             counts.clear();
-            for y in ty * cell..(ty + 1) * cell {
-                for x in tx * cell..(tx + 1) * cell {
-                    let l = labels[y * size + x];
-                    let w = if matches!(l, Label::Object(_) | Label::Door) {
-                        3
-                    } else {
-                        1
-                    };
-                    match counts.iter_mut().find(|(k, _)| *k == l) {
-                        Some((_, n)) => *n += w,
-                        None => counts.push((l, w)),
-                    }
+            for i in region {
+                let l = labels[i];
+                let w = if matches!(l, Label::Object(_) | Label::Door) {
+                    3
+                } else {
+                    1
+                };
+                match counts.iter_mut().find(|(k, _)| *k == l) {
+                    Some((_, n)) => *n += w,
+                    None => counts.push((l, w)),
                 }
             }
             // The first of the most frequent (pixel order breaks ties: deterministic).
@@ -428,10 +428,9 @@ pub fn semantic_words(
                     best = c;
                 }
             }
-            out.push(semantic_word(world, best.0));
-        }
-    }
-    out
+            semantic_word(world, best.0)
+        })
+        .collect()
 }
 
 fn dynamics_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
@@ -504,29 +503,23 @@ enum Task {
 /// The depth band of each image token's region (row-major tokens, each covering a square of
 /// `size / grid` pixels): the median depth, banded as captions band distances.
 fn depth_bands(depth: &[f32], size: usize, grid: usize) -> Vec<&'static str> {
-    let cell = size / grid;
-    let mut out = Vec::with_capacity(grid * grid);
-    let mut vals = Vec::with_capacity(cell * cell);
-    for ty in 0..grid {
-        for tx in 0..grid {
-            vals.clear();
-            for y in ty * cell..(ty + 1) * cell {
-                for x in tx * cell..(tx + 1) * cell {
-                    vals.push(depth[y * size + x]);
-                }
-            }
+    token_regions(size, grid)
+        .map(|region| {
+            let mut vals: Vec<f32> = region.map(|i| depth[i]).collect();
             vals.sort_by(|a, b| a.total_cmp(b));
-            let d = vals[vals.len() / 2];
-            out.push(if d < 1.5 {
-                "near"
-            } else if d < 3.0 {
-                "mid"
-            } else {
-                "far"
-            });
-        }
-    }
-    out
+            distance_band(vals[vals.len() / 2])
+        })
+        .collect()
+}
+
+/// The pixels (row-major indices into a `size x size` frame) of each image token's region,
+/// tokens row-major, each region a square of `size / grid` pixels read row by row.
+fn token_regions(size: usize, grid: usize) -> impl Iterator<Item = impl Iterator<Item = usize>> {
+    let cell = size / grid;
+    (0..grid * grid).map(move |t| {
+        let (y0, x0) = (t / grid * cell, t % grid * cell);
+        (y0..y0 + cell).flat_map(move |y| (x0..x0 + cell).map(move |x| y * size + x))
+    })
 }
 
 /// The weights of the tasks whose weight is configurable.
@@ -605,8 +598,7 @@ fn build(
                 q.tokens(&[sp.bos, sp.image]);
                 let at = q.frame(fi, per_frame);
                 if weights.depth > 0.0 {
-                    let bands = depth_bands(depth, size, grid(model));
-                    for (j, band) in bands.iter().enumerate() {
+                    for (j, band) in depth.iter().enumerate() {
                         let id = tok.encode(band)?;
                         q.targets(at + j, &id[..1], weights.depth / per_frame as f32, 0);
                         b.kinds.push((Task::Depth, None));
