@@ -229,6 +229,21 @@ fn siglip_weights(
     w
 }
 
+/// candle-transformers' SigLIP tower of `layers` layers on our weights (`siglip_weights`).
+fn siglip_oracle(
+    cfg: &VlmConfig,
+    w: &BTreeMap<String, Tensor>,
+    layers: usize,
+    unit_ln: bool,
+) -> siglip::VisionModel {
+    siglip::VisionModel::new(
+        &siglip_config(cfg, layers),
+        false,
+        builder(&siglip_weights(cfg, w, unit_ln), "vision_tower.").pp("vision_model"),
+    )
+    .unwrap()
+}
+
 fn pixels(cfg: &VlmConfig, frames: usize, seed: u64) -> Tensor {
     let s = cfg.vision.image_size;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -243,13 +258,7 @@ fn our_vision_tower_equals_siglip() {
     // Every layer and the post-layernorm (select layer -1): the whole tower, exactly.
     let cfg = config(true, -1);
     let w = weights(&cfg, 5);
-    let sc = siglip_config(&cfg, cfg.vision.num_hidden_layers);
-    let oracle = siglip::VisionModel::new(
-        &sc,
-        false,
-        builder(&siglip_weights(&cfg, &w, false), "vision_tower.").pp("vision_model"),
-    )
-    .unwrap();
+    let oracle = siglip_oracle(&cfg, &w, cfg.vision.num_hidden_layers, false);
     let px = pixels(&cfg, 2, 6);
     let want = oracle.forward(&px).unwrap();
     for (p, bound) in [
@@ -281,15 +290,7 @@ fn our_select_layer_is_the_penultimate_layers_output() {
     // Weights of the whole tower; our select-layer module reads the ones it uses.
     let cfg = config(true, -2);
     let w = weights(&config(true, -1), 7);
-    let oracle_of = |layers: usize| {
-        siglip::VisionModel::new(
-            &siglip_config(&cfg, layers),
-            false,
-            builder(&siglip_weights(&cfg, &w, true), "vision_tower.").pp("vision_model"),
-        )
-        .unwrap()
-    };
-    let oracle = oracle_of(cfg.vision.num_hidden_layers - 1);
+    let oracle = siglip_oracle(&cfg, &w, cfg.vision.num_hidden_layers - 1, true);
     let px = pixels(&cfg, 2, 8);
     let want = oracle.forward(&px).unwrap();
     let got = ours(&cfg, &w, Precision::F32)
@@ -307,7 +308,7 @@ fn our_select_layer_is_the_penultimate_layers_output() {
         "select-layer features differ from siglip's layer -2 by {e}"
     );
     // And they are not the last layer's: dropping the layer changed them.
-    let last = oracle_of(cfg.vision.num_hidden_layers)
+    let last = siglip_oracle(&cfg, &w, cfg.vision.num_hidden_layers, true)
         .forward(&px)
         .unwrap();
     assert!(max_rel(&ln.forward(&got).unwrap(), &last) > 1e-2);

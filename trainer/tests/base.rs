@@ -20,21 +20,28 @@ fn words(c: &pthink_trainer::base::Caption, a: Attribute) -> Vec<String> {
         .collect()
 }
 
+/// A pose `gap` metres in front of one side of the landmark, in its room, looking at it: the
+/// first of its four sides where that is navigable.
+fn facing(world: &World, o: &pthink_sim::house::Object, gap: f32) -> Option<Pose> {
+    let (cx, cy) = o.centre();
+    let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
+    [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)]
+        .into_iter()
+        .find_map(|(dx, dy)| {
+            let (x, y) = (cx + dx * (half + gap), cy + dy * (half + gap));
+            (world.is_navigable(x, y) && world.room_at(x, y) == Some(o.room))
+                .then(|| Pose::new(x, y, (-dy).atan2(-dx)))
+        })
+}
+
 #[test]
 fn captions_name_the_room_and_the_landmark_in_front() {
     let world = World::new(House::generate(3).unwrap());
     let house = world.house.clone();
     let mut checked = 0;
     for o in &house.objects {
-        let (cx, cy) = o.centre();
         // Stand 1.1 m in front of the landmark, in its room, looking at it.
-        for (dx, dy) in [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
-            let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
-            let (x, y) = (cx + dx * (half + 1.1), cy + dy * (half + 1.1));
-            if !world.is_navigable(x, y) || world.room_at(x, y) != Some(o.room) {
-                continue;
-            }
-            let pose = Pose::new(x, y, (-dy).atan2(-dx));
+        if let Some(pose) = facing(&world, o, 1.1) {
             let c = caption(&world, &pose);
             let room = house.rooms[o.room].kind.name();
             assert_eq!(words(&c, Attribute::Room).join(" "), room, "{}", c.text());
@@ -55,7 +62,6 @@ fn captions_name_the_room_and_the_landmark_in_front() {
                 .unwrap_or_else(|| panic!("{} missing from `{}`", o.label(), c.text()));
             assert_eq!(ws[at + cat.len() + 1], "ahead", "`{}`", c.text());
             checked += 1;
-            break;
         }
     }
     assert!(checked >= 3, "only {checked} landmarks could be checked");
@@ -214,14 +220,8 @@ fn semantic_tokens_name_the_landmark_in_front() {
     let r = pthink_sim::Renderer::new(&world, pthink_trainer::data::camera(64));
     let mut checked = 0;
     for o in &world.house.objects {
-        let (cx, cy) = o.centre();
-        for (dx, dy) in [(1.0f32, 0.0f32), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
-            let half = ((o.x1 - o.x0).abs().max((o.y1 - o.y0).abs())) * 0.5;
-            let (x, y) = (cx + dx * (half + 0.9), cy + dy * (half + 0.9));
-            if !world.is_navigable(x, y) || world.room_at(x, y) != Some(o.room) {
-                continue;
-            }
-            let d = r.render_dense(&world, &Pose::new(x, y, (-dy).atan2(-dx)));
+        if let Some(pose) = facing(&world, o, 0.9) {
+            let d = r.render_dense(&world, &pose);
             let words = semantic_words(&world, &d.labels, 64, 4);
             assert_eq!(words.len(), 16);
             let name = o.category.name().split(' ').next().unwrap();
@@ -235,7 +235,6 @@ fn semantic_tokens_name_the_landmark_in_front() {
             // The top row shows the ceiling or a wall, never the floor.
             assert!(words[..4].iter().all(|w| *w != "floor"), "{words:?}");
             checked += 1;
-            break;
         }
     }
     assert!(checked >= 3, "only {checked} landmarks could be checked");
