@@ -93,25 +93,36 @@ def within_token_limit(body):
     return True
 
 
-# The coverage phase applies case hooks, the fuzzing and stateful phases body hooks.
-@schemathesis.hook
-def map_case(context, case):
-    # Only positive bodies: a negative one keeps the violation it was made with.
+def negative_body(case) -> bool:
     meta = getattr(case, "meta", None)
-    negative = meta is not None and (
+    return meta is not None and (
         meta.generation.mode.is_negative or meta.is_negative_at(ParameterLocation.BODY)
     )
-    if not negative:
-        binary = isinstance(case.body, dict) and not isinstance(case.body.get("image"), dict)
-        case.body = with_frames(case.body)
-        if binary:
-            # schemathesis revalidates an edited body, and one holding binary data can never
-            # pass its validator (`contains_binary`), so a positive multipart case would count
-            # as negative. The new frame is as schema-valid as the one it replaces: keep the
-            # case's generation-time verdict.
-            case._record_starting_state()
-    return case
 
+
+# Every phase applies case hooks (the stateful phase after it has filled in the values its
+# links carry).
+@schemathesis.hook
+def map_case(context, case):
+    if not isinstance(case.body, dict):
+        return case
+    if isinstance(case.body.get("image"), dict):
+        # A JSON frame, negative cases included: every field `with_frames` touches stays as
+        # valid (or as invalid) as it was, so a negative case keeps its violation. Skipping
+        # negative cases missed the stateful phase's, whose violation a link's value had
+        # overwritten (`episode_id`): positive by the time they were sent, with the generated
+        # bytes still declared a JPEG.
+        case.body = with_frames(case.body)
+    elif not negative_body(case):
+        # A multipart frame, positive cases only: a negative one may lack its `image` part or
+        # carry it under another name, and a new frame would repair that.
+        case.body = with_frames(case.body)
+        # schemathesis revalidates an edited body, and one holding binary data can never pass
+        # its validator (`contains_binary`), so a positive multipart case would count as
+        # negative. The new frame is as schema-valid as the one it replaces: keep the case's
+        # generation-time verdict.
+        case._record_starting_state()
+    return case
 
 
 @schemathesis.hook
