@@ -82,70 +82,70 @@ impl VlmConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        let bad = |field: &str, message: String| {
-            Err(RuntimeError::Config {
-                field: field.to_string(),
-                message,
-            })
-        };
         let v = &self.vision;
         let l = &self.llm;
-        if v.hidden_size == 0 || v.hidden_size % v.num_attention_heads.max(1) != 0 {
-            return bad(
+        let layers = v.num_hidden_layers as i32;
+        let heads_divide = |hidden: usize, heads: usize| heads > 0 && hidden % heads == 0;
+        // (holds, field, what is wrong): the first rule that fails is reported.
+        let rules = [
+            (
+                v.hidden_size > 0 && heads_divide(v.hidden_size, v.num_attention_heads),
                 "vision.hidden_size",
                 format!(
                     "{} is not divisible by {} heads",
                     v.hidden_size, v.num_attention_heads
                 ),
-            );
-        }
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
-            return bad(
+            ),
+            (
+                v.patch_size > 0 && v.image_size % v.patch_size == 0,
                 "vision.image_size",
                 format!(
                     "{} is not a multiple of patch_size {}",
                     v.image_size, v.patch_size
                 ),
-            );
-        }
-        let layers = v.num_hidden_layers as i32;
-        if v.select_layer == 0 || v.select_layer < -layers || v.select_layer > layers {
-            return bad(
+            ),
+            (
+                v.select_layer != 0 && (-layers..=layers).contains(&v.select_layer),
                 "vision.select_layer",
                 format!(
                     "{} is outside -{layers}..={layers} (0 is not allowed)",
                     v.select_layer
                 ),
-            );
-        }
-        if l.num_attention_heads == 0 || l.hidden_size % l.num_attention_heads != 0 {
-            return bad(
+            ),
+            (
+                heads_divide(l.hidden_size, l.num_attention_heads),
                 "llm.hidden_size",
                 format!(
                     "{} is not divisible by {} heads",
                     l.hidden_size, l.num_attention_heads
                 ),
-            );
-        }
-        if l.num_key_value_heads == 0 || l.num_attention_heads % l.num_key_value_heads != 0 {
-            return bad(
+            ),
+            (
+                heads_divide(l.num_attention_heads, l.num_key_value_heads),
                 "llm.num_key_value_heads",
                 format!(
                     "{} does not divide {} heads",
                     l.num_key_value_heads, l.num_attention_heads
                 ),
-            );
-        }
-        if (l.hidden_size / l.num_attention_heads) % 2 != 0 {
-            return bad(
+            ),
+            (
+                (l.hidden_size / l.num_attention_heads.max(1)) % 2 == 0,
                 "llm.hidden_size",
-                "head dimension must be even for RoPE".into(),
-            );
+                "head dimension must be even for RoPE".to_string(),
+            ),
+            (
+                l.vocab_size > 0,
+                "llm.vocab_size",
+                "must be positive".to_string(),
+            ),
+        ];
+        match rules.into_iter().find(|(holds, _, _)| !holds) {
+            Some((_, field, message)) => Err(RuntimeError::Config {
+                field: field.to_string(),
+                message,
+            }),
+            None => Ok(()),
         }
-        if l.vocab_size == 0 {
-            return bad("llm.vocab_size", "must be positive".into());
-        }
-        Ok(())
     }
 
     /// Vision layers actually run (those up to `select_layer`).

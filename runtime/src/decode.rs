@@ -89,17 +89,27 @@ pub fn greedy_progress(
     eos: u32,
     max: usize,
 ) -> Result<Vec<u32>> {
-    let mut out = Vec::new();
-    let h = vlm.forward(&[Piece::Tokens(&[marker])], Some(cache), Mode::Infer)?;
-    let mut logits = last_logits(vlm, &h)?;
+    greedy_after(vlm, cache, marker, Vec::new(), eos, max)
+}
+
+/// Greedy decoding from `tok`, the next token to feed: appends to `out` until eos or `max`
+/// tokens in all.
+fn greedy_after(
+    vlm: &Vlm,
+    cache: &mut KvCache,
+    mut tok: u32,
+    mut out: Vec<u32>,
+    eos: u32,
+    max: usize,
+) -> Result<Vec<u32>> {
     loop {
-        let tok = argmax(&logits) as u32;
-        if tok == eos || out.len() >= max {
+        let h = vlm.forward(&[Piece::Tokens(&[tok])], Some(cache), Mode::Infer)?;
+        let next = argmax(&last_logits(vlm, &h)?) as u32;
+        if next == eos || out.len() >= max {
             return Ok(out);
         }
-        out.push(tok);
-        let h = vlm.forward(&[Piece::Tokens(&[tok])], Some(cache), Mode::Infer)?;
-        logits = last_logits(vlm, &h)?;
+        out.push(next);
+        tok = next;
     }
 }
 
@@ -132,16 +142,7 @@ pub fn speculative_progress(
         // Disagreement (or the draft ran out): keep the cache up to what was verified, then
         // continue greedily from the accepted token.
         cache.truncate(base + 1 + i);
-        let mut tok = g;
-        loop {
-            let h = vlm.forward(&[Piece::Tokens(&[tok])], Some(cache), Mode::Infer)?;
-            let next = argmax(&last_logits(vlm, &h)?) as u32;
-            if next == eos || out.len() >= max {
-                return Ok(out);
-            }
-            out.push(next);
-            tok = next;
-        }
+        return greedy_after(vlm, cache, g, out, eos, max);
     }
     Ok(out)
 }

@@ -236,6 +236,23 @@ pub struct ErrorOut {
     pub error: ErrorBody,
 }
 
+/// The error answers both `/act` routes share beyond their own 400, 401 and 404.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documentation only: the answers are built by `ApiError`
+pub enum StepErrors {
+    #[response(status = 409, description = "episode_busy")]
+    Busy(ErrorOut),
+    #[response(status = 413, description = "payload_too_large")]
+    TooLarge(ErrorOut),
+    #[response(
+        status = 503,
+        description = "overloaded (queue full; see Retry-After) or shutting_down"
+    )]
+    Overloaded(ErrorOut),
+    #[response(status = 504, description = "timeout")]
+    Timeout(ErrorOut),
+}
+
 #[derive(Serialize, ToSchema)]
 pub struct Health {
     #[schema(example = "ok")]

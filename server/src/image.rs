@@ -11,7 +11,7 @@ pub struct Rgb {
     pub data: Vec<u8>,
 }
 
-const MAX_SIDE: usize = 4096;
+const MAX_SIDE: usize = pthink_sim::map::MAX_PNG_SIDE as usize;
 
 pub fn decode_base64(data: &str) -> Result<Vec<u8>, ApiError> {
     base64::engine::general_purpose::STANDARD
@@ -89,51 +89,35 @@ pub fn sniff(bytes: &[u8]) -> Option<&'static str> {
     }
 }
 
+/// PNG through the sim's decoder (the one the trainer reads frames with), which checks the
+/// size before it allocates.
 fn decode_png(bytes: &[u8]) -> Result<Rgb, ApiError> {
-    let bad = |m: String| ApiError::bad_request("bad_image", format!("PNG: {m}"));
-    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
-        .read_info()
-        .map_err(|e| bad(e.to_string()))?;
-    let (w, h) = (reader.info().width as usize, reader.info().height as usize);
-    if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
-        return Err(bad(format!("{w}x{h} is not a usable frame size")));
-    }
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader
-        .next_frame(&mut buf)
-        .map_err(|e| bad(e.to_string()))?;
-    if info.bit_depth != png::BitDepth::Eight {
-        return Err(bad(format!("bit depth {:?} (need 8)", info.bit_depth)));
-    }
-    let px = w * h;
-    let data = match info.color_type {
-        png::ColorType::Rgb => buf[..px * 3].to_vec(),
-        png::ColorType::Rgba => buf[..px * 4]
-            .chunks_exact(4)
-            .flat_map(|c| [c[0], c[1], c[2]])
-            .collect(),
-        png::ColorType::Grayscale => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
-        other => {
-            return Err(bad(format!(
-                "colour type {other:?} (need RGB, RGBA or grayscale)"
-            )))
-        }
-    };
+    let frame = pthink_sim::map::decode_png(bytes).map_err(|e| match e {
+        pthink_sim::SimError::Image(m) => ApiError::bad_request("bad_image", m),
+        other => ApiError::bad_request("bad_image", other.to_string()),
+    })?;
     Ok(Rgb {
-        width: w,
-        height: h,
-        data,
+        width: frame.width as usize,
+        height: frame.height as usize,
+        data: frame.data,
     })
 }
 
 fn decode_jpeg(bytes: &[u8]) -> Result<Rgb, ApiError> {
     let bad = |m: String| ApiError::bad_request("bad_image", format!("JPEG: {m}"));
     let mut dec = jpeg_decoder::Decoder::new(std::io::Cursor::new(bytes));
-    let pixels = dec.decode().map_err(|e| bad(e.to_string()))?;
+    // The header first: the size is checked before the pixels are allocated.
+    dec.read_info().map_err(|e| bad(e.to_string()))?;
     let info = dec
         .info()
         .ok_or_else(|| bad("no image information".into()))?;
     let (w, h) = (info.width as usize, info.height as usize);
+    if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
+        return Err(bad(format!(
+            "{w}x{h} is not a usable frame size (1 to {MAX_SIDE} a side)"
+        )));
+    }
+    let pixels = dec.decode().map_err(|e| bad(e.to_string()))?;
     let data = match info.pixel_format {
         jpeg_decoder::PixelFormat::RGB24 => pixels,
         jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&g| [g, g, g]).collect(),

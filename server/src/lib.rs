@@ -173,10 +173,7 @@ async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiEr
         (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, missing_instruction, bad_instruction, bad_episode_id, bad_multipart", body = ErrorOut),
         (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
         (status = 404, description = "unknown_episode", body = ErrorOut),
-        (status = 409, description = "episode_busy", body = ErrorOut),
-        (status = 413, description = "payload_too_large", body = ErrorOut),
-        (status = 503, description = "overloaded (queue full; see Retry-After) or shutting_down", body = ErrorOut),
-        (status = 504, description = "timeout", body = ErrorOut)
+        api::StepErrors
     )
 )]
 async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActResponse>, ApiError> {
@@ -219,10 +216,7 @@ async fn step(
         (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, bad_instruction, bad_episode_id (also for an episode_id in the body), bad_multipart", body = ErrorOut),
         (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
         (status = 404, description = "unknown_episode: expired, deleted, never started, or held by a replica that is gone; send `instruction` to start it again", body = ErrorOut),
-        (status = 409, description = "episode_busy", body = ErrorOut),
-        (status = 413, description = "payload_too_large", body = ErrorOut),
-        (status = 503, description = "overloaded (queue full; see Retry-After) or shutting_down", body = ErrorOut),
-        (status = 504, description = "timeout", body = ErrorOut)
+        api::StepErrors
     )
 )]
 async fn episode_act(

@@ -227,6 +227,31 @@ async fn bad_requests_get_4xx_with_a_code_and_a_message() {
     );
 }
 
+/// A PNG whose header claims 5000 x 5000 pixels (with 8 bytes of pixel data): refused from its header,
+/// before a 75 MB buffer is allocated for it.
+#[tokio::test]
+async fn an_oversized_png_is_refused_from_its_header() {
+    let mut header = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut header, 5000, 5000);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().unwrap();
+        // A token IDAT chunk: the decoder reads the header up to the first one.
+        w.write_chunk(png::chunk::IDAT, &[0; 8]).unwrap();
+    }
+    let st = state(Limits::default(), None);
+    let body =
+        json!({"instruction": INSTRUCTION, "image": {"format": "png", "data": b64(&header)}});
+    let (s, v, _) = post_json(&st, "/act", &body).await;
+    assert_eq!((s, code(&v)), (StatusCode::BAD_REQUEST, "bad_image"), "{v}");
+    let message = v["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("5000x5000 is not a usable frame size"),
+        "{message}"
+    );
+}
+
 #[tokio::test]
 async fn a_bad_request_never_changes_another_episode() {
     let st = state(Limits::default(), None);

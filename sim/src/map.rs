@@ -272,21 +272,28 @@ pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, SimErr
     Ok(out)
 }
 
-/// Decodes an 8-bit RGB or RGBA PNG into a frame (alpha is dropped).
+/// The longest side of an image [`decode_png`] accepts, in pixels.
+pub const MAX_PNG_SIDE: u32 = 4096;
+
+/// Decodes an 8-bit RGB, RGBA or grayscale PNG into an RGB frame (alpha is dropped). The size
+/// is checked against [`MAX_PNG_SIDE`] before any pixel buffer is allocated.
 pub fn decode_png(bytes: &[u8]) -> Result<crate::render::Frame, SimError> {
-    let dec = png::Decoder::new(std::io::Cursor::new(bytes));
-    let mut reader = dec
+    let bad = |m: String| SimError::Image(format!("PNG: {m}"));
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
         .read_info()
-        .map_err(|e| SimError::Image(e.to_string()))?;
+        .map_err(|e| bad(e.to_string()))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if w == 0 || h == 0 || w > MAX_PNG_SIDE || h > MAX_PNG_SIDE {
+        return Err(bad(format!(
+            "{w}x{h} is not a usable frame size (1 to {MAX_PNG_SIDE} a side)"
+        )));
+    }
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader
         .next_frame(&mut buf)
-        .map_err(|e| SimError::Image(e.to_string()))?;
+        .map_err(|e| bad(e.to_string()))?;
     if info.bit_depth != png::BitDepth::Eight {
-        return Err(SimError::Image(format!(
-            "PNG bit depth {:?} is not supported (need 8)",
-            info.bit_depth
-        )));
+        return Err(bad(format!("bit depth {:?} (need 8)", info.bit_depth)));
     }
     let px = (info.width * info.height) as usize;
     let data = match info.color_type {
@@ -297,8 +304,8 @@ pub fn decode_png(bytes: &[u8]) -> Result<crate::render::Frame, SimError> {
             .collect(),
         png::ColorType::Grayscale => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
         other => {
-            return Err(SimError::Image(format!(
-                "PNG colour type {other:?} is not supported (need RGB, RGBA or grayscale)"
+            return Err(bad(format!(
+                "colour type {other:?} (need RGB, RGBA or grayscale)"
             )))
         }
     };

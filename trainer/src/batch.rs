@@ -188,7 +188,7 @@ pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> 
         .reshape((b, n, hidden))?;
     let positions = Tensor::from_vec(pos, (b, n), &dev)?;
     let mask = Tensor::from_vec(mask, (b, n, n), &dev)?;
-    let h = vlm.forward_embeddings_batch(&x, &positions, &mask, mode)?;
+    let h = vlm.decoder().forward_batch(&x, &positions, &mask, mode)?;
     let mut rows = Vec::new();
     let mut toks = Vec::new();
     let mut targets = Vec::new();

@@ -109,65 +109,67 @@ pub fn black_features(vlm: &Vlm) -> Result<Tensor> {
     Ok(vlm.vision_features(&px, Mode::Infer)?.squeeze(0)?.detach())
 }
 
-/// Hidden states `[1, n, hidden]` of prefix + history frames + `suffix` (no cache).
-pub fn forward(
-    vlm: &Vlm,
-    bank: &FrameBank,
-    prefix: &[u32],
-    image: u32,
-    history: &[Option<usize>],
-    suffix: &[u32],
-    mode: Mode,
-) -> Result<Tensor> {
-    run(vlm, bank, prefix, image, history, suffix, None, mode)
+/// What a trajectory's prompts share: its frames' tokens, its prefix (`[bos] instruction`)
+/// and the image marker. Each decision point adds its history and suffix.
+pub struct Prompt<'a> {
+    pub bank: &'a FrameBank,
+    pub prefix: &'a [u32],
+    pub image: u32,
 }
 
-/// Prefills a cache with prefix + history frames (inference), for sampling and greedy
-/// progress; returns the checkpoint to roll back to.
-pub fn prefill(
-    vlm: &Vlm,
-    bank: &FrameBank,
-    prefix: &[u32],
-    image: u32,
-    history: &[Option<usize>],
-    cache: &mut KvCache,
-) -> Result<usize> {
-    cache.truncate(0);
-    run(
-        vlm,
-        bank,
-        prefix,
-        image,
-        history,
-        &[],
-        Some(&mut *cache),
-        Mode::Infer,
-    )?;
-    Ok(cache.len())
-}
+impl<'a> Prompt<'a> {
+    pub fn new(bank: &'a FrameBank, prefix: &'a [u32], image: u32) -> Self {
+        Prompt {
+            bank,
+            prefix,
+            image,
+        }
+    }
 
-/// The one place the prompt's pieces are laid out: prefix, then `[image]` + frame tokens for
-/// each history frame, then `suffix` (an empty suffix adds nothing).
-#[allow(clippy::too_many_arguments)]
-fn run(
-    vlm: &Vlm,
-    bank: &FrameBank,
-    prefix: &[u32],
-    image: u32,
-    history: &[Option<usize>],
-    suffix: &[u32],
-    cache: Option<&mut KvCache>,
-    mode: Mode,
-) -> Result<Tensor> {
-    let frames = history
-        .iter()
-        .map(|f| bank.get(*f))
-        .collect::<Result<Vec<_>>>()?;
-    let marker = [image];
-    let mut pieces = vec![Piece::Tokens(prefix)];
-    pieces.extend(frame_pieces(&marker, &frames));
-    pieces.push(Piece::Tokens(suffix));
-    Ok(vlm.forward(&pieces, cache, mode)?)
+    /// Hidden states `[1, n, hidden]` of prefix + `history` frames + `suffix` (no cache).
+    pub fn forward(
+        &self,
+        vlm: &Vlm,
+        history: &[Option<usize>],
+        suffix: &[u32],
+        mode: Mode,
+    ) -> Result<Tensor> {
+        self.run(vlm, history, suffix, None, mode)
+    }
+
+    /// Prefills `cache` with prefix + `history` frames (inference), for sampling and greedy
+    /// progress; returns the checkpoint to roll back to.
+    pub fn prefill(
+        &self,
+        vlm: &Vlm,
+        history: &[Option<usize>],
+        cache: &mut KvCache,
+    ) -> Result<usize> {
+        cache.truncate(0);
+        self.run(vlm, history, &[], Some(&mut *cache), Mode::Infer)?;
+        Ok(cache.len())
+    }
+
+    /// The one place the prompt's pieces are laid out: prefix, then `[image]` + frame tokens
+    /// for each history frame, then `suffix` (an empty suffix adds nothing).
+    fn run(
+        &self,
+        vlm: &Vlm,
+        history: &[Option<usize>],
+        suffix: &[u32],
+        cache: Option<&mut KvCache>,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let frames = history
+            .iter()
+            .map(|f| self.bank.get(*f))
+            .collect::<Result<Vec<_>>>()?;
+        let marker = [self.image];
+        let mut pieces = vec![Piece::Tokens(self.prefix)];
+        pieces.extend(frame_pieces(&marker, &frames));
+        pieces.push(Piece::Tokens(suffix));
+        Ok(vlm.forward(&pieces, cache, mode)?)
+    }
 }
 
 /// Whether decision point `t`'s history is frames `0..=t` (no frame dropped yet), so that its
@@ -182,17 +184,16 @@ pub fn packable(cfg: &ModelConfig, t: usize) -> bool {
 /// Hidden states of several decision points' prompts in one pass: prefix, then each frame
 /// `[image] tokens` in order, each suffix right after the frame of its decision point. Every
 /// suffix attends only to the prefix, the frames up to its own and itself, at the positions
-/// it has alone, so its hidden states are those of `forward` on its own prompt. `suffixes`:
+/// it has alone, so its hidden states are those of [`Prompt::forward`] on its own prompt. `suffixes`:
 /// (decision point, suffix), points packable and strictly increasing. Returns the hidden
 /// states `[1, n, hidden]` and, per suffix, the index of its last token.
 pub fn forward_packed(
     vlm: &Vlm,
-    bank: &FrameBank,
-    prefix: &[u32],
-    image: u32,
+    prompt: &Prompt,
     suffixes: &[(usize, Vec<u32>)],
     mode: Mode,
 ) -> Result<(Tensor, Vec<usize>)> {
+    let (bank, prefix, image) = (prompt.bank, prompt.prefix, prompt.image);
     let Some(&(last, _)) = suffixes.last() else {
         return Err(crate::TrainError::Invalid(
             "no decision point to pack".into(),

@@ -19,7 +19,9 @@ use crate::stages::{self, Ctx, Metrics};
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
 use pthink_runtime::model_dir::safetensors_name;
-use pthink_runtime::{preset, ModelConfig, ModelDir, Module, Precision, ProgressKind, Tokenizer};
+use pthink_runtime::{
+    preset, Agent, ModelConfig, ModelDir, Module, Precision, ProgressKind, Tokenizer,
+};
 use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
 use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
@@ -430,24 +432,41 @@ impl Trainer {
     /// The expert trajectories of training episodes `todo` (on all cores), with a frozen
     /// tower's features, added to the expert data.
     fn make_experts(&mut self, todo: &[usize]) -> Result<()> {
+        let picks: Vec<(usize, usize, u64)> = todo.iter().map(|&i| (i, 200, 0)).collect();
+        let done = self.rollouts(&picks, None)?;
+        self.experts.extend(done);
+        Ok(())
+    }
+
+    /// Rolls out training episodes on all cores, one for each `(episode, most decisions,
+    /// seed)` of `picks`: under the expert (`mixed` None), or under DAgger's mix of the agent
+    /// and the expert at `beta` (each rollout with its own generator from its seed). The
+    /// trajectories come back in `picks`' order, with the frozen tower's features.
+    fn rollouts(
+        &self,
+        picks: &[(usize, usize, u64)],
+        mixed: Option<(&Arc<Agent>, f64)>,
+    ) -> Result<Vec<(usize, Trajectory)>> {
         use rayon::prelude::*;
         let train = self.train.clone();
         let camera = self.camera();
         let (tok, chunk) = (&self.tok, self.model.chunk);
-        let mut done: Vec<(usize, Trajectory)> = todo
+        let mut done: Vec<(usize, Trajectory)> = picks
             .par_iter()
             .map_init(
                 || Runner::new(&train, camera),
-                |runner, &i| {
-                    let t = data::rollout(
-                        runner,
-                        &train.episodes[i],
-                        tok,
-                        chunk,
-                        chunk,
-                        200,
-                        Driver::Expert,
-                    )?;
+                |runner, &(i, max, seed)| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    let driver = match mixed {
+                        None => Driver::Expert,
+                        Some((agent, beta)) => Driver::Mixed {
+                            agent,
+                            beta,
+                            rng: &mut rng,
+                        },
+                    };
+                    let t =
+                        data::rollout(runner, &train.episodes[i], tok, chunk, chunk, max, driver)?;
                     Ok((i, t))
                 },
             )
@@ -456,8 +475,7 @@ impl Trainer {
             let mut refs: Vec<&mut Trajectory> = done.iter_mut().map(|(_, t)| t).collect();
             self.features(&mut refs)?;
         }
-        self.experts.extend(done);
-        Ok(())
+        Ok(done)
     }
 
     /// Runs the remaining stages.
@@ -896,8 +914,6 @@ impl Trainer {
             self.pg.snapshot()?,
         )?;
         let mut rng = step_rng(c.seed ^ 0xDA66E5, Stage::Pgpp, r);
-        let train = self.train.clone();
-        let camera = self.camera();
         let t0 = Instant::now();
         // Which episodes, their step caps and each rollout's own generator, drawn up front so
         // that the rollouts can run on both cores and still give the same pool.
@@ -907,39 +923,12 @@ impl Trainer {
             let max = (3 * self.base(i)?.len()).max(10);
             picks.push((i, max, rng.random::<u64>()));
         }
-        let (tok, chunk) = (&self.tok, self.model.chunk);
-        let rolled: Vec<(usize, Trajectory)> = {
-            use rayon::prelude::*;
-            picks
-                .par_iter()
-                .map_init(
-                    || Runner::new(&train, camera),
-                    |runner, &(i, max, seed)| {
-                        let mut r = ChaCha8Rng::seed_from_u64(seed);
-                        let t = data::rollout(
-                            runner,
-                            &train.episodes[i],
-                            tok,
-                            chunk,
-                            chunk,
-                            max,
-                            Driver::Mixed {
-                                agent: &agent,
-                                beta,
-                                rng: &mut r,
-                            },
-                        )?;
-                        Ok((i, t))
-                    },
-                )
-                .collect::<Result<Vec<_>>>()?
-        };
-        let mut rolled: Vec<(usize, Trajectory)> =
-            rolled.into_iter().filter(|(_, t)| !t.is_empty()).collect();
-        {
-            let mut refs: Vec<&mut Trajectory> = rolled.iter_mut().map(|(_, t)| t).collect();
-            self.features(&mut refs)?;
-        }
+        // A rollout that ends before its first decision adds nothing to the pool.
+        let rolled: Vec<(usize, Trajectory)> = self
+            .rollouts(&picks, Some((&agent, beta)))?
+            .into_iter()
+            .filter(|(_, t)| !t.is_empty())
+            .collect();
         let added = rolled.len();
         for (i, t) in rolled {
             self.state.pool.push(TrajectoryRecord::of(&t, i));

@@ -59,7 +59,8 @@ pub fn sapp(
     let last = traj.len() - 1;
     for &t in steps {
         let hist = prompt::history(ctx.model, t);
-        let h = prompt::forward(prm, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let h =
+            prompt::Prompt::new(&bank, &pre, sp.image).forward(prm, &hist, &suffix, Mode::Train)?;
         let rows = prompt::last_rows_logsoftmax(prm, &h, l + 1)?;
         let ce = losses::prefix_ce(&rows, &traj.instruction, sp.eos)?; // CE_0..CE_L
         let terms = losses::prefix_terms(&ce.narrow(0, 1, l)?, ctx.cfg.tau)?;
@@ -113,11 +114,8 @@ pub fn numeric(
     let mut m = Metrics::new();
     for &t in steps {
         let hist = prompt::history(ctx.model, t);
-        let h = prompt::forward(
+        let h = prompt::Prompt::new(&bank, &pre, sp.image).forward(
             prm,
-            &bank,
-            &pre,
-            sp.image,
             &hist,
             &prompt::prm_suffix(sp),
             Mode::Train,
@@ -160,7 +158,7 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
     let mut cache = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
     for t in todo {
         let hist = prompt::history(ctx.model, t);
-        prompt::prefill(prm, &bank, &pre, sp.image, &hist, &mut cache)?;
+        prompt::Prompt::new(&bank, &pre, sp.image).prefill(prm, &hist, &mut cache)?;
         let p = match ctx.model.progress {
             ProgressKind::Text => {
                 let decode = match ctx.model.progress_decode {
@@ -390,7 +388,12 @@ fn pgpp_with(
             suffixes.push((t, s));
             targets.push(a);
         }
-        let (h, ends) = prompt::forward_packed(pg, &bank, &pre, sp.image, &suffixes, Mode::Train)?;
+        let (h, ends) = prompt::forward_packed(
+            pg,
+            &prompt::Prompt::new(&bank, &pre, sp.image),
+            &suffixes,
+            Mode::Train,
+        )?;
         // The K rows of every suffix in one logits pass.
         let idx: Vec<u32> = ends
             .iter()
@@ -407,7 +410,8 @@ fn pgpp_with(
     for t in single {
         let (suffix, targets) = suffix_of(t);
         let hist = prompt::history(ctx.model, t);
-        let h = prompt::forward(pg, &bank, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let h =
+            prompt::Prompt::new(&bank, &pre, sp.image).forward(pg, &hist, &suffix, Mode::Train)?;
         let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
         score(t, rows, &targets)?;
     }
@@ -435,7 +439,8 @@ pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(
     suffix.extend_from_slice(&traj.instruction);
     let mut targets = traj.instruction.clone();
     targets.push(sp.eos);
-    let h = prompt::forward(pg, &bank, &[sp.bos], sp.image, &hist, &suffix, Mode::Train)?;
+    let h =
+        prompt::Prompt::new(&bank, &[sp.bos], sp.image).forward(pg, &hist, &suffix, Mode::Train)?;
     let rows = prompt::last_rows_logsoftmax(pg, &h, targets.len())?;
     let nll = (losses::sequence_logprob(&rows, &targets)?.neg()? / targets.len() as f64)?;
     let mut m = Metrics::new();
@@ -480,8 +485,8 @@ pub fn ppcf_sample(
     let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Infer)?;
     let mut cp = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
     let mut cg = KvCache::new(&pg.config().llm, ctx.model.max_sequence(pg.config()))?;
-    let ckp = prompt::prefill(prm, &bank_p, &pre, sp.image, &hist, &mut cp)?;
-    let ckg = prompt::prefill(pg, &bank_g, &pre, sp.image, &hist, &mut cg)?;
+    let ckp = prompt::Prompt::new(&bank_p, &pre, sp.image).prefill(prm, &hist, &mut cp)?;
+    let ckg = prompt::Prompt::new(&bank_g, &pre, sp.image).prefill(pg, &hist, &mut cg)?;
     let expert: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
     let mut g = Group {
         t,
@@ -560,7 +565,12 @@ pub fn ppcf_logprobs(
     for ((hyp, ended), chunk) in g.hypotheses.iter().zip(&g.chunks) {
         let mut suffix = prompt::prm_suffix(sp).to_vec();
         suffix.extend_from_slice(hyp);
-        let h = prompt::forward(prm, &bank_p, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let h = prompt::Prompt::new(&bank_p, &pre, sp.image).forward(
+            prm,
+            &hist,
+            &suffix,
+            Mode::Train,
+        )?;
         let mut targets = hyp.clone();
         if *ended {
             targets.push(sp.eos);
@@ -577,7 +587,12 @@ pub fn ppcf_logprobs(
         };
         let mut suffix = policy_suffix(ctx, hyp);
         suffix.extend_from_slice(&chunk[..k - 1]);
-        let h = prompt::forward(pg, &bank_g, &pre, sp.image, &hist, &suffix, Mode::Train)?;
+        let h = prompt::Prompt::new(&bank_g, &pre, sp.image).forward(
+            pg,
+            &hist,
+            &suffix,
+            Mode::Train,
+        )?;
         let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
         let lp_pi = losses::sequence_logprob(&rows, chunk)?;
         out.push((lp_f + lp_pi)?);

@@ -204,16 +204,14 @@ fn training_prompts_equal_the_runtime_agents() {
         .unwrap();
         let pre = pthink_trainer::prompt::prefix(sp, &t.instruction);
         let suffix = stages::policy_suffix(&ctx, &out.progress.ids);
-        let h = pthink_trainer::prompt::forward(
-            &pg.vlm,
-            &bank,
-            &pre,
-            sp.image,
-            &pthink_trainer::prompt::history(&s.model, i),
-            &suffix,
-            pthink_runtime::Mode::Train,
-        )
-        .unwrap();
+        let h = pthink_trainer::prompt::Prompt::new(&bank, &pre, sp.image)
+            .forward(
+                &pg.vlm,
+                &pthink_trainer::prompt::history(&s.model, i),
+                &suffix,
+                pthink_runtime::Mode::Train,
+            )
+            .unwrap();
         let logits: Vec<f32> = pg
             .vlm
             .logits(&h.narrow(1, h.dim(1).unwrap() - 1, 1).unwrap())
@@ -483,16 +481,9 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
         let pre = pthink_trainer::prompt::prefix(sp, &traj.instruction);
         let mut suffix = vec![sp.progress];
         suffix.extend_from_slice(&traj.instruction);
-        let h = pthink_trainer::prompt::forward(
-            &frozen,
-            &bank,
-            &pre,
-            sp.image,
-            &hist,
-            &suffix,
-            Mode::Infer,
-        )
-        .unwrap();
+        let h = pthink_trainer::prompt::Prompt::new(&bank, &pre, sp.image)
+            .forward(&frozen, &hist, &suffix, Mode::Infer)
+            .unwrap();
         let n = h.dim(1).unwrap();
         let l = traj.instruction.len();
         let rows = frozen

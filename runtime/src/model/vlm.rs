@@ -116,18 +116,6 @@ impl Vlm {
         self.llm.forward_packed(&x, positions, mask, mode)
     }
 
-    /// Decoder pass over a padded batch of input embeddings `[b, t, hidden]` with
-    /// per-sequence positions and masks (see [`Decoder::forward_batch`]).
-    pub fn forward_embeddings_batch(
-        &self,
-        x: &Tensor,
-        positions: &Tensor,
-        mask: &Tensor,
-        mode: Mode,
-    ) -> Result<Tensor> {
-        self.llm.forward_batch(x, positions, mask, mode)
-    }
-
     /// The completed fraction in [0, 1] that the scalar head reads from hidden states
     /// `[..., hidden]` (`[..., 1]`); an error when this module has no head.
     pub fn progress_fraction(&self, hidden: &Tensor) -> Result<Tensor> {
