@@ -2,7 +2,8 @@
 # The project's test command (README): formatting, lints, the test suites, the replica test
 # behind nginx, schemathesis against a live server, the benches in test mode (each runs once,
 # no timing), the wasm build, its bindings under Node and the browser demo in headless
-# Chromium. Installs what it needs first (scripts/setup.sh); safe to run again.
+# Chromium. Installs what it needs first (scripts/setup.sh); safe to run again. Default features
+# only: `cuda` and `metal` need a GPU toolkit that CI does not have.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -15,12 +16,12 @@ step "cargo fmt --check"
 cargo fmt --all -- --check
 
 step "cargo clippy (all targets, -D warnings)"
-cargo clippy --workspace --all-targets --all-features -- -D warnings
+cargo clippy --workspace --all-targets -- -D warnings
 # wasm/tests/node.rs only exists on wasm32.
 cargo clippy -p pthink-wasm --target wasm32-unknown-unknown --all-targets --release -- -D warnings
 
 step "cargo test --release"
-cargo test --workspace --all-features --release
+cargo test --workspace --release
 
 step "two replicas behind nginx (tests/replicas.rs, deploy/nginx.conf)"
 cargo test --release -p pthink --test replicas -- --ignored
@@ -29,7 +30,7 @@ step "schemathesis against a live server (server/tests/schemathesis/run.sh, abou
 bash server/tests/schemathesis/run.sh
 
 step "benches in test mode"
-cargo test --workspace --all-features --release --benches
+cargo test --workspace --release --benches
 
 step "wasm build of the browser demo (wasm/build.sh: simd128, wasm-bindgen, wasm-opt)"
 bash wasm/build.sh

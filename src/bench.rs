@@ -53,6 +53,8 @@ pub struct Report {
     /// Expert actions in a whole episode, mean over the episodes.
     pub actions_per_episode: f64,
     pub cpu: String,
+    /// Where the models ran (`cpu`, `cuda:N`, `metal:N`); the floor is this device's.
+    pub device: String,
     pub ours_params_per_module: usize,
     pub baseline_params: usize,
     /// Per whole episode (projected when `max_actions` is set).
@@ -147,7 +149,13 @@ fn texts() -> Result<Vec<String>> {
 }
 
 /// A preset with seeded random weights.
-fn agent(tok: &Tokenizer, cfg: &ModelConfig, precision: Precision, seed: u64) -> Result<Agent> {
+fn agent(
+    tok: &Tokenizer,
+    cfg: &ModelConfig,
+    precision: Precision,
+    seed: u64,
+    device: &Device,
+) -> Result<Agent> {
     let prm = random_store(&cfg.prm, seed, precision)?;
     let pg = random_store(&cfg.pgvla, seed + 1, precision)?;
     Ok(Agent::from_stores(
@@ -156,13 +164,21 @@ fn agent(tok: &Tokenizer, cfg: &ModelConfig, precision: Precision, seed: u64) ->
         &prm,
         &pg,
         precision,
+        device,
     )?)
 }
 
 /// Replays every episode through our agent, calling it every `executed` actions.
+/// First an untimed warm-up call (its own episode), which pays candle's one-off costs (the
+/// repacking of int8 weights on their first multiply, first allocations).
 fn run_ours(agent: &Arc<Agent>, reps: &[Replay], name: &str) -> Result<Row> {
     let size = agent.image_size();
     let e = agent.options.executed;
+    if let Some(r) = reps.first() {
+        agent
+            .start(&r.instruction)?
+            .step(&r.frames[0], size, size)?;
+    }
     let (mut secs, mut calls) = (0.0, 0usize);
     for r in reps {
         let mut ep = agent.start(&r.instruction)?;
@@ -192,8 +208,12 @@ fn row(name: &str, secs: f64, calls: usize, reps: &[Replay], executed: usize) ->
     }
 }
 
+/// As [`run_ours`], after an untimed warm-up call.
 fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
     let size = b.config.vision.image_size;
+    if let Some(r) = reps.first() {
+        b.step(&mut b.start(&r.instruction)?, &r.frames[0], size, size)?;
+    }
     let (mut secs, mut calls) = (0.0, 0usize);
     for r in reps {
         let mut ep = b.start(&r.instruction)?;
@@ -207,38 +227,57 @@ fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
     Ok(row("navila-style baseline", secs, calls, reps, 1))
 }
 
-/// Bandwidth of a large copy and the matmul peaks.
-fn measure_machine() -> Result<(f64, f64, f64)> {
+/// Bandwidth of a large copy and the matmul peaks, on `dev` (a GPU's own memory for its
+/// copy; each timing waits for the device to finish).
+fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
     let n = 256 << 20;
-    let src = vec![1u8; n];
-    let mut dst = vec![0u8; n];
     let mut best = f64::INFINITY;
-    for _ in 0..4 {
-        let t = Instant::now();
-        dst.copy_from_slice(&src);
-        std::hint::black_box(&dst);
-        best = best.min(t.elapsed().as_secs_f64());
+    if dev.is_cpu() {
+        let src = vec![1u8; n];
+        let mut dst = vec![0u8; n];
+        for _ in 0..4 {
+            let t = Instant::now();
+            dst.copy_from_slice(&src);
+            std::hint::black_box(&dst);
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+    } else {
+        let src = Tensor::zeros(n / 4, candle_core::DType::F32, dev)?;
+        for _ in 0..4 {
+            dev.synchronize()?;
+            let t = Instant::now();
+            std::hint::black_box(src.copy()?);
+            dev.synchronize()?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
     }
     let bw = 2.0 * n as f64 / best / 1e9;
-    let dev = Device::Cpu;
     let m = 1024;
-    let a = Tensor::randn(0f32, 1.0, (m, m), &dev)?;
-    let b = Tensor::randn(0f32, 1.0, (m, m), &dev)?;
+    let a = Tensor::randn(0f32, 1.0, (m, m), dev)?;
+    let b = Tensor::randn(0f32, 1.0, (m, m), dev)?;
     let mut best = f64::INFINITY;
     for _ in 0..4 {
+        dev.synchronize()?;
         let t = Instant::now();
         std::hint::black_box(a.matmul(&b)?);
+        dev.synchronize()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
     let f32_gflops = 2.0 * (m as f64).powi(3) / best / 1e9;
     let (rows, k, out) = (256, 2048, 2048);
-    let w = Tensor::randn(0f32, 1.0, (out, k), &dev)?;
-    let q = QMatMul::from_qtensor(QTensor::quantize(&w, GgmlDType::Q8_0)?)?;
-    let x = Tensor::randn(0f32, 1.0, (rows, k), &dev)?;
+    // Quantised on the CPU (as the weights are), then copied to the device.
+    let w = Tensor::randn(0f32, 1.0, (out, k), &Device::Cpu)?;
+    let q = QMatMul::from_qtensor(weights::io::q8_on(
+        &QTensor::quantize(&w, GgmlDType::Q8_0)?,
+        dev,
+    )?)?;
+    let x = Tensor::randn(0f32, 1.0, (rows, k), dev)?;
     let mut best = f64::INFINITY;
     for _ in 0..4 {
+        dev.synchronize()?;
         let t = Instant::now();
         std::hint::black_box(q.forward(&x)?);
+        dev.synchronize()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
     let q_gflops = 2.0 * (rows * k * out) as f64 / best / 1e9;
@@ -294,6 +333,7 @@ pub fn run(
     precision: Precision,
     episodes: usize,
     max_actions: Option<usize>,
+    device: &Device,
     mut progress: impl FnMut(&str),
 ) -> Result<Report> {
     if max_actions == Some(0) {
@@ -309,7 +349,7 @@ pub fn run(
     // keeps a repacked copy of every int8 weight it has multiplied with (k a multiple of
     // 256), so after their first calls nvila-2b's models hold their int8 weights twice, and
     // the 8B baseline alone then needs about 17 GB.
-    let base = agent(&tok, &cfg, precision, 1)?;
+    let base = agent(&tok, &cfg, precision, 1, device)?;
     let size = base.image_size();
     progress("rendering the expert trajectories");
     let reps = replays(episodes, size as u32, max_actions).context("replays")?;
@@ -369,7 +409,7 @@ pub fn run(
     let baseline = Baseline::new(
         Vlm::load(
             &bcfg,
-            &Loader::new(&random_store(&bcfg, 9, precision)?),
+            &Loader::on(&random_store(&bcfg, 9, precision)?, device),
             8 * (bcfg.tokens_per_frame() + 1) + 512,
         )?,
         tok.clone(),
@@ -382,7 +422,7 @@ pub fn run(
     // Before the floor's large buffers.
     let peak_rss_mb = memory_mb("VmHWM");
     progress("measuring the machine's floor");
-    let (bw, f32_peak, q_peak) = measure_machine()?;
+    let (bw, f32_peak, q_peak) = measure_machine(device)?;
     let peak = if precision == Precision::Int8 {
         q_peak
     } else {
@@ -420,6 +460,7 @@ pub fn run(
         actions_per_episode: reps.iter().map(|r| r.actions).sum::<usize>() as f64
             / reps.len().max(1) as f64,
         cpu: cpu_name(),
+        device: pthink_runtime::device::name(device),
         ours_params_per_module: weights::parameter_count(&cfg.prm),
         baseline_params: weights::parameter_count(&bcfg),
         ours_s_per_episode: ours.projected_s_per_episode,

@@ -10,6 +10,18 @@ use std::path::PathBuf;
 
 mod cli;
 
+/// `--device`: where the models run (`cpu`, `cuda[:N]`, `metal[:N]`; CUDA and Metal need a
+/// build with `--features cuda` or `--features metal`).
+#[derive(Args, Clone)]
+struct DeviceArg {
+    #[arg(long = "device", default_value = "cpu", value_parser = parse_device)]
+    device: pthink_runtime::device::Device,
+}
+
+fn parse_device(s: &str) -> Result<pthink_runtime::device::Device, String> {
+    pthink_runtime::device::parse(s).map_err(|e| e.to_string())
+}
+
 #[derive(Parser)]
 #[command(
     name = "pthink",
@@ -114,6 +126,8 @@ enum BenchCommand {
         max_actions: Option<usize>,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        device: DeviceArg,
     },
 }
 
@@ -124,6 +138,8 @@ struct ServeArgs {
     model: Option<PathBuf>,
     #[arg(long, default_value = "int8")]
     precision: Precision,
+    #[command(flatten)]
+    device: DeviceArg,
     #[arg(long, default_value = "127.0.0.1:8080")]
     addr: String,
     /// Bearer token required on every route but /healthz (also PTHINK_API_KEY).
@@ -273,6 +289,8 @@ struct EvalArgs {
     /// Weights to load for model:DIR.
     #[arg(long, default_value = "int8")]
     precision: Precision,
+    #[command(flatten)]
+    device: DeviceArg,
     /// Actions executed per model call (E, 1..=3).
     #[arg(long, default_value_t = 3)]
     executed: usize,
@@ -300,6 +318,8 @@ struct DemoArgs {
     model: Option<PathBuf>,
     #[arg(long, default_value = "int8")]
     precision: Precision,
+    #[command(flatten)]
+    device: DeviceArg,
     #[arg(long)]
     json: bool,
     /// Where to write the report (default: out/demo).
@@ -382,7 +402,15 @@ fn main() -> Result<()> {
                     episodes,
                     max_actions,
                     json,
+                    device,
                 },
-        } => cli::bench::bench_episodes(&preset, precision, episodes, max_actions, json),
+        } => cli::bench::bench_episodes(
+            &preset,
+            precision,
+            episodes,
+            max_actions,
+            json,
+            &device.device,
+        ),
     }
 }

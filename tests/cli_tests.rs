@@ -175,6 +175,13 @@ fn bad_arguments_give_clear_errors() {
         err.contains("/nonexistent/dir/train/train.json.gz"),
         "{err}"
     );
+    // A device this build cannot use is refused before anything is loaded.
+    let err = pthink_err(&["demo", "--device", "tpu:0"]);
+    assert!(err.contains("unknown device kind `tpu`"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let err = pthink_err(&["bench", "episodes", "--device", "cuda"]);
+        assert!(err.contains("--features cuda"), "{err}");
+    }
 }
 
 #[test]
@@ -196,6 +203,7 @@ fn bench_episodes_smoke() {
         );
     }
     assert_eq!(v["episodes"], 2);
+    assert_eq!(v["device"], "cpu");
     assert_eq!(v["ablations"].as_array().unwrap().len(), 4);
     // Whole episodes: the projection is the measurement.
     let o = &v["ours"];

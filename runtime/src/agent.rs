@@ -94,20 +94,27 @@ pub struct Agent {
 }
 
 impl Agent {
-    /// Loads a model directory ([`ModelDir`]: config, tokenizer, both modules at `precision`).
+    /// Loads a model directory ([`ModelDir`]: config, tokenizer, both modules at `precision`)
+    /// to run on the CPU.
     pub fn load(dir: &Path, precision: Precision) -> Result<Agent> {
+        Agent::load_on(dir, precision, &Device::Cpu)
+    }
+
+    /// [`Agent::load`] onto `device` ([`crate::device::parse`]).
+    pub fn load_on(dir: &Path, precision: Precision, device: &Device) -> Result<Agent> {
         let d = ModelDir::at(dir);
         let cfg = d.read(ModelDir::CONFIG)?;
         let tok = d.read(ModelDir::TOKENIZER)?;
         let prm = d.read_weights(Module::Prm, precision)?;
         let pg = d.read_weights(Module::PgVla, precision)?;
         let name = |p: PathBuf| p.display().to_string();
-        Agent::from_bytes(
+        Agent::parse(
             (&name(d.config_path()), &cfg),
             (&name(d.tokenizer_path()), &tok),
             (&name(d.weights_path(Module::Prm, precision)), &prm),
             (&name(d.weights_path(Module::PgVla, precision)), &pg),
             precision,
+            device,
         )
     }
 
@@ -120,6 +127,17 @@ impl Agent {
         pgvla: (&str, &[u8]),
         precision: Precision,
     ) -> Result<Agent> {
+        Agent::parse(config, tokenizer, prm, pgvla, precision, &Device::Cpu)
+    }
+
+    fn parse(
+        config: (&str, &[u8]),
+        tokenizer: (&str, &[u8]),
+        prm: (&str, &[u8]),
+        pgvla: (&str, &[u8]),
+        precision: Precision,
+        device: &Device,
+    ) -> Result<Agent> {
         let cfg: ModelConfig =
             serde_json::from_slice(config.1).map_err(|e| RuntimeError::File {
                 path: config.0.to_string(),
@@ -130,22 +148,28 @@ impl Agent {
         let upcast = precision == Precision::Int8;
         let prm_store = io::deserialize(prm.0, prm.1, upcast)?;
         let pg_store = io::deserialize(pgvla.0, pgvla.1, upcast)?;
-        Agent::from_stores(cfg, tok, &prm_store, &pg_store, precision)
+        Agent::from_stores(cfg, tok, &prm_store, &pg_store, precision, device)
     }
 
-    /// Builds an agent from weight stores already in memory (a benchmark's random weights).
+    /// Builds an agent on `device` from weight stores already in memory (a benchmark's
+    /// random weights).
     pub fn from_stores(
         cfg: ModelConfig,
         tok: Tokenizer,
         prm: &Store,
         pgvla: &Store,
         precision: Precision,
+        device: &Device,
     ) -> Result<Agent> {
         cfg.validate()?;
-        let prm = Vlm::load(&cfg.prm, &Loader::new(prm), cfg.max_sequence(&cfg.prm))?;
+        let prm = Vlm::load(
+            &cfg.prm,
+            &Loader::on(prm, device),
+            cfg.max_sequence(&cfg.prm),
+        )?;
         let pgvla = Vlm::load(
             &cfg.pgvla,
-            &Loader::new(pgvla),
+            &Loader::on(pgvla, device),
             cfg.max_sequence(&cfg.pgvla),
         )?;
         Agent::new(cfg, tok, prm, pgvla, precision)
@@ -248,7 +272,7 @@ struct ModuleState {
 impl ModuleState {
     fn new(vlm: &Vlm, prefix: &[u32], capacity: usize) -> Result<ModuleState> {
         Ok(ModuleState {
-            cache: KvCache::new(&vlm.config().llm, capacity)?,
+            cache: KvCache::on(&vlm.config().llm, capacity, vlm.device())?,
             frames: FrameCache::default(),
             prefix: prefix.to_vec(),
             prefix_len: 0,

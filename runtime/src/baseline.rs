@@ -155,11 +155,12 @@ impl Baseline {
             pieces.push(Piece::Tokens(&image));
             pieces.push(Piece::Frame(f));
         }
-        let mut cache = crate::cache::KvCache::new(
+        let mut cache = crate::cache::KvCache::on(
             &self.config.llm,
             64 + ep.prefix.len()
                 + frames.len() * (self.config.tokens_per_frame() + 1)
                 + self.answer_tokens,
+            self.vlm.device(),
         )?;
         let h = self.vlm.forward(&pieces, Some(&mut cache), Mode::Infer)?;
         let prefill_tokens = cache.len();

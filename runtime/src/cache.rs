@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Result, Tensor};
 
 #[derive(Debug)]
 pub struct KvCache {
+    device: Device,
     k: Vec<Tensor>,
     v: Vec<Tensor>,
     len: usize,
@@ -16,11 +17,17 @@ pub struct KvCache {
 }
 
 impl KvCache {
+    /// A cache on the CPU.
     pub fn new(cfg: &DecoderConfig, capacity: usize) -> Result<KvCache> {
+        KvCache::on(cfg, capacity, &Device::Cpu)
+    }
+
+    /// A cache on `device` (the model's, [`crate::Vlm::device`]).
+    pub fn on(cfg: &DecoderConfig, capacity: usize, device: &Device) -> Result<KvCache> {
         let kv_heads = cfg.num_key_value_heads;
         let head_dim = cfg.hidden_size / cfg.num_attention_heads;
         let cap = capacity.max(1);
-        let alloc = || Tensor::zeros((1, kv_heads, cap, head_dim), DType::F32, &Device::Cpu);
+        let alloc = || Tensor::zeros((1, kv_heads, cap, head_dim), DType::F32, device);
         let mut k = Vec::with_capacity(cfg.num_hidden_layers);
         let mut v = Vec::with_capacity(cfg.num_hidden_layers);
         for _ in 0..cfg.num_hidden_layers {
@@ -28,6 +35,7 @@ impl KvCache {
             v.push(alloc()?);
         }
         Ok(KvCache {
+            device: device.clone(),
             k,
             v,
             len: 0,
@@ -102,7 +110,7 @@ impl KvCache {
                 let nb = Tensor::zeros(
                     (1, self.kv_heads, cap, self.head_dim),
                     DType::F32,
-                    &Device::Cpu,
+                    &self.device,
                 )?;
                 if self.len > 0 {
                     nb.slice_set(&b.narrow(2, 0, self.len)?.contiguous()?, 2, 0)?;

@@ -25,6 +25,8 @@ pub enum RuntimeError {
     Frame(String),
     #[error("instruction: {0}")]
     Instruction(String),
+    #[error("device `{name}`: {message}")]
+    Device { name: String, message: String },
     #[error("{0}")]
     Invalid(String),
 }

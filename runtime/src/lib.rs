@@ -9,6 +9,7 @@ pub mod baseline;
 pub mod cache;
 pub mod config;
 pub mod decode;
+pub mod device;
 mod error;
 pub mod history;
 pub mod model;

@@ -10,10 +10,11 @@ pub(crate) fn bench_episodes(
     episodes: usize,
     max_actions: Option<usize>,
     json: bool,
+    device: &pthink_runtime::device::Device,
 ) -> Result<()> {
     let bar = spinner("bench");
     let t0 = std::time::Instant::now();
-    let r = pthink::bench::run(preset, precision, episodes, max_actions, |m| {
+    let r = pthink::bench::run(preset, precision, episodes, max_actions, device, |m| {
         if bar.is_hidden() {
             // Not a terminal (a log file): one line a phase, with the time and memory so far.
             let rss = pthink::bench::memory_mb("VmRSS")
@@ -30,8 +31,8 @@ pub(crate) fn bench_episodes(
         return Ok(());
     }
     println!(
-        "bench episodes: preset {} ({}), {} val_unseen episodes (expert trajectories replayed), CPU: {}",
-        r.preset, r.precision, r.episodes, r.cpu
+        "bench episodes: preset {} ({}), {} val_unseen episodes (expert trajectories replayed), device {}, CPU: {}",
+        r.preset, r.precision, r.episodes, r.device, r.cpu
     );
     if let Some(n) = r.max_actions {
         println!(

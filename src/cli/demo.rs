@@ -66,7 +66,7 @@ pub(crate) fn demo_episode(
 pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
     let split = Split::ValUnseen;
     let agent = Arc::new(
-        Agent::load(dir, args.precision)
+        Agent::load_on(dir, args.precision, &args.device.device)
             .with_context(|| format!("loading the model in {}", dir.display()))?,
     );
     let ds = Dataset::standard(split, args.episodes)?;

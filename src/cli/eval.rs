@@ -74,7 +74,7 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
             )
         }
         Ok(AgentSpec::Model(dir)) => {
-            let mut agent = Agent::load(&dir, args.precision)
+            let mut agent = Agent::load_on(&dir, args.precision, &args.device.device)
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
             agent.options.executed = args.executed;
             let size = agent.image_size() as u32;

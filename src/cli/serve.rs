@@ -19,7 +19,7 @@ pub(crate) fn serve(args: ServeArgs) -> Result<()> {
             dir.display()
         );
     }
-    let mut agent = Agent::load(&dir, args.precision)
+    let mut agent = Agent::load_on(&dir, args.precision, &args.device.device)
         .with_context(|| format!("loading the model in {}", dir.display()))?;
     agent.options.executed = args.executed;
     let limits = pthink_server::Limits {

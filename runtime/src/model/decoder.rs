@@ -61,7 +61,7 @@ impl Decoder {
             Linear::load(lw, "lm_head", cfg.vocab_size, h, false)?
         };
         let positions = max_positions.min(cfg.max_position_embeddings).max(16);
-        let (cos, sin) = rope_tables(hd, positions, cfg.rope_theta, &Device::Cpu)?;
+        let (cos, sin) = rope_tables(hd, positions, cfg.rope_theta, lw.device())?;
         Ok(Decoder {
             cfg: cfg.clone(),
             embed,

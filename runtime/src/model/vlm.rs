@@ -8,7 +8,7 @@ use super::vit::Vit;
 use crate::cache::KvCache;
 use crate::config::VlmConfig;
 use crate::weights::Loader;
-use candle_core::{Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 
 /// A piece of a prompt: text tokens, or the image tokens of one frame (`[tokens, hidden]`).
 #[derive(Clone, Debug)]
@@ -25,6 +25,8 @@ pub struct Vlm {
     llm: Decoder,
     /// The numeric-progress PRM's scalar head.
     head: Option<Linear>,
+    /// Where its weights live and its passes run.
+    device: Device,
 }
 
 impl Vlm {
@@ -50,11 +52,16 @@ impl Vlm {
             } else {
                 None
             },
+            device: lw.device().clone(),
         })
     }
 
     pub fn config(&self) -> &VlmConfig {
         &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     pub fn decoder(&self) -> &Decoder {
@@ -69,13 +76,17 @@ impl Vlm {
     /// The vision tower's features at the select layer, `[n, patches, vision hidden]`: what a
     /// frozen tower's cache keeps (the trainer computes them once per frame).
     pub fn vision_features(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
-        self.vit.forward(pixels, mode)
+        self.vit.forward(&pixels.to_device(&self.device)?, mode)
     }
 
     /// The projector: vision features `[n, patches, vision hidden]` -> image tokens.
     pub fn project(&self, features: &Tensor, mode: Mode) -> Result<Tensor> {
-        self.projector
-            .forward(&features.to_dtype(candle_core::DType::F32)?, mode)
+        self.projector.forward(
+            &features
+                .to_device(&self.device)?
+                .to_dtype(candle_core::DType::F32)?,
+            mode,
+        )
     }
 
     /// The embeddings `[1, t, hidden]` of a prompt.

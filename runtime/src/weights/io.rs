@@ -124,6 +124,16 @@ fn q8_stored(qs: &[u8], scales: &[u8], shape: &[usize]) -> Result<Stored> {
     Ok(Stored::Q8(Arc::new(q)))
 }
 
+/// A copy of a Q8_0 tensor on `device`.
+pub fn q8_on(q: &QTensor, device: &Device) -> Result<QTensor> {
+    Ok(qtensor_from_ggml(
+        GgmlDType::Q8_0,
+        &q.data()?,
+        q.shape().dims().to_vec(),
+        device,
+    )?)
+}
+
 /// A Q8_0 `[rows, cols]` tensor widened to `[rows, width]` with zero blocks at the end of every
 /// row (a zero scale and zero values): exact, the extra columns multiply zeros.
 pub fn q8_pad_cols(q: &QTensor, width: usize) -> Result<QTensor> {

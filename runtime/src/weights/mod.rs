@@ -263,9 +263,12 @@ pub fn random_tensor(spec: &Spec, seed: u64) -> Result<Tensor> {
 pub enum Embedding {
     Dense(Tensor),
     Q8 {
+        /// On the CPU.
         table: Arc<QTensor>,
         matmul: Arc<QMatMul>,
         hidden: usize,
+        /// Where looked-up rows go.
+        device: Device,
     },
 }
 
@@ -281,7 +284,12 @@ impl Embedding {
                     e.to_dtype(DType::F32)
                 }
             }
-            Embedding::Q8 { table, hidden, .. } => {
+            Embedding::Q8 {
+                table,
+                hidden,
+                device,
+                ..
+            } => {
                 let raw = table.data()?;
                 let vocab = table.shape().dims()[0];
                 let row_bytes = hidden / 32 * io::Q8_BLOCK_BYTES;
@@ -293,7 +301,7 @@ impl Embedding {
                     }
                     io::dequantize_row(&raw[id * row_bytes..(id + 1) * row_bytes], &mut out);
                 }
-                Tensor::from_vec(out, (ids.len(), *hidden), &Device::Cpu)
+                Tensor::from_vec(out, (ids.len(), *hidden), &Device::Cpu)?.to_device(device)
             }
         }
     }
@@ -363,13 +371,22 @@ impl Store {
 pub struct Loader<'a> {
     store: &'a Store,
     prefix: String,
+    /// Where the tensors it gives live (the store itself is on the CPU).
+    device: Device,
 }
 
 impl<'a> Loader<'a> {
+    /// Tensors on the CPU.
     pub fn new(store: &'a Store) -> Loader<'a> {
+        Loader::on(store, &Device::Cpu)
+    }
+
+    /// Tensors on `device` (crate::device): copied there as they are loaded.
+    pub fn on(store: &'a Store, device: &Device) -> Loader<'a> {
         Loader {
             store,
             prefix: String::new(),
+            device: device.clone(),
         }
     }
 
@@ -377,7 +394,20 @@ impl<'a> Loader<'a> {
         Loader {
             store: self.store,
             prefix: self.full(p),
+            device: self.device.clone(),
         }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// A CPU Q8_0 tensor on this loader's device.
+    fn q8_here(&self, q: Arc<QTensor>) -> Result<Arc<QTensor>> {
+        if self.device.is_cpu() {
+            return Ok(q);
+        }
+        Ok(Arc::new(io::q8_on(&q, &self.device)?))
     }
 
     fn full(&self, n: &str) -> String {
@@ -414,28 +444,36 @@ impl<'a> Loader<'a> {
 
     /// An f32 tensor (norms, biases, position embeddings).
     pub fn dense(&self, n: &str, shape: &[usize]) -> Result<Tensor> {
-        match self.fetch(n, shape)? {
-            Stored::Dense(t) if t.dtype() == DType::F32 => Ok(t),
-            Stored::Dense(t) => Ok(t.to_dtype(DType::F32)?),
-            Stored::Q8(q) => Ok(q.dequantize(&Device::Cpu)?),
-        }
+        let t = match self.fetch(n, shape)? {
+            Stored::Dense(t) if t.dtype() == DType::F32 => t,
+            Stored::Dense(t) => t.to_dtype(DType::F32)?,
+            Stored::Q8(q) => q.dequantize(&Device::Cpu)?,
+        };
+        Ok(t.to_device(&self.device)?)
     }
 
     /// A matmul weight `[out, in]`.
     pub fn matmul(&self, n: &str, out: usize, inp: usize) -> Result<Weight> {
         match self.fetch(n, &[out, inp])? {
             Stored::Q8(q) if inp <= crate::model::layers::NARROW_WIDTH => {
-                let dense = q.dequantize(&Device::Cpu)?;
-                Ok(Weight::Q8Narrow(Arc::new(QMatMul::from_arc(q)?), dense))
+                let dense = q.dequantize(&Device::Cpu)?.to_device(&self.device)?;
+                Ok(Weight::Q8Narrow(
+                    Arc::new(QMatMul::from_arc(self.q8_here(q)?)?),
+                    dense,
+                ))
             }
             Stored::Q8(q) => match crate::model::layers::tile_width(out, inp) {
                 Some(width) => Ok(Weight::Q8Padded(
-                    Arc::new(QMatMul::from_qtensor(io::q8_pad_cols(&q, width)?)?),
+                    Arc::new(QMatMul::from_arc(
+                        self.q8_here(Arc::new(io::q8_pad_cols(&q, width)?))?,
+                    )?),
                     width - inp,
                 )),
-                None => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(q)?))),
+                None => Ok(Weight::Q8(Arc::new(QMatMul::from_arc(self.q8_here(q)?)?))),
             },
-            Stored::Dense(t) => Ok(Weight::Dense(self.matmul_dtype(t)?)),
+            Stored::Dense(t) => Ok(Weight::Dense(
+                self.matmul_dtype(t)?.to_device(&self.device)?,
+            )),
         }
     }
 
@@ -450,12 +488,16 @@ impl<'a> Loader<'a> {
 
     pub fn embedding(&self, n: &str, vocab: usize, hidden: usize) -> Result<Embedding> {
         match self.fetch(n, &[vocab, hidden])? {
+            // The table stays on the CPU for row lookups; the tied head's copy is on the device.
             Stored::Q8(q) => Ok(Embedding::Q8 {
-                matmul: Arc::new(QMatMul::from_arc(q.clone())?),
+                matmul: Arc::new(QMatMul::from_arc(self.q8_here(q.clone())?)?),
                 table: q,
                 hidden,
+                device: self.device.clone(),
             }),
-            Stored::Dense(t) => Ok(Embedding::Dense(self.matmul_dtype(t)?)),
+            Stored::Dense(t) => Ok(Embedding::Dense(
+                self.matmul_dtype(t)?.to_device(&self.device)?,
+            )),
         }
     }
 }
