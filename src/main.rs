@@ -18,6 +18,18 @@ struct DeviceArg {
     device: pthink_runtime::device::Device,
 }
 
+/// The model a command runs: which directory, at which precision, on which device.
+#[derive(Args, Clone)]
+struct LoadArgs {
+    /// Model directory (default: the bundled models/small).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, default_value = "int8")]
+    precision: Precision,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
 fn parse_device(s: &str) -> Result<pthink_runtime::device::Device, String> {
     pthink_runtime::device::parse(s).map_err(|e| e.to_string())
 }
@@ -133,13 +145,8 @@ enum BenchCommand {
 
 #[derive(Args)]
 struct ServeArgs {
-    /// Model directory (default: the bundled model in models/).
-    #[arg(long)]
-    model: Option<PathBuf>,
-    #[arg(long, default_value = "int8")]
-    precision: Precision,
     #[command(flatten)]
-    device: DeviceArg,
+    load: LoadArgs,
     #[arg(long, default_value = "127.0.0.1:8080")]
     addr: String,
     /// Bearer token required on every route but /healthz (also PTHINK_API_KEY).
@@ -313,13 +320,8 @@ struct EvalArgs {
 struct DemoArgs {
     #[arg(long, default_value_t = 50)]
     episodes: usize,
-    /// The model to run (default: the bundled models/small).
-    #[arg(long)]
-    model: Option<PathBuf>,
-    #[arg(long, default_value = "int8")]
-    precision: Precision,
     #[command(flatten)]
-    device: DeviceArg,
+    load: LoadArgs,
     #[arg(long)]
     json: bool,
     /// Where to write the report (default: out/demo).

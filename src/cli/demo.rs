@@ -66,7 +66,7 @@ pub(crate) fn demo_episode(
 pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
     let split = Split::ValUnseen;
     let agent = Arc::new(
-        Agent::load_on(dir, args.precision, &args.device.device)
+        Agent::load_on(dir, args.load.precision, &args.load.device.device)
             .with_context(|| format!("loading the model in {}", dir.display()))?,
     );
     let ds = Dataset::standard(split, args.episodes)?;
@@ -85,7 +85,7 @@ pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
     let mut html = format!(
         "<!doctype html><meta charset=utf-8><title>pthink demo</title><body style=\"font-family:sans-serif\"><h1>pthink: Progress-Think ({}, {}) on {split}</h1><p>{} episodes: NE {:.2} m, OSR {:.1}, SR {:.1}, SPL {:.1}; {secs:.2} s per episode on this machine.</p>",
         dir.display(),
-        args.precision,
+        args.load.precision,
         s.episodes,
         s.ne,
         s.osr,
@@ -127,7 +127,7 @@ pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
         v["seconds_per_episode"] = secs.into();
         println!(
             "{}",
-            serde_json::json!({"split": split.name(), "model": dir, "precision": args.precision.name(), "summary": v, "report": report})
+            serde_json::json!({"split": split.name(), "model": dir, "precision": args.load.precision.name(), "summary": v, "report": report})
         );
     } else {
         print_table(&[(format!("progress-think ({})", dir.display()), s)], split);
@@ -138,7 +138,7 @@ pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
 }
 
 pub(crate) fn demo(args: DemoArgs) -> Result<()> {
-    if let Some(dir) = args.model.clone().or_else(bundled_model) {
+    if let Some(dir) = args.load.model.clone().or_else(bundled_model) {
         return demo_model(&args, &dir);
     }
     eprintln!("no trained model found (models/small); showing the expert and a random agent");

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 pub(crate) fn serve(args: ServeArgs) -> Result<()> {
     let dir = args
+        .load
         .model
         .clone()
         .or_else(bundled_model)
@@ -19,7 +20,7 @@ pub(crate) fn serve(args: ServeArgs) -> Result<()> {
             dir.display()
         );
     }
-    let mut agent = Agent::load_on(&dir, args.precision, &args.device.device)
+    let mut agent = Agent::load_on(&dir, args.load.precision, &args.load.device.device)
         .with_context(|| format!("loading the model in {}", dir.display()))?;
     agent.options.executed = args.executed;
     let limits = pthink_server::Limits {
@@ -54,7 +55,7 @@ pub(crate) fn serve(args: ServeArgs) -> Result<()> {
         eprintln!(
             "pthink serve: {} ({}) on http://{}{}",
             dir.display(),
-            args.precision,
+            args.load.precision,
             listener.local_addr()?,
             if args.api_key.is_some() {
                 " (bearer token required)"

@@ -478,6 +478,18 @@ impl Trainer {
         Ok(done)
     }
 
+    /// Both modules at f32, in the runtime's layout, as `name` under the run directory.
+    fn write_f32_model(&self, name: &str) -> Result<()> {
+        write_model_dir(
+            &self.dir.join(name),
+            &self.model,
+            &self.tok,
+            &self.prm,
+            &self.pg,
+            &[Precision::F32],
+        )
+    }
+
     /// Runs the remaining stages.
     pub fn run(&mut self, obs: &mut dyn Observer) -> Result<()> {
         let stages = self.spec.stages.clone();
@@ -502,14 +514,7 @@ impl Trainer {
             }
         }
         // The final model (f32) in the runtime's layout.
-        write_model_dir(
-            &self.dir.join("model"),
-            &self.model,
-            &self.tok,
-            &self.prm,
-            &self.pg,
-            &[Precision::F32],
-        )?;
+        self.write_f32_model("model")?;
         self.log(serde_json::json!({"event": "done"}))?;
         Ok(())
     }
@@ -637,14 +642,7 @@ impl Trainer {
         let secs = t0.elapsed().as_secs_f64()
             + self.state.seconds.get(stage.name()).copied().unwrap_or(0.0);
         self.state.seconds.insert(stage.name().into(), secs);
-        write_model_dir(
-            &self.dir.join(format!("after_{}", stage.name())),
-            &self.model,
-            &self.tok,
-            &self.prm,
-            &self.pg,
-            &[Precision::F32],
-        )?;
+        self.write_f32_model(&format!("after_{}", stage.name()))?;
         if self.spec.train.eval_episodes > 0 && self.offline.is_none() {
             let agent = module::agent(&self.model, &self.tok, &self.prm, &self.pg)?;
             // val_seen: what a run reports about itself must not be a number anyone tunes on
