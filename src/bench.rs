@@ -227,42 +227,46 @@ fn run_baseline(b: &Baseline, reps: &[Replay]) -> Result<Row> {
     Ok(row("navila-style baseline", secs, calls, reps, 1))
 }
 
-/// Bandwidth of a large copy and the matmul peaks, on `dev` (a GPU's own memory for its
-/// copy; each timing waits for the device to finish).
-fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
-    let n = 256 << 20;
-    let mut best = f64::INFINITY;
-    if dev.is_cpu() {
-        let src = vec![1u8; n];
-        let mut dst = vec![0u8; n];
-        for _ in 0..4 {
-            let t = Instant::now();
-            dst.copy_from_slice(&src);
-            std::hint::black_box(&dst);
-            best = best.min(t.elapsed().as_secs_f64());
-        }
-    } else {
-        let src = Tensor::zeros(n / 4, candle_core::DType::F32, dev)?;
-        for _ in 0..4 {
-            dev.synchronize()?;
-            let t = Instant::now();
-            std::hint::black_box(src.copy()?);
-            dev.synchronize()?;
-            best = best.min(t.elapsed().as_secs_f64());
-        }
-    }
-    let bw = 2.0 * n as f64 / best / 1e9;
-    let m = 1024;
-    let a = Tensor::randn(0f32, 1.0, (m, m), dev)?;
-    let b = Tensor::randn(0f32, 1.0, (m, m), dev)?;
+/// The fastest of 4 runs of `f`, in seconds, waiting for `dev` before and after each.
+fn best_of_4(dev: &Device, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..4 {
         dev.synchronize()?;
         let t = Instant::now();
-        std::hint::black_box(a.matmul(&b)?);
+        f()?;
         dev.synchronize()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
+    Ok(best)
+}
+
+/// Bandwidth of a large copy and the matmul peaks, on `dev` (a GPU's own memory for its
+/// copy; each timing waits for the device to finish).
+fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
+    let n = 256 << 20;
+    let best = if dev.is_cpu() {
+        let src = vec![1u8; n];
+        let mut dst = vec![0u8; n];
+        best_of_4(dev, || {
+            dst.copy_from_slice(&src);
+            std::hint::black_box(&dst);
+            Ok(())
+        })?
+    } else {
+        let src = Tensor::zeros(n / 4, candle_core::DType::F32, dev)?;
+        best_of_4(dev, || {
+            std::hint::black_box(src.copy()?);
+            Ok(())
+        })?
+    };
+    let bw = 2.0 * n as f64 / best / 1e9;
+    let m = 1024;
+    let a = Tensor::randn(0f32, 1.0, (m, m), dev)?;
+    let b = Tensor::randn(0f32, 1.0, (m, m), dev)?;
+    let best = best_of_4(dev, || {
+        std::hint::black_box(a.matmul(&b)?);
+        Ok(())
+    })?;
     let f32_gflops = 2.0 * (m as f64).powi(3) / best / 1e9;
     let (rows, k, out) = (256, 2048, 2048);
     // Quantised on the CPU (as the weights are), then copied to the device.
@@ -272,14 +276,10 @@ fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
         dev,
     )?)?;
     let x = Tensor::randn(0f32, 1.0, (rows, k), dev)?;
-    let mut best = f64::INFINITY;
-    for _ in 0..4 {
-        dev.synchronize()?;
-        let t = Instant::now();
+    let best = best_of_4(dev, || {
         std::hint::black_box(q.forward(&x)?);
-        dev.synchronize()?;
-        best = best.min(t.elapsed().as_secs_f64());
-    }
+        Ok(())
+    })?;
     let q_gflops = 2.0 * (rows * k * out) as f64 / best / 1e9;
     Ok((bw, f32_gflops, q_gflops))
 }
