@@ -343,9 +343,22 @@ fn keep_freed_memory() {
     }
 }
 
+/// Training gets its speed from running a step's shards, rollouts and labelling passes on
+/// every core at once (`pthink_trainer::parallel`); candle's matmuls are then fastest on one
+/// thread each, which candle reads from `RAYON_NUM_THREADS`. A value the user set is kept.
+fn one_thread_matmuls() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // Called before any other thread exists (nothing has touched rayon or candle yet).
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Pretrain(_) | Command::Train(_)) {
+        one_thread_matmuls();
+    }
     match cli.command {
         Command::Sim { command } => match command {
             SimCommand::Generate {

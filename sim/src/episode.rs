@@ -241,6 +241,16 @@ impl Dataset {
             .ok_or_else(|| SimError::UnknownEpisode {
                 split: self.split.name().to_string(),
                 episode: episode_id.to_string(),
+                known: match (
+                    self.episodes.iter().map(|e| e.episode_id).min(),
+                    self.episodes.iter().map(|e| e.episode_id).max(),
+                ) {
+                    (Some(lo), Some(hi)) => format!(
+                        "its {} episodes have ids from {lo} to {hi}",
+                        self.episodes.len()
+                    ),
+                    _ => "it has no episodes".to_string(),
+                },
             })
     }
 

@@ -15,8 +15,13 @@ pub enum SimError {
     },
     #[error("unknown split `{0}` (expected one of: train, val_seen, val_unseen, rxr_val_unseen)")]
     UnknownSplit(String),
-    #[error("split {split} has no episode with id {episode}")]
-    UnknownEpisode { split: String, episode: String },
+    #[error("split {split} has no episode with id {episode} ({known})")]
+    UnknownEpisode {
+        split: String,
+        episode: String,
+        /// What the split holds, e.g. "its ids run from 1000 to 1099".
+        known: String,
+    },
     #[error("episode {episode}: scene `{scene}` is not part of the data set")]
     MissingScene { episode: u64, scene: String },
     #[error("image: {0}")]

@@ -226,3 +226,19 @@ fn expert_recovers_from_any_pose() {
         "expert recovered from {reached}/{tried} poses"
     );
 }
+
+#[test]
+fn an_unknown_episode_id_is_refused_with_the_ids_the_split_holds() {
+    let ds = Dataset::generate(Split::ValUnseen, &cfg(5)).unwrap();
+    let lo = ds.episodes.iter().map(|e| e.episode_id).min().unwrap();
+    let hi = ds.episodes.iter().map(|e| e.episode_id).max().unwrap();
+    assert!(ds.episode(lo).is_ok());
+    let msg = ds.episode(hi + 1000).unwrap_err().to_string();
+    assert_eq!(
+        msg,
+        format!(
+            "split val_unseen has no episode with id {} (its 5 episodes have ids from {lo} to {hi})",
+            hi + 1000
+        )
+    );
+}

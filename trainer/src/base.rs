@@ -468,17 +468,19 @@ fn samples(
     dynamics: usize,
     grid: usize,
 ) -> Vec<Sample> {
-    (0..captions + dynamics)
-        .into_par_iter()
-        .map(|i| {
-            let mut rng = sample_rng(seed, tag, i as u64);
-            if i < captions {
-                caption_sample(h, &mut rng, grid)
-            } else {
-                dynamics_sample(h, &mut rng)
-            }
-        })
-        .collect()
+    crate::parallel::install(|| {
+        (0..captions + dynamics)
+            .into_par_iter()
+            .map(|i| {
+                let mut rng = sample_rng(seed, tag, i as u64);
+                if i < captions {
+                    caption_sample(h, &mut rng, grid)
+                } else {
+                    dynamics_sample(h, &mut rng)
+                }
+            })
+            .collect()
+    })
 }
 
 /// Sequences and frames of a set of samples, plus text samples.

@@ -222,6 +222,12 @@ pub struct TrainConfig {
     /// per-trajectory path with `episodes_per_step` x `steps_per_episode` points).
     #[serde(default)]
     pub batch_trajectories: usize,
+    /// Stage 2's batch in this many data-parallel parts, one batched pass each on rayon's pool,
+    /// gradients summed (`stages::pgpp_sharded`). Part of the run's definition, like the batch:
+    /// the same value gives the same weights on any number of threads. Runs written before it
+    /// existed read 1.
+    #[serde(default = "one")]
+    pub shards: usize,
     /// Loss weight of a decision point where the expert's action changes (VLN-CE: 3.2).
     #[serde(default = "default_inflection")]
     pub inflection_weight: f64,
@@ -239,6 +245,10 @@ fn default_align_episodes() -> usize {
 
 fn default_train_houses() -> usize {
     48
+}
+
+fn one() -> usize {
+    1
 }
 
 fn default_inflection() -> f64 {
@@ -288,6 +298,7 @@ impl TrainConfig {
             train_houses: 240,
             train_vision: false,
             batch_trajectories: 16,
+            shards: 4,
             inflection_weight: 3.2,
             align_every: 100,
             align_episodes: 30,
@@ -350,6 +361,9 @@ impl TrainConfig {
         }
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every must be positive".into());
+        }
+        if self.shards == 0 {
+            return bad("shards must be at least 1".into());
         }
         if self.train_episodes == 0 {
             return bad("train_episodes must be positive".into());

@@ -401,46 +401,52 @@ pub fn tokenizer_texts() -> Result<Vec<String>> {
 }
 
 /// Computes the frozen tower's features of every trajectory that lacks them, in batches of
-/// frames (f16, `[T, patches, hidden]` per trajectory).
+/// frames, the batches at once on the trainer's cores (f16, `[T, patches, hidden]` per
+/// trajectory). The same frames give the same features on any number of threads.
 pub fn compute_features(vlm: &pthink_runtime::Vlm, trajs: &mut [&mut Trajectory]) -> Result<()> {
     use candle_core::{DType, Tensor};
+    use rayon::prelude::*;
     let size = vlm.config().vision.image_size;
     let todo: Vec<usize> = (0..trajs.len())
         .filter(|&i| trajs[i].features.is_none() && !trajs[i].is_empty())
         .collect();
     const CHUNK: usize = 256;
-    let mut pixels = Vec::new();
-    let mut owners = Vec::new();
+    // Every frame to encode, as (trajectory, frame), in order, in batches of CHUNK.
+    let frames: Vec<(usize, usize)> = todo
+        .iter()
+        .flat_map(|&i| (0..trajs[i].frames.len()).map(move |f| (i, f)))
+        .collect();
+    let shared: &[&mut Trajectory] = trajs;
+    let batches: Vec<Result<Tensor>> = crate::parallel::install(|| {
+        frames
+            .par_chunks(CHUNK)
+            .map(|batch| {
+                let pixels = batch
+                    .iter()
+                    .map(|&(i, f)| {
+                        let (w, h) = shared[i].frame_size;
+                        Ok(pthink_runtime::agent::preprocess(
+                            &shared[i].frames[f],
+                            w,
+                            h,
+                            size,
+                        )?)
+                    })
+                    .collect::<Result<Vec<Tensor>>>()?;
+                Ok(vlm
+                    .vision_features(&Tensor::cat(&pixels, 0)?, pthink_runtime::Mode::Infer)?
+                    .to_dtype(DType::F16)?
+                    .detach())
+            })
+            .collect()
+    });
     let mut done: Vec<Vec<Tensor>> = vec![Vec::new(); trajs.len()];
-    let flush = |pixels: &mut Vec<Tensor>,
-                 owners: &mut Vec<usize>,
-                 done: &mut Vec<Vec<Tensor>>|
-     -> Result<()> {
-        if pixels.is_empty() {
-            return Ok(());
-        }
-        let f = vlm
-            .vision_features(&Tensor::cat(pixels, 0)?, pthink_runtime::Mode::Infer)?
-            .to_dtype(DType::F16)?
-            .detach();
-        for (r, &o) in owners.iter().enumerate() {
-            done[o].push(f.get(r)?);
-        }
-        pixels.clear();
-        owners.clear();
-        Ok(())
-    };
-    for &i in &todo {
-        let (w, h) = trajs[i].frame_size;
-        for fr in &trajs[i].frames {
-            pixels.push(pthink_runtime::agent::preprocess(fr, w, h, size)?);
-            owners.push(i);
-            if pixels.len() == CHUNK {
-                flush(&mut pixels, &mut owners, &mut done)?;
-            }
+    for (batch, f) in frames.chunks(CHUNK).zip(batches) {
+        let f = f?;
+        for (r, &(i, _)) in batch.iter().enumerate() {
+            done[i].push(f.get(r)?);
         }
     }
-    flush(&mut pixels, &mut owners, &mut done)?;
     for i in todo {
         trajs[i].features = Some(Tensor::stack(&done[i], 0)?);
     }

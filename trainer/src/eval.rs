@@ -117,18 +117,19 @@ pub fn evaluate(
     // Episodes are independent: both cores play them, a few at a time so that `on_episode`
     // (a progress bar) still moves, and in order, so the report is the same on any machine.
     let eps: Vec<&Episode> = ds.episodes.iter().take(n).collect();
-    let per = rayon::current_num_threads().max(1) * 2;
+    let per = crate::parallel::threads().max(1) * 2;
     for part in eps.chunks(per) {
-        let recs = part
-            .par_iter()
-            .map_init(
-                || Runner::new(&ds, camera),
-                |runner, ep| {
-                    let mut policy = AgentPolicy::new(agent.clone());
-                    Ok(runner.run_episode(ep, &mut policy)?)
-                },
-            )
-            .collect::<Result<Vec<_>>>()?;
+        let recs = crate::parallel::install(|| {
+            part.par_iter()
+                .map_init(
+                    || Runner::new(&ds, camera),
+                    |runner, ep| {
+                        let mut policy = AgentPolicy::new(agent.clone());
+                        Ok(runner.run_episode(ep, &mut policy)?)
+                    },
+                )
+                .collect::<Result<Vec<_>>>()
+        })?;
         for (ep, rec) in part.iter().zip(recs) {
             let r = EpisodeResult {
                 episode_id: ep.episode_id,

@@ -16,6 +16,7 @@ pub mod export;
 pub mod losses;
 pub mod module;
 pub mod optim;
+pub mod parallel;
 pub mod plots;
 pub mod prompt;
 pub mod run;

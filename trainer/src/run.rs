@@ -16,6 +16,7 @@ use crate::eval;
 use crate::module::{self, write_atomic, TrainModule};
 use crate::optim::AdamW;
 use crate::stages::{self, Ctx, Metrics};
+use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
 use pthink_runtime::model_dir::safetensors_name;
@@ -451,26 +452,35 @@ impl Trainer {
         let train = self.train.clone();
         let camera = self.camera();
         let (tok, chunk) = (&self.tok, self.model.chunk);
-        let mut done: Vec<(usize, Trajectory)> = picks
-            .par_iter()
-            .map_init(
-                || Runner::new(&train, camera),
-                |runner, &(i, max, seed)| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                    let driver = match mixed {
-                        None => Driver::Expert,
-                        Some((agent, beta)) => Driver::Mixed {
-                            agent,
-                            beta,
-                            rng: &mut rng,
-                        },
-                    };
-                    let t =
-                        data::rollout(runner, &train.episodes[i], tok, chunk, chunk, max, driver)?;
-                    Ok((i, t))
-                },
-            )
-            .collect::<Result<Vec<_>>>()?;
+        let mut done: Vec<(usize, Trajectory)> = crate::parallel::install(|| {
+            picks
+                .par_iter()
+                .map_init(
+                    || Runner::new(&train, camera),
+                    |runner, &(i, max, seed)| {
+                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                        let driver = match mixed {
+                            None => Driver::Expert,
+                            Some((agent, beta)) => Driver::Mixed {
+                                agent,
+                                beta,
+                                rng: &mut rng,
+                            },
+                        };
+                        let t = data::rollout(
+                            runner,
+                            &train.episodes[i],
+                            tok,
+                            chunk,
+                            chunk,
+                            max,
+                            driver,
+                        )?;
+                        Ok((i, t))
+                    },
+                )
+                .collect::<Result<Vec<_>>>()
+        })?;
         {
             let mut refs: Vec<&mut Trajectory> = done.iter_mut().map(|(_, t)| t).collect();
             self.features(&mut refs)?;
@@ -587,11 +597,10 @@ impl Trainer {
             let ts = Instant::now();
             let metrics = match stage {
                 Stage::Sapp => {
-                    let (loss, m) = self.sapp_step(&mut rng)?;
-                    let g = loss.backward()?;
+                    let (g, loss, m) = self.sapp_step(&mut rng)?;
                     let o = prm_opt.as_mut().expect("stage 1 has a PRM optimiser");
                     let info = o.step(&g, lr, sched.weight_decay, sched.clip)?;
-                    with_info(m, loss.to_scalar::<f32>()? as f64, info)
+                    with_info(m, loss, info)
                 }
                 Stage::Pgpp => {
                     if rounds > 0 {
@@ -601,12 +610,11 @@ impl Trainer {
                             self.dagger(r, frozen_prm.as_ref().expect("stage 2"), obs)?;
                         }
                     }
-                    let (loss, m) =
+                    let (g, loss, m) =
                         self.pgpp_step(&mut rng, frozen_prm.as_ref().expect("stage 2"))?;
-                    let g = loss.backward()?;
                     let o = pg_opt.as_mut().expect("stage 2 has a PG-VLA optimiser");
                     let info = o.step(&g, lr, sched.weight_decay, sched.clip)?;
-                    with_info(m, loss.to_scalar::<f32>()? as f64, info)
+                    with_info(m, loss, info)
                 }
                 Stage::Ppcf => self.ppcf_step(
                     &mut rng,
@@ -701,37 +709,54 @@ impl Trainer {
         )
     }
 
-    fn sapp_step(&mut self, rng: &mut ChaCha8Rng) -> Result<(Tensor, Metrics)> {
-        let mut losses = Vec::new();
-        let mut metrics = Metrics::new();
+    /// One stage-1 step's gradients, loss and metrics: `episodes_per_step` episodes drawn in
+    /// order, their losses (each over `steps_per_episode` points, divided by the step's points)
+    /// back-propagated at once (`stages::grads_in_parallel`).
+    fn sapp_step(&mut self, rng: &mut ChaCha8Rng) -> Result<(GradStore, f64, Metrics)> {
         let numeric = self.model.progress == ProgressKind::Numeric;
         let mono = self.spec.train.variant.mono();
+        let mut picks = Vec::new();
         for _ in 0..self.spec.train.episodes_per_step {
             let i = rng.random_range(0..self.base_len());
             let len = self.base(i)?.len();
             let steps = self.pick_steps(rng, len);
-            let traj = self.base(i)?.clone();
-            let ctx = self.ctx();
-            let (l, m) = if numeric {
-                stages::numeric(&self.prm.vlm, &traj, &steps, &ctx)?
-            } else {
-                stages::sapp(&self.prm.vlm, &traj, &steps, &ctx, mono)?
-            };
-            losses.push(l);
-            merge(&mut metrics, m);
+            picks.push((self.base(i)?.clone(), steps));
         }
-        finish(losses, metrics)
+        let n = picks.iter().map(|(_, s)| s.len()).sum::<usize>().max(1) as f64;
+        let ctx = self.ctx();
+        let prm = &self.prm.vlm;
+        let (grads, loss, m) = stages::grads_in_parallel(&picks, |(traj, steps)| {
+            let (l, m) = if numeric {
+                stages::numeric(prm, traj, steps, &ctx)?
+            } else {
+                stages::sapp(prm, traj, steps, &ctx, mono)?
+            };
+            Ok(((l / n)?, m))
+        })?;
+        Ok((grads, loss, per_sample(m)))
     }
 
+    /// One stage-2 step's gradients, loss and metrics.
     fn pgpp_step(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        frozen: &pthink_runtime::Vlm,
+    ) -> Result<(GradStore, f64, Metrics)> {
+        let aux = self.spec.train.variant == Variant::InstructionReasoning;
+        if self.spec.train.batch_trajectories > 0 && !aux {
+            return self.pgpp_batch_step(rng, frozen);
+        }
+        let (loss, m) = self.pgpp_unbatched(rng, frozen)?;
+        Ok((loss.backward()?, loss.to_scalar::<f32>()? as f64, m))
+    }
+
+    /// Stage 2 one trajectory at a time: `episodes_per_step` x `steps_per_episode` points.
+    fn pgpp_unbatched(
         &mut self,
         rng: &mut ChaCha8Rng,
         frozen: &pthink_runtime::Vlm,
     ) -> Result<(Tensor, Metrics)> {
         let aux = self.spec.train.variant == Variant::InstructionReasoning;
-        if self.spec.train.batch_trajectories > 0 && !aux {
-            return self.pgpp_batch_step(rng, frozen);
-        }
         let mut losses = Vec::new();
         let mut metrics = Metrics::new();
         for _ in 0..self.spec.train.episodes_per_step {
@@ -768,8 +793,7 @@ impl Trainer {
             let mut points = 0.0;
             for s in 0..steps {
                 let mut rng = step_rng(t.spec.train.seed, Stage::Pgpp, s);
-                let (loss, m) = t.pgpp_step(&mut rng, &frozen)?;
-                let g = loss.backward()?;
+                let (g, _, m) = t.pgpp_step(&mut rng, &frozen)?;
                 opt.step(&g, sched.lr_at(s), sched.weight_decay, sched.clip)?;
                 points += m.get("samples").copied().unwrap_or(0.0);
             }
@@ -790,7 +814,7 @@ impl Trainer {
         let (bp, ap) = (before.0 / before.1, after.0 / after.1);
         Ok(PgppBench {
             steps,
-            threads: rayon::current_num_threads(),
+            threads: crate::parallel::threads(),
             before_points: before.0,
             before_seconds: before.1,
             before_points_per_second: bp,
@@ -807,7 +831,7 @@ impl Trainer {
         &mut self,
         rng: &mut ChaCha8Rng,
         frozen: &pthink_runtime::Vlm,
-    ) -> Result<(Tensor, Metrics)> {
+    ) -> Result<(GradStore, f64, Metrics)> {
         let mut picked = Vec::new();
         let idx: Vec<usize> = (0..self.spec.train.batch_trajectories)
             .map(|_| rng.random_range(0..self.base_len() + self.pool.len()))
@@ -821,13 +845,14 @@ impl Trainer {
         let items: Vec<(&Trajectory, Vec<usize>)> =
             picked.iter().map(|(t, s)| (t, s.clone())).collect();
         let ctx = self.ctx();
-        let (loss, m) = stages::pgpp_batch(
+        let (grads, loss, m) = stages::pgpp_sharded(
             &self.pg.vlm,
             &items,
             &ctx,
             self.spec.train.inflection_weight,
+            self.spec.train.shards,
         )?;
-        Ok((loss, per_sample(m)))
+        Ok((grads, loss, per_sample(m)))
     }
 
     /// Stage 2's trajectory `i`: the expert (or offline) data first, then the DAgger pool.

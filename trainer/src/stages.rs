@@ -6,6 +6,7 @@ use crate::data::Trajectory;
 use crate::error::Result;
 use crate::losses;
 use crate::prompt::{self, FrameBank};
+use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
@@ -212,7 +213,9 @@ pub fn label_progress_batch(
         }
         return Ok(());
     }
-    // Trajectories in runs whose sequences fill about one batch.
+    // Trajectories in runs whose sequences fill about one batch, each run's passes on one of
+    // rayon's threads.
+    let mut runs = Vec::new();
     let mut start = 0;
     while start < trajs.len() {
         let mut end = start;
@@ -221,34 +224,47 @@ pub fn label_progress_batch(
             seqs_est += trajs[end].len();
             end += 1;
         }
-        let chunk = &mut trajs[start..end];
+        runs.push(start..end);
         start = end;
-        let todo: Vec<Vec<usize>> = chunk
-            .iter()
-            .map(|t| (0..t.len()).filter(|&i| t.progress[i].is_none()).collect())
-            .collect();
-        if todo.iter().all(|t| t.is_empty()) {
-            continue;
-        }
-        let items: Vec<(&Trajectory, Vec<usize>)> = chunk
-            .iter()
-            .zip(&todo)
-            .filter(|(_, s)| !s.is_empty())
-            .map(|(t, s)| (&**t, s.clone()))
-            .collect();
-        let which: Vec<usize> = (0..chunk.len()).filter(|&i| !todo[i].is_empty()).collect();
-        let mut out = Vec::new();
-        for (item, t, ll) in prefix_scores(prm, &items, ctx)? {
-            let draft = &items[item].0.instruction;
-            out.push((
-                which[item],
-                t,
-                draft[..most_likely_prefix_len(&ll)].to_vec(),
-            ));
-        }
-        drop(items);
-        for (i, t, progress) in out {
-            chunk[i].progress[t] = Some(progress);
+    }
+    use rayon::prelude::*;
+    let shared: &[&mut Trajectory] = trajs;
+    // Per run: (trajectory, step, progress).
+    type Labels = Vec<(usize, usize, Vec<u32>)>;
+    let labels: Vec<Result<Labels>> = crate::parallel::install(|| {
+        runs.par_iter()
+            .map(|run| {
+                let chunk = &shared[run.clone()];
+                let todo: Vec<Vec<usize>> = chunk
+                    .iter()
+                    .map(|t| (0..t.len()).filter(|&i| t.progress[i].is_none()).collect())
+                    .collect();
+                let items: Vec<(&Trajectory, Vec<usize>)> = chunk
+                    .iter()
+                    .zip(&todo)
+                    .filter(|(_, s)| !s.is_empty())
+                    .map(|(t, s)| (&**t, s.clone()))
+                    .collect();
+                if items.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let which: Vec<usize> = (0..chunk.len()).filter(|&i| !todo[i].is_empty()).collect();
+                let mut out = Vec::new();
+                for (item, t, ll) in prefix_scores(prm, &items, ctx)? {
+                    let draft = &items[item].0.instruction;
+                    out.push((
+                        run.start + which[item],
+                        t,
+                        draft[..most_likely_prefix_len(&ll)].to_vec(),
+                    ));
+                }
+                Ok(out)
+            })
+            .collect()
+    });
+    for run in labels {
+        for (i, t, progress) in run? {
+            trajs[i].progress[t] = Some(progress);
         }
     }
     Ok(())
@@ -702,21 +718,32 @@ fn layout(
     (seqs, keys, placed)
 }
 
+/// The loss weight of decision point `t`: `inflection_weight` where the expert's action
+/// changes (VLN-CE), 1 elsewhere.
+pub fn point_weight(traj: &Trajectory, t: usize, inflection_weight: f64) -> f64 {
+    if traj.inflection(t) {
+        inflection_weight
+    } else {
+        1.0
+    }
+}
+
 /// PGPP over many trajectories in one batched pass (`crate::batch`): each trajectory's decision
 /// points whose history starts at frame 0 share one packed sequence, the others get one each;
-/// the loss is the mean over decision points of the chunk NLL, weighted by
-/// `inflection_weight` where the expert's action changes (VLN-CE). Progress must be labelled.
-/// Metrics: nll (unweighted mean), acc_first, samples, inflections.
+/// the loss is the sum over decision points of the chunk NLL, weighted by [`point_weight`],
+/// divided by `norm` (the points' total weight, or the total of a larger batch that `items` is
+/// one shard of). Progress must be labelled.
+/// Metrics: nll (unweighted sum), acc_first, samples, inflections.
 pub fn pgpp_batch(
     pg: &Vlm,
     items: &[(&Trajectory, Vec<usize>)],
     ctx: &Ctx,
     inflection_weight: f64,
+    norm: f64,
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
     let mut m = Metrics::new();
-    let mut weights = Vec::new();
     let suffixes: Vec<Vec<Vec<u32>>> = items
         .iter()
         .map(|(traj, steps)| {
@@ -735,20 +762,17 @@ pub fn pgpp_batch(
     for (group, p) in placed.iter().enumerate() {
         let traj = items[p.item].0;
         let targets: Vec<u32> = traj.labels[p.t].iter().map(|&i| sp.action[i]).collect();
-        let w = if traj.inflection(p.t) {
+        if traj.inflection(p.t) {
             add(&mut m, "inflections", 1.0);
-            inflection_weight
-        } else {
-            1.0
-        };
+        }
+        let w = point_weight(traj, p.t, inflection_weight);
         seqs[p.seq].targets(p.row + p.len - k, &targets, w as f32, group);
-        weights.push(w);
     }
     let group = placed.len();
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
     let frames = prompt::frame_tokens(pg, &trajs, &keys, Mode::Train)?;
     let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
-    let loss = scored.weighted_nll(weights.iter().sum())?;
+    let loss = scored.weighted_nll(norm)?;
     let stats = scored.target_stats(&sp.action)?;
     let mut seen = vec![false; group];
     for (t, (nll, ok)) in scored.targets.iter().zip(&stats) {
@@ -760,4 +784,90 @@ pub fn pgpp_batch(
     }
     add(&mut m, "samples", group as f64);
     Ok((loss, m))
+}
+
+/// Splits items of the given sizes into at most `shards` parts of about equal total size
+/// (largest first, each to the lightest part so far; ties to the first), each part's indices
+/// in their original order. Empty parts are dropped. Deterministic.
+pub fn balance(sizes: &[usize], shards: usize) -> Vec<Vec<usize>> {
+    let shards = shards.max(1);
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(sizes[i]));
+    let mut parts = vec![Vec::new(); shards];
+    let mut load = vec![0usize; shards];
+    for i in order {
+        let p = (0..shards).min_by_key(|&p| load[p]).expect("shards >= 1");
+        load[p] += sizes[i];
+        parts[p].push(i);
+    }
+    parts.retain(|p| !p.is_empty());
+    for p in &mut parts {
+        p.sort_unstable();
+    }
+    parts
+}
+
+/// The summed gradients, summed loss values and summed metrics of one loss per part, each
+/// computed and back-propagated at once on rayon's pool (data parallel), summed in part order:
+/// deterministic for the same parts on any number of threads. Each part's loss must already be
+/// scaled to its share of the step's loss.
+pub fn grads_in_parallel<T: Sync>(
+    parts: &[T],
+    loss_of: impl Fn(&T) -> Result<(Tensor, Metrics)> + Sync,
+) -> Result<(GradStore, f64, Metrics)> {
+    use rayon::prelude::*;
+    let work = || -> Vec<Result<(GradStore, f64, Metrics)>> {
+        parts
+            .par_iter()
+            .map(|part| {
+                let (loss, m) = loss_of(part)?;
+                let l = loss.to_scalar::<f32>()? as f64;
+                Ok((loss.backward()?, l, m))
+            })
+            .collect()
+    };
+    let done = crate::parallel::install(work);
+    let mut grads: Option<GradStore> = None;
+    let mut loss = 0.0;
+    let mut metrics = Metrics::new();
+    for d in done {
+        let (g, l, m) = d?;
+        loss += l;
+        for (k, v) in m {
+            add(&mut metrics, &k, v);
+        }
+        match grads.as_mut() {
+            None => grads = Some(g),
+            Some(all) => all.extend(g)?,
+        }
+    }
+    let grads = grads.ok_or_else(|| crate::TrainError::Invalid("a step without samples".into()))?;
+    Ok((grads, loss, metrics))
+}
+
+/// One stage-2 step's loss and gradient: [`pgpp_batch`] over `shards` parts of `items` at once
+/// ([`grads_in_parallel`], one batched pass per part). Each part's loss is divided by the whole
+/// batch's weight, so the sum is the loss of one pass over all of `items`; it and its gradient
+/// differ from that pass only by float rounding, and the same `shards` gives the same bits on
+/// any number of threads. Returns the summed gradients, the loss and the summed metrics of
+/// [`pgpp_batch`].
+pub fn pgpp_sharded(
+    pg: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    ctx: &Ctx,
+    inflection_weight: f64,
+    shards: usize,
+) -> Result<(GradStore, f64, Metrics)> {
+    let norm: f64 = items
+        .iter()
+        .flat_map(|(t, steps)| steps.iter().map(|&i| point_weight(t, i, inflection_weight)))
+        .sum();
+    let sizes: Vec<usize> = items.iter().map(|(_, s)| s.len()).collect();
+    grads_in_parallel(&balance(&sizes, shards), |part| {
+        let sub: Vec<(&Trajectory, Vec<usize>)> = part
+            .iter()
+            .map(|&i| (items[i].0, items[i].1.clone()))
+            .collect();
+        pgpp_batch(pg, &sub, ctx, inflection_weight, norm)
+    })
 }

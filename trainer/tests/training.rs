@@ -421,7 +421,7 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
     assert!(labelled.iter().any(|(t, _)| t.len() > s.model.window));
     let items: Vec<(&Trajectory, Vec<usize>)> =
         labelled.iter().map(|(t, st)| (t, st.clone())).collect();
-    let (loss, m) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0).unwrap();
+    let (loss, m) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, points).unwrap();
     assert_eq!(m["samples"], points);
     assert_eq!(m["acc_first"], acc);
     let got = loss.to_scalar::<f32>().unwrap() * points as f32;
@@ -439,7 +439,7 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
         .iter()
         .map(|(t, st)| (t, st.clone()))
         .collect();
-    let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0).unwrap();
+    let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, points).unwrap();
     let c = cached.to_scalar::<f32>().unwrap() * points as f32;
     // f16 features: within half a percent.
     assert!(
@@ -447,12 +447,90 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
         "{c} vs {reference}"
     );
     // Inflection weighting moves the loss towards the inflection points' NLL.
-    let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2).unwrap();
+    let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2, points).unwrap();
     assert!(mw["inflections"] > 0.0);
     assert_ne!(
         weighted.to_scalar::<f32>().unwrap(),
         cached.to_scalar::<f32>().unwrap()
     );
+}
+
+#[test]
+fn sharded_pgpp_equals_one_pass_in_loss_and_gradients_on_any_thread_count() {
+    let s = setup();
+    let (prm, pg) = modules(&s);
+    let ctx = s.ctx();
+    let frozen = prm.snapshot().unwrap();
+    let mut labelled = Vec::new();
+    for traj in &s.trajs {
+        let mut t = traj.clone();
+        let steps: Vec<usize> = (0..t.len()).collect();
+        stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
+        labelled.push((t, steps));
+    }
+    assert!(labelled.len() >= 3, "{}", labelled.len());
+    let items: Vec<(&Trajectory, Vec<usize>)> =
+        labelled.iter().map(|(t, st)| (t, st.clone())).collect();
+    let vars = pg.vars();
+    let pool = |n: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
+    let run = |shards: usize, threads: usize| {
+        pool(threads).install(|| stages::pgpp_sharded(&pg.vlm, &items, &ctx, 3.2, shards).unwrap())
+    };
+    let (g1, l1, m1) = run(1, 1);
+    let (g3, l3, m3) = run(3, 2);
+    assert_eq!(m1["samples"], m3["samples"]);
+    assert_eq!(m1["inflections"], m3["inflections"]);
+    assert!(
+        (l1 - l3).abs() <= 1e-5 * l1.abs(),
+        "one pass {l1} vs 3 shards {l3}"
+    );
+    let mut compared = 0;
+    for (name, v) in &vars {
+        let a = g1.get(v.as_tensor());
+        let b = g3.get(v.as_tensor());
+        assert_eq!(a.is_some(), b.is_some(), "{name}");
+        let (Some(a), Some(b)) = (a, b) else { continue };
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let scale = a
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            diff <= 1e-4 * scale + 1e-7,
+            "{name}: gradients differ by {diff} (max {scale})"
+        );
+        compared += 1;
+    }
+    assert!(compared * 2 > vars.len(), "{compared} of {}", vars.len());
+    // The same shards on one thread and on two: the same bits.
+    let (ga, la, _) = run(2, 1);
+    let (gb, lb, _) = run(2, 2);
+    assert_eq!(la.to_bits(), lb.to_bits());
+    for (name, v) in &vars {
+        if let (Some(a), Some(b)) = (ga.get(v.as_tensor()), gb.get(v.as_tensor())) {
+            let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{name}"
+            );
+        }
+    }
 }
 
 #[test]
