@@ -455,61 +455,52 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
     );
 }
 
+/// Largest absolute element.
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[test]
 fn sharded_pgpp_equals_one_pass_in_loss_and_gradients_on_any_thread_count() {
     let s = setup();
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
     let frozen = prm.snapshot().unwrap();
-    let mut labelled = Vec::new();
-    for traj in &s.trajs {
-        let mut t = traj.clone();
-        let steps: Vec<usize> = (0..t.len()).collect();
-        stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
-        labelled.push((t, steps));
-    }
+    let mut labelled: Vec<Trajectory> = s.trajs.clone();
+    let mut refs: Vec<&mut Trajectory> = labelled.iter_mut().collect();
+    stages::label_progress_batch(&frozen, &mut refs, &ctx, 64).unwrap();
     assert!(labelled.len() >= 3, "{}", labelled.len());
-    let items: Vec<(&Trajectory, Vec<usize>)> =
-        labelled.iter().map(|(t, st)| (t, st.clone())).collect();
-    let vars = pg.vars();
-    let pool = |n: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build()
-            .unwrap()
-    };
+    let items: Vec<(&Trajectory, Vec<usize>)> = labelled
+        .iter()
+        .map(|t| (t, (0..t.len()).collect()))
+        .collect();
     let run = |shards: usize, threads: usize| {
-        pool(threads).install(|| stages::pgpp_sharded(&pg.vlm, &items, &ctx, 3.2, shards).unwrap())
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads);
+        let pool = pool.build().unwrap();
+        pool.install(|| stages::pgpp_sharded(&pg.vlm, &items, &ctx, 3.2, shards).unwrap())
     };
     let (g1, l1, m1) = run(1, 1);
     let (g3, l3, m3) = run(3, 2);
-    assert_eq!(m1["samples"], m3["samples"]);
-    assert_eq!(m1["inflections"], m3["inflections"]);
+    assert_eq!(
+        (m1["samples"], m1["inflections"]),
+        (m3["samples"], m3["inflections"])
+    );
     assert!(
         (l1 - l3).abs() <= 1e-5 * l1.abs(),
         "one pass {l1} vs 3 shards {l3}"
     );
+    let vars = pg.vars();
     let mut compared = 0;
     for (name, v) in &vars {
-        let a = g1.get(v.as_tensor());
-        let b = g3.get(v.as_tensor());
+        let (a, b) = (g1.get(v.as_tensor()), g3.get(v.as_tensor()));
         assert_eq!(a.is_some(), b.is_some(), "{name}");
         let (Some(a), Some(b)) = (a, b) else { continue };
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let scale = a
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let (diff, scale) = (max_abs(&(a - b).unwrap()), max_abs(a));
         assert!(
             diff <= 1e-4 * scale + 1e-7,
             "{name}: gradients differ by {diff} (max {scale})"
@@ -523,12 +514,7 @@ fn sharded_pgpp_equals_one_pass_in_loss_and_gradients_on_any_thread_count() {
     assert_eq!(la.to_bits(), lb.to_bits());
     for (name, v) in &vars {
         if let (Some(a), Some(b)) = (ga.get(v.as_tensor()), gb.get(v.as_tensor())) {
-            let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-            let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-            assert!(
-                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
-                "{name}"
-            );
+            assert_eq!(max_abs(&(a - b).unwrap()), 0.0, "{name}");
         }
     }
 }
