@@ -10,7 +10,6 @@
 //! --benches` (no `--bench` argument) it runs for 4 seconds and fails on any 5xx or transport
 //! error.
 
-use base64::Engine as _;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
@@ -18,6 +17,10 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+#[path = "../tests/support/frame.rs"]
+mod frame;
+use frame::frame;
 
 const INSTRUCTIONS: [&str; 3] = [
     "walk forward past the red sofa, turn left at the doorway and stop next to the plant",
@@ -73,20 +76,6 @@ fn metric(base: &str, name: &str) -> f64 {
         .and_then(|l| l.split_whitespace().nth(1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(f64::NAN)
-}
-
-fn frame(size: usize, seed: u64) -> Value {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let rgb: Vec<u8> = (0..size * size * 3)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 24) as u8
-        })
-        .collect();
-    json!({"format": "rgb8", "width": size, "height": size,
-           "data": base64::engine::general_purpose::STANDARD.encode(rgb)})
 }
 
 /// One client: episodes of 5 to 40 steps, each then deleted, or abandoned (to expire or be

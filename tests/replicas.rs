@@ -8,12 +8,15 @@
 //! Needs `nginx` on PATH (scripts/setup.sh installs it), so it is ignored by a plain
 //! `cargo test`; scripts/test.sh runs it with `--ignored`.
 
-use base64::Engine as _;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant};
+
+#[path = "support/frame.rs"]
+mod frame;
+use frame::frame;
 
 const INSTRUCTION: &str =
     "walk forward past the red sofa, turn left at the doorway and stop next to the plant";
@@ -133,20 +136,6 @@ fn nginx_binary() -> PathBuf {
     } else {
         "/usr/sbin/nginx".into()
     }
-}
-
-fn frame(size: usize, seed: u64) -> Value {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let rgb: Vec<u8> = (0..size * size * 3)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 24) as u8
-        })
-        .collect();
-    json!({"format": "rgb8", "width": size, "height": size,
-           "data": base64::engine::general_purpose::STANDARD.encode(rgb)})
 }
 
 /// What one step answered: status, body, and which replica nginx used (when behind it).
