@@ -125,6 +125,16 @@ def map_case(context, case):
     return case
 
 
+def sendable(body) -> bool:
+    """False for a multipart body with an empty array as a field: the multipart encoder sends
+    no part for it, so the request that reaches the server has lost the violation that made
+    the case negative (CI saw `request: []` go out as an image-only step, rightly answered
+    200)."""
+    if not isinstance(body, dict) or isinstance(body.get("image"), dict):
+        return True
+    return not any(v == [] for v in body.values())
+
+
 @schemathesis.hook
 def filter_case(context, case):
-    return within_token_limit(case.body)
+    return within_token_limit(case.body) and sendable(case.body)
