@@ -9,7 +9,7 @@
 use std::sync::OnceLock;
 
 /// Cores this process may run on.
-pub fn cores() -> usize {
+fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 

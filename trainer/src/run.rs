@@ -15,7 +15,7 @@ use crate::error::{file_err, Result, TrainError};
 use crate::eval;
 use crate::module::{self, write_atomic, TrainModule};
 use crate::optim::AdamW;
-use crate::stages::{self, Ctx, Metrics};
+use crate::stages::{self, merge, Ctx, Metrics};
 use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
@@ -1087,12 +1087,6 @@ impl Trainer {
             },
         );
         Ok(m)
-    }
-}
-
-fn merge(into: &mut Metrics, m: Metrics) {
-    for (k, v) in m {
-        *into.entry(k).or_insert(0.0) += v;
     }
 }
 

@@ -38,6 +38,13 @@ fn add(m: &mut Metrics, k: &str, v: f64) {
     *m.entry(k.to_string()).or_insert(0.0) += v;
 }
 
+/// Adds every metric of `m` into `into`.
+pub(crate) fn merge(into: &mut Metrics, m: Metrics) {
+    for (k, v) in m {
+        *into.entry(k).or_insert(0.0) += v;
+    }
+}
+
 /// SAPP over decision points `steps` of one trajectory: the sum over samples of L_prefix (or
 /// the final-step anchor CE_L, or the start anchor), plus L_mono over the pairs, plus the
 /// time prior when enabled. Returns (loss, metrics summed over samples).
@@ -833,9 +840,7 @@ pub fn grads_in_parallel<T: Sync>(
     for d in done {
         let (g, l, m) = d?;
         loss += l;
-        for (k, v) in m {
-            add(&mut metrics, &k, v);
-        }
+        merge(&mut metrics, m);
         match grads.as_mut() {
             None => grads = Some(g),
             Some(all) => all.extend(g)?,
