@@ -293,17 +293,10 @@ fn pass_cost(
     context: usize,
     vision_patches: usize,
 ) -> (f64, f64) {
-    let specs = weights::specs(cfg);
-    let count = |p: &str| {
-        specs
-            .iter()
-            .filter(|s| s.name.starts_with(p))
-            .map(|s| s.numel())
-            .sum::<usize>() as f64
-    };
+    let n = weights::ParamCounts::of(cfg);
     let vocab = (cfg.llm.vocab_size * cfg.llm.hidden_size) as f64;
-    let llm = count("llm.") - vocab; // embedding lookups are gathers, not matmuls
-    let vis = count("vision_tower.") + count("mm_projector.");
+    let llm = n.llm as f64 - vocab; // embedding lookups are gathers, not matmuls
+    let vis = (n.vision + n.projector) as f64;
     let per = |p: f64| match precision {
         Precision::F32 => 4.0 * p,
         Precision::F16 => 2.0 * p,

@@ -236,10 +236,14 @@ pub struct ErrorOut {
     pub error: ErrorBody,
 }
 
-/// The error answers both `/act` routes share beyond their own 400, 401 and 404.
+/// The answers both `/act` routes share beyond their own 400 and 404.
 #[derive(utoipa::IntoResponses)]
-#[allow(dead_code)] // documentation only: the answers are built by `ApiError`
-pub enum StepErrors {
+#[allow(dead_code)] // documentation only: the answers are built by the handlers and `ApiError`
+pub enum StepAnswers {
+    #[response(status = 200, description = "The actions to execute")]
+    Acted(ActResponse),
+    #[response(status = 401, description = "unauthorized (bearer token)")]
+    Unauthorized(ErrorOut),
     #[response(status = 409, description = "episode_busy")]
     Busy(ErrorOut),
     #[response(status = 413, description = "payload_too_large")]
@@ -298,7 +302,7 @@ pub struct ModelInfo {
         crate::metrics,
         crate::openapi_json
     ),
-    components(schemas(ActMeta))
+    components(schemas(ActMeta, ActResponse))
 )]
 struct ApiDoc;
 

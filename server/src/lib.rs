@@ -169,11 +169,9 @@ async fn read_body(st: &AppState, body: Body) -> Result<axum::body::Bytes, ApiEr
         )
     ),
     responses(
-        (status = 200, description = "The actions to execute", body = ActResponse),
         (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, missing_instruction, bad_instruction, bad_episode_id, bad_multipart", body = ErrorOut),
-        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
         (status = 404, description = "unknown_episode", body = ErrorOut),
-        api::StepErrors
+        api::StepAnswers
     )
 )]
 async fn act(State(st): State<AppState>, req: Request) -> Result<Json<ActResponse>, ApiError> {
@@ -212,11 +210,9 @@ async fn step(
         )
     ),
     responses(
-        (status = 200, description = "The actions to execute", body = ActResponse),
         (status = 400, description = "Bad input: bad_json, bad_base64, bad_image, missing_image, bad_instruction, bad_episode_id (also for an episode_id in the body), bad_multipart", body = ErrorOut),
-        (status = 401, description = "unauthorized (bearer token)", body = ErrorOut),
         (status = 404, description = "unknown_episode: expired, deleted, never started, or held by a replica that is gone; send `instruction` to start it again", body = ErrorOut),
-        api::StepErrors
+        api::StepAnswers
     )
 )]
 async fn episode_act(

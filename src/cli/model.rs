@@ -107,20 +107,8 @@ pub(crate) fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
     let (mut file, mut resident, mut kv) = (0, 0, 0);
     let mut bad = Vec::new();
     for (module, v) in [(Module::Prm, &cfg.prm), (Module::PgVla, &cfg.pgvla)] {
-        let specs = weights::specs(v);
-        let count = |p: &str| {
-            specs
-                .iter()
-                .filter(|s| s.name.starts_with(p))
-                .map(|s| s.numel())
-                .sum::<usize>()
-        };
-        let (vis, proj, llm) = (
-            count("vision_tower."),
-            count("mm_projector."),
-            count("llm."),
-        );
-        let total = vis + proj + llm;
+        let n = weights::ParamCounts::of(v);
+        let (vis, proj, llm, total) = (n.vision, n.projector, n.llm, n.total());
         println!("\n{module}:");
         println!(
             "  vision   {} wide, {} layers ({} run, select_layer {}), {} heads, MLP {}, patch {}, {} px -> {} tokens/frame",

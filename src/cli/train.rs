@@ -270,12 +270,17 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
         Pretrainer::create(&a.out, cfg)?
     };
     p.run(&mut Bars { bar: None })?;
-    eprintln!(
-        "done in {:.1} min; base model: {}",
-        t0.elapsed().as_secs_f64() / 60.0,
-        a.out.join("model").display()
-    );
+    finished(t0, "base model", &a.out);
     Ok(())
+}
+
+/// The closing line of a run: its wall time and where its model is.
+fn finished(t0: std::time::Instant, what: &str, out: &std::path::Path) {
+    eprintln!(
+        "done in {:.1} min; {what}: {}",
+        t0.elapsed().as_secs_f64() / 60.0,
+        out.join("model").display()
+    );
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
@@ -342,11 +347,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         return Ok(());
     }
     trainer.run(&mut Bars { bar: None })?;
-    eprintln!(
-        "done in {:.1} min; model: {}",
-        t0.elapsed().as_secs_f64() / 60.0,
-        a.out.join("model").display()
-    );
+    finished(t0, "model", &a.out);
     Ok(())
 }
 

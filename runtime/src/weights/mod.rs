@@ -90,6 +90,37 @@ impl Spec {
     }
 }
 
+/// A module's parameter counts by part (the tensors under `vision_tower.`, `mm_projector.`
+/// and `llm.`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ParamCounts {
+    pub vision: usize,
+    pub projector: usize,
+    pub llm: usize,
+}
+
+impl ParamCounts {
+    pub fn of(cfg: &VlmConfig) -> ParamCounts {
+        let specs = specs(cfg);
+        let under = |p: &str| {
+            specs
+                .iter()
+                .filter(|s| s.name.starts_with(p))
+                .map(Spec::numel)
+                .sum::<usize>()
+        };
+        ParamCounts {
+            vision: under("vision_tower."),
+            projector: under("mm_projector."),
+            llm: under("llm."),
+        }
+    }
+
+    pub fn total(&self) -> usize {
+        self.vision + self.projector + self.llm
+    }
+}
+
 /// Every tensor of a module, in a fixed order.
 pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
     let mut out = Vec::new();
