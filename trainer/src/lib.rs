@@ -13,6 +13,7 @@ pub mod data;
 mod error;
 pub mod eval;
 pub mod export;
+mod labels;
 pub mod losses;
 pub mod module;
 pub mod optim;

@@ -13,6 +13,7 @@ use crate::config::{Stage, TrainConfig, Variant};
 use crate::data::{self, Driver, Trajectory, TrajectoryRecord};
 use crate::error::{file_err, Result, TrainError};
 use crate::eval;
+use crate::labels;
 use crate::module::{self, write_atomic, TrainModule};
 use crate::optim::AdamW;
 use crate::stages::{self, merge, Ctx, Metrics};
@@ -130,6 +131,8 @@ pub struct PgppBench {
 const VISION_PREFIX: &str = "vision_tower.";
 /// Sequences per batched labelling pass of the frozen PRM (stage 2).
 const LABEL_BATCH: usize = 128;
+/// Expert trajectories labelled per call before stage 2 (`Trainer::label_experts`).
+const LABEL_CHUNK: usize = 256;
 
 fn step_rng(seed: u64, stage: Stage, step: usize) -> ChaCha8Rng {
     let mut x = seed
@@ -407,8 +410,118 @@ impl Trainer {
         if let Some(o) = pg_opt {
             o.save(&ck.join(safetensors_name("adam_pgvla")))?;
         }
+        self.save_labels()?;
         // The state last: a checkpoint counts only once its weights are written.
         write_json(&ck.join("state.json"), &self.state)
+    }
+
+    /// Where stage 2 keeps the frozen PRM's labels of the expert data (`labels`).
+    fn labels_path(&self) -> PathBuf {
+        self.dir.join("checkpoint").join("labels.bin")
+    }
+
+    /// Stage 2's expert (or offline) trajectories in index order, while all of them exist.
+    fn base_trajectories(&self) -> Option<Vec<&Trajectory>> {
+        match &self.offline {
+            Some(o) => Some(o.iter().collect()),
+            None => (0..self.base_len()).map(|i| self.experts.get(&i)).collect(),
+        }
+    }
+
+    /// Writes the expert data's progress labels during stage 2 when the PG-VLA reads progress
+    /// (the DAgger pool's travel in `state.json`: its rollouts label themselves).
+    fn save_labels(&self) -> Result<()> {
+        if self.state.stage != Some(Stage::Pgpp) || !self.model.use_progress {
+            return Ok(());
+        }
+        if let Some(trajs) = self.base_trajectories() {
+            write_atomic(&self.labels_path(), &labels::encode(trajs.into_iter()))?;
+        }
+        Ok(())
+    }
+
+    /// Reads the labels a killed stage 2 saved; returns the points labelled (0 without a file).
+    fn load_labels(&mut self) -> Result<usize> {
+        let path = self.labels_path();
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+            Err(e) => return Err(file_err(&path, e)),
+        };
+        let mut trajs: Vec<&mut Trajectory> = match &mut self.offline {
+            Some(o) => o.iter_mut().collect(),
+            None => {
+                let mut all: Vec<(&usize, &mut Trajectory)> = self.experts.iter_mut().collect();
+                all.sort_unstable_by_key(|(i, _)| **i);
+                all.into_iter().map(|(_, t)| t).collect()
+            }
+        };
+        labels::decode_into(&path, &bytes, &mut trajs)
+    }
+
+    /// Labels every expert (or offline) decision point with the frozen PRM before stage 2's
+    /// first step, in large batches on all cores, saving the labels every few minutes so that a
+    /// killed run keeps them. Labels saved by an earlier attempt at this stage are reused.
+    fn label_experts(
+        &mut self,
+        frozen: &pthink_runtime::Vlm,
+        resuming: bool,
+        obs: &mut dyn Observer,
+    ) -> Result<()> {
+        if !self.model.use_progress {
+            return Ok(());
+        }
+        let loaded = if resuming {
+            self.load_labels()?
+        } else {
+            match std::fs::remove_file(self.labels_path()) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(file_err(&self.labels_path(), e))
+                }
+                _ => 0,
+            }
+        };
+        let n = self.base_len();
+        let mut todo = Vec::new();
+        for i in 0..n {
+            if self
+                .stage2_trajectory(i)?
+                .progress
+                .iter()
+                .any(Option::is_none)
+            {
+                todo.push(i);
+            }
+        }
+        obs.event(&Event::Info(format!(
+            "labelling {} of {n} expert trajectories with the frozen PRM ({loaded} points read from {})",
+            todo.len(),
+            self.labels_path().display()
+        )));
+        let t0 = Instant::now();
+        let mut saved = Instant::now();
+        let mut done = 0;
+        for chunk in todo.chunks(LABEL_CHUNK) {
+            self.label_many(chunk, frozen)?;
+            done += chunk.len();
+            if saved.elapsed().as_secs() >= 300 {
+                self.save_labels()?;
+                saved = Instant::now();
+                obs.event(&Event::Info(format!(
+                    "labelled {done} of {} trajectories in {:.0} s",
+                    todo.len(),
+                    t0.elapsed().as_secs_f64()
+                )));
+            }
+        }
+        if !todo.is_empty() {
+            self.save_labels()?;
+        }
+        let mut points = 0;
+        for &i in &todo {
+            points += self.stage2_trajectory(i)?.len();
+        }
+        self.log(serde_json::json!({"event": "labels", "trajectories": todo.len(), "points": points, "loaded_points": loaded, "seconds": t0.elapsed().as_secs_f64()}))
     }
 
     /// Rolls out the expert on every training episode not done yet, on all cores, and computes
@@ -585,6 +698,13 @@ impl Trainer {
         } else {
             None
         };
+        if let Some(frozen) = &frozen_prm {
+            if !resuming {
+                // A killed labelling pass resumes from here, its labels with it.
+                self.checkpoint(prm_opt.as_ref(), pg_opt.as_ref())?;
+            }
+            self.label_experts(frozen, resuming, obs)?;
+        }
         for step in from..sched.steps {
             if let Some(b) = budget {
                 if *b == 0 {

@@ -267,6 +267,18 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     drop(t);
     let mut t = Trainer::resume(b.path()).unwrap();
     t.run(&mut Quiet).unwrap();
+    // The resumed stage 2 read the expert data's progress labels instead of recomputing them
+    // (checkpoint/labels.bin); the parameters below show that they were the same.
+    let log = std::fs::read_to_string(b.path().join("log.jsonl")).unwrap();
+    let labels: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["event"] == "labels")
+        .collect();
+    assert_eq!(labels.len(), 2, "{labels:?}");
+    assert_eq!(labels[0]["loaded_points"], 0);
+    assert!(labels[1]["loaded_points"].as_u64().unwrap() > 0);
+    assert_eq!(labels[1]["trajectories"], 0);
     for f in ["prm.f32.safetensors", "pgvla.f32.safetensors"] {
         let x = std::fs::read(a.path().join("model").join(f)).unwrap();
         let y = std::fs::read(b.path().join("model").join(f)).unwrap();
