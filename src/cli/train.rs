@@ -189,9 +189,11 @@ impl Observer for Bars {
                     b.set_message(msg);
                 }
             }
+            // A hidden bar (output not a terminal, e.g. a log file) prints nothing, so the
+            // line goes to stderr itself.
             Event::Info(s) => match &self.bar {
-                Some(b) => b.println(s),
-                None => eprintln!("{s}"),
+                Some(b) if !b.is_hidden() => b.println(s),
+                _ => eprintln!("{s}"),
             },
             Event::StageEnd { stage, seconds } => {
                 if let Some(b) = self.bar.take() {
