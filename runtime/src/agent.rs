@@ -4,12 +4,8 @@
 //! back to the frame checkpoint -> StepOutput.
 
 use crate::cache::{FrameCache, KvCache};
-use crate::config::{
-    numeric_progress_text, HistoryMode, ModelConfig, ProgressDecode, ProgressKind,
-};
-use crate::decode::{
-    decode_actions, greedy_progress, prefix_progress, speculative_progress, DecodedAction,
-};
+use crate::config::{numeric_progress_text, HistoryMode, ModelConfig, ProgressKind};
+use crate::decode::{decode_actions, decode_progress, DecodedAction, ProgressQuery};
 use crate::error::{Result, RuntimeError};
 use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
@@ -484,25 +480,18 @@ impl Episode {
                     let text = numeric_progress_text(f.last().copied().unwrap_or(0.0));
                     agent.tokenizer.encode(&text)?
                 }
-                ProgressKind::Text
-                    if opts.speculative || cfg.progress_decode == ProgressDecode::Prefix =>
-                {
-                    let decode = match cfg.progress_decode {
-                        ProgressDecode::Prefix => prefix_progress,
-                        ProgressDecode::Greedy => speculative_progress,
-                    };
-                    decode(
-                        &agent.prm,
-                        &mut self.prm.cache,
-                        sp.progress,
-                        &self.instruction,
-                        sp.eos,
+                ProgressKind::Text => decode_progress(
+                    &agent.prm,
+                    &mut self.prm.cache,
+                    &ProgressQuery {
+                        marker: sp.progress,
+                        draft: &self.instruction,
+                        eos: sp.eos,
                         max,
-                    )?
-                }
-                ProgressKind::Text => {
-                    greedy_progress(&agent.prm, &mut self.prm.cache, sp.progress, sp.eos, max)?
-                }
+                    },
+                    cfg.progress_decode,
+                    opts.speculative,
+                )?,
             };
             self.prm.cache.truncate(ck);
             p

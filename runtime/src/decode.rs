@@ -5,6 +5,7 @@
 //! the PG-VLA (exactly K tokens from the 10 actions).
 
 use crate::cache::KvCache;
+use crate::config::ProgressDecode;
 use crate::model::{Mode, Piece, Vlm};
 use candle_core::{Result, Tensor, D};
 use rand::{Rng, SeedableRng};
@@ -80,16 +81,41 @@ fn last_logits(vlm: &Vlm, hidden: &Tensor) -> Result<Vec<f32>> {
         .to_vec1()
 }
 
-/// Progress text from the PRM, greedy: feeds `marker`, then decodes until `eos` or `max`
-/// tokens. The cache is left after the generated tokens (the caller rolls it back).
-pub fn greedy_progress(
+/// What the PRM's progress is decoded from, after its prompt is in the cache.
+#[derive(Clone, Copy, Debug)]
+pub struct ProgressQuery<'a> {
+    /// The token that opens the progress (`<progress>`).
+    pub marker: u32,
+    /// The instruction: the progress is (almost always) a prefix of it, so it is the draft of
+    /// speculative decoding and the candidates of prefix decoding.
+    pub draft: &'a [u32],
+    pub eos: u32,
+    /// The most tokens the progress may have.
+    pub max: usize,
+}
+
+/// The PRM's progress text as the model config says to decode it: the most likely prefix
+/// ([`prefix_progress`]), or greedy text, verified against the draft when `speculative`
+/// ([`speculative_progress`], the same output as [`greedy_progress`], faster). The cache is left
+/// after what was fed (the caller rolls it back).
+pub fn decode_progress(
     vlm: &Vlm,
     cache: &mut KvCache,
-    marker: u32,
-    eos: u32,
-    max: usize,
+    q: &ProgressQuery,
+    how: ProgressDecode,
+    speculative: bool,
 ) -> Result<Vec<u32>> {
-    greedy_after(vlm, cache, marker, Vec::new(), eos, max)
+    match how {
+        ProgressDecode::Prefix => prefix_progress(vlm, cache, q),
+        ProgressDecode::Greedy if speculative => speculative_progress(vlm, cache, q),
+        ProgressDecode::Greedy => greedy_progress(vlm, cache, q),
+    }
+}
+
+/// Progress text from the PRM, greedy: feeds the marker, then decodes until eos or `max`
+/// tokens (the draft is not used). The cache is left after the generated tokens.
+pub fn greedy_progress(vlm: &Vlm, cache: &mut KvCache, q: &ProgressQuery) -> Result<Vec<u32>> {
+    greedy_after(vlm, cache, q.marker, Vec::new(), q.eos, q.max)
 }
 
 /// Greedy decoding from `tok`, the next token to feed: appends to `out` until eos or `max`
@@ -118,14 +144,13 @@ fn greedy_after(
 /// greedy prediction after every draft prefix; the longest agreeing prefix is accepted, and
 /// decoding continues greedily after the first disagreement. Identical to
 /// [`greedy_progress`] by construction.
-pub fn speculative_progress(
-    vlm: &Vlm,
-    cache: &mut KvCache,
-    marker: u32,
-    draft: &[u32],
-    eos: u32,
-    max: usize,
-) -> Result<Vec<u32>> {
+pub fn speculative_progress(vlm: &Vlm, cache: &mut KvCache, q: &ProgressQuery) -> Result<Vec<u32>> {
+    let ProgressQuery {
+        marker,
+        draft,
+        eos,
+        max,
+    } = *q;
     let base = cache.len();
     let draft = &draft[..draft.len().min(max)];
     let logits = draft_logits(vlm, cache, marker, draft)?; // [1 + L, vocab]
@@ -196,15 +221,8 @@ fn draft_logits(vlm: &Vlm, cache: &mut KvCache, marker: u32, draft: &[u32]) -> R
 /// Progress as the most likely prefix of the instruction: argmin_k CE_k over k = 1..=L
 /// (the first on ties), L the draft cut to `max` tokens, from one forward pass over marker +
 /// draft. Empty for an empty draft.
-pub fn prefix_progress(
-    vlm: &Vlm,
-    cache: &mut KvCache,
-    marker: u32,
-    draft: &[u32],
-    eos: u32,
-    max: usize,
-) -> Result<Vec<u32>> {
-    let (draft, ll) = scored_draft(vlm, cache, marker, draft, eos, max)?;
+pub fn prefix_progress(vlm: &Vlm, cache: &mut KvCache, q: &ProgressQuery) -> Result<Vec<u32>> {
+    let (draft, ll) = scored_draft(vlm, cache, q)?;
     Ok(draft[..most_likely_prefix_len(&ll)].to_vec())
 }
 
@@ -214,13 +232,10 @@ pub fn prefix_progress(
 pub fn sample_prefix(
     vlm: &Vlm,
     cache: &mut KvCache,
-    marker: u32,
-    draft: &[u32],
-    eos: u32,
-    max: usize,
+    q: &ProgressQuery,
     sampler: &mut Sampler,
 ) -> Result<Vec<u32>> {
-    let (draft, ll) = scored_draft(vlm, cache, marker, draft, eos, max)?;
+    let (draft, ll) = scored_draft(vlm, cache, q)?;
     Ok(match ll.is_empty() {
         true => Vec::new(),
         false => draft[..sampler.sample(&ll).0 + 1].to_vec(),
@@ -231,28 +246,27 @@ pub fn sample_prefix(
 fn scored_draft<'a>(
     vlm: &Vlm,
     cache: &mut KvCache,
-    marker: u32,
-    draft: &'a [u32],
-    eos: u32,
-    max: usize,
+    q: &ProgressQuery<'a>,
 ) -> Result<(&'a [u32], Vec<f32>)> {
-    let draft = &draft[..draft.len().min(max)];
+    let draft = &q.draft[..q.draft.len().min(q.max)];
     if draft.is_empty() {
         return Ok((draft, Vec::new()));
     }
-    let ll = prefix_loglik(&draft_logits(vlm, cache, marker, draft)?, draft, eos)?;
+    let ll = prefix_loglik(&draft_logits(vlm, cache, q.marker, draft)?, draft, q.eos)?;
     Ok((draft, ll))
 }
 
-/// Sampled progress text with per-token log-probs (for PPCF's hypotheses).
+/// Sampled progress text with per-token log-probs (for PPCF's hypotheses; the draft is not
+/// used).
 pub fn sample_progress(
     vlm: &Vlm,
     cache: &mut KvCache,
-    marker: u32,
-    eos: u32,
-    max: usize,
+    q: &ProgressQuery,
     sampler: &mut Sampler,
 ) -> Result<(Vec<u32>, Vec<f32>, bool)> {
+    let ProgressQuery {
+        marker, eos, max, ..
+    } = *q;
     let (mut out, mut lps) = (Vec::new(), Vec::new());
     let h = vlm.forward(&[Piece::Tokens(&[marker])], Some(cache), Mode::Infer)?;
     let mut logits = last_logits(vlm, &h)?;

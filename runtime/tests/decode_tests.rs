@@ -3,7 +3,7 @@ mod common;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
     decode_actions, greedy_progress, log_softmax, prefix_loglik, prefix_progress, sample_prefix,
-    speculative_progress, Sampler,
+    speculative_progress, ProgressQuery, Sampler,
 };
 use pthink_runtime::{Mode, Piece};
 use rand::{Rng, SeedableRng};
@@ -26,11 +26,15 @@ fn speculative_decoding_equals_greedy_on_100_prompts() {
             let mut cache = KvCache::new(&cfg.prm.llm, 64).unwrap();
             vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer)
                 .unwrap();
+            let q = |draft| ProgressQuery {
+                marker: sp.progress,
+                draft,
+                eos: sp.eos,
+                max: 24,
+            };
             match spec {
-                None => greedy_progress(&vlm, &mut cache, sp.progress, sp.eos, 24).unwrap(),
-                Some(d) => {
-                    speculative_progress(&vlm, &mut cache, sp.progress, d, sp.eos, 24).unwrap()
-                }
+                None => greedy_progress(&vlm, &mut cache, &q(&[])).unwrap(),
+                Some(d) => speculative_progress(&vlm, &mut cache, &q(d)).unwrap(),
             }
         };
         let greedy = run(None);
@@ -175,32 +179,27 @@ fn prefix_decoding_picks_the_most_likely_prefix_on_50_prompts() {
         vlm.forward(&[Piece::Tokens(&prompt)], Some(&mut cache), Mode::Infer)
             .unwrap();
         let ck = cache.len();
-        let fast = prefix_progress(&vlm, &mut cache, sp.progress, &draft, sp.eos, 24).unwrap();
+        let q = |draft, max| ProgressQuery {
+            marker: sp.progress,
+            draft,
+            eos: sp.eos,
+            max,
+        };
+        let fast = prefix_progress(&vlm, &mut cache, &q(&draft, 24)).unwrap();
         let best = (0..slow.len()).fold(0, |b, k| if slow[k] > slow[b] { k } else { b });
         assert_eq!(fast, draft[..best + 1].to_vec(), "case {case}");
         // The cap: never longer than `max`, and the empty draft gives the empty progress.
         cache.truncate(ck);
-        let capped = prefix_progress(&vlm, &mut cache, sp.progress, &draft, sp.eos, 2).unwrap();
+        let capped = prefix_progress(&vlm, &mut cache, &q(&draft, 2)).unwrap();
         assert!(!capped.is_empty() && capped.len() <= 2 && draft.starts_with(&capped));
         cache.truncate(ck);
-        assert!(
-            prefix_progress(&vlm, &mut cache, sp.progress, &[], sp.eos, 24)
-                .unwrap()
-                .is_empty()
-        );
+        assert!(prefix_progress(&vlm, &mut cache, &q(&[], 24))
+            .unwrap()
+            .is_empty());
         // Sampled hypotheses are prefixes of the draft.
         let mut sampler = Sampler::new(case, 1.0, 1.0);
         cache.truncate(ck);
-        let h = sample_prefix(
-            &vlm,
-            &mut cache,
-            sp.progress,
-            &draft,
-            sp.eos,
-            24,
-            &mut sampler,
-        )
-        .unwrap();
+        let h = sample_prefix(&vlm, &mut cache, &q(&draft, 24), &mut sampler).unwrap();
         assert!(!h.is_empty() && draft.starts_with(&h), "case {case}: {h:?}");
     }
 }

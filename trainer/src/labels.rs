@@ -85,13 +85,15 @@ pub fn decode_into(path: &Path, bytes: &[u8], trajs: &mut [&mut Trajectory]) -> 
                 k if (k as usize) <= t.instruction.len() => {
                     Some(t.instruction[..k as usize].to_vec())
                 }
-                k => return Err(file_err(
-                    path,
-                    format!(
+                k => {
+                    return Err(file_err(
+                        path,
+                        format!(
                         "trajectory {i}, point {p}: prefix of {k} tokens, the instruction has {}",
                         t.instruction.len()
                     ),
-                )),
+                    ))
+                }
             };
             labelled += usize::from(label.is_some());
             t.progress[p] = label;

@@ -10,8 +10,8 @@ use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
-    log_softmax as lsm_vec, most_likely_prefix_len, prefix_loglik, prefix_progress, sample_prefix,
-    sample_progress, speculative_progress, Sampler,
+    decode_progress, log_softmax as lsm_vec, most_likely_prefix_len, prefix_loglik, sample_prefix,
+    sample_progress, ProgressQuery, Sampler,
 };
 use pthink_runtime::{
     numeric_progress_text, Mode, ModelConfig, Piece, ProgressDecode, ProgressKind, Tokenizer, Vlm,
@@ -168,20 +168,13 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         let hist = prompt::history(ctx.model, t);
         prompt::Prompt::new(&bank, &pre, sp.image).prefill(prm, &hist, &mut cache)?;
         let p = match ctx.model.progress {
-            ProgressKind::Text => {
-                let decode = match ctx.model.progress_decode {
-                    ProgressDecode::Prefix => prefix_progress,
-                    ProgressDecode::Greedy => speculative_progress,
-                };
-                decode(
-                    prm,
-                    &mut cache,
-                    sp.progress,
-                    &traj.instruction,
-                    sp.eos,
-                    ctx.model.max_progress_tokens,
-                )?
-            }
+            ProgressKind::Text => decode_progress(
+                prm,
+                &mut cache,
+                &progress_query(ctx, traj),
+                ctx.model.progress_decode,
+                true,
+            )?,
             ProgressKind::Numeric => {
                 let h = prm.forward(
                     &[Piece::Tokens(&prompt::prm_suffix(sp))],
@@ -327,6 +320,16 @@ pub fn prefix_scores(
         out.push((p.item, p.t, ll));
     }
     Ok(out)
+}
+
+/// The PRM's progress query for `traj`: its instruction as the draft, the model's cap.
+fn progress_query<'a>(ctx: &Ctx, traj: &'a Trajectory) -> ProgressQuery<'a> {
+    ProgressQuery {
+        marker: ctx.tok.special.progress,
+        draft: &traj.instruction,
+        eos: ctx.tok.special.eos,
+        max: ctx.model.max_progress_tokens,
+    }
 }
 
 /// The PG-VLA's suffix: `<progress> progress <actions>` (just `<actions>` without progress).
@@ -520,25 +523,11 @@ pub fn ppcf_sample(
     };
     for _ in 0..ctx.cfg.group {
         let (hyp, ended) = if ctx.model.progress_decode == ProgressDecode::Prefix {
-            let hyp = sample_prefix(
-                prm,
-                &mut cp,
-                sp.progress,
-                &traj.instruction,
-                sp.eos,
-                ctx.model.max_progress_tokens,
-                sampler,
-            )?;
+            let hyp = sample_prefix(prm, &mut cp, &progress_query(ctx, traj), sampler)?;
             (hyp, true)
         } else {
-            let (hyp, _, ended) = sample_progress(
-                prm,
-                &mut cp,
-                sp.progress,
-                sp.eos,
-                ctx.model.max_progress_tokens,
-                sampler,
-            )?;
+            let (hyp, _, ended) =
+                sample_progress(prm, &mut cp, &progress_query(ctx, traj), sampler)?;
             (hyp, ended)
         };
         cp.truncate(ckp);
