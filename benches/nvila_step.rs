@@ -1,5 +1,6 @@
 //! One nvila-2b agent step with int8 weights: cold (first frame) and warm (the next ones),
-//! split into vision / PRM / PG-VLA. Gated: it runs only with
+//! split into its phases (vision tower, projector, each module's prefill and decode) with the
+//! tokens each phase fed. Gated: it runs only with
 //! `PTHINK_BENCH_NVILA=DIR`, a directory made by
 //! `pthink init --preset nvila-2b --precision int8 --out DIR` (minutes on 2 cores), e.g.
 //! `PTHINK_BENCH_NVILA=/tmp/nvila cargo bench --bench nvila_step`.
@@ -37,17 +38,26 @@ fn main() {
         Camera::square(size as u32),
     );
     let mut episode = agent.start(&ep.instruction_text).expect("start");
-    println!("step  vision_s  prm_s  pgvla_s  total_s");
+    println!(
+        "step  tower_s  projector_s  prm_prefill_s (tokens)  prm_decode_s (tokens)  pgvla_prefill_s (tokens)  pgvla_decode_s (tokens)  total_s"
+    );
     for s in 0..steps {
         let frame = env.observe();
         let out = episode.step(&frame.data, size, size).expect("step");
         let t = &out.timings;
         println!(
-            "{:>4} {:>9.2} {:>6.2} {:>8.2} {:>8.2}",
+            "{:>4} {:>8.2} {:>12.2} {:>14.2} ({:>5}) {:>13.2} ({:>5}) {:>16.2} ({:>5}) {:>15.2} ({:>5}) {:>8.2}",
             s + 1,
-            t.vision_ms / 1e3,
-            t.prm_ms / 1e3,
-            t.pgvla_ms / 1e3,
+            (t.vision_ms - t.projector_ms) / 1e3,
+            t.projector_ms / 1e3,
+            t.prm_prefill_ms / 1e3,
+            t.prm_prefill_tokens,
+            t.prm_decode_ms / 1e3,
+            t.prm_decode_tokens,
+            t.pgvla_prefill_ms / 1e3,
+            t.pgvla_prefill_tokens,
+            t.pgvla_decode_ms / 1e3,
+            t.pgvla_decode_tokens,
             t.total_ms / 1e3
         );
         pthink_bridge::execute(&mut env, &out).expect("the model's actions");

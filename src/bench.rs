@@ -43,6 +43,19 @@ pub struct Floor {
     pub baseline_achieved_over_floor: f64,
 }
 
+/// One phase of our warm decision: its mean time over the timed calls of the first row, the
+/// tokens it fed, and its floor (max(FLOPs / peak, weight bytes / bandwidth), summed over the
+/// modules that run it; a decode phase reads its weights once a pass).
+#[derive(Clone, Debug, Serialize)]
+pub struct Phase {
+    pub name: String,
+    pub ms_per_call: f64,
+    /// Tokens fed per call (frames for the vision phases: one per module).
+    pub tokens_per_call: f64,
+    pub floor_ms: f64,
+    pub over_floor: f64,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub preset: String,
@@ -66,6 +79,8 @@ pub struct Report {
     /// Our agent with one optimisation turned off at a time.
     pub ablations: Vec<Row>,
     pub floor: Floor,
+    /// Our first row's decision, phase by phase, against each phase's floor.
+    pub phases: Vec<Phase>,
     /// Peak resident memory (MB) of building and running every agent, before the floor is
     /// measured; where the OS reports it (Linux).
     pub peak_rss_mb: Option<f64>,
@@ -171,7 +186,11 @@ fn agent(
 /// Replays every episode through our agent, calling it every `executed` actions.
 /// First an untimed warm-up call (its own episode), which pays candle's one-off costs (the
 /// repacking of int8 weights on their first multiply, first allocations).
-fn run_ours(agent: &Arc<Agent>, reps: &[Replay], name: &str) -> Result<Row> {
+fn run_ours(
+    agent: &Arc<Agent>,
+    reps: &[Replay],
+    name: &str,
+) -> Result<(Row, Vec<pthink_runtime::Timings>)> {
     let size = agent.image_size();
     let e = agent.options.executed;
     if let Some(r) = reps.first() {
@@ -179,17 +198,116 @@ fn run_ours(agent: &Arc<Agent>, reps: &[Replay], name: &str) -> Result<Row> {
             .start(&r.instruction)?
             .step(&r.frames[0], size, size)?;
     }
-    let (mut secs, mut calls) = (0.0, 0usize);
+    let (mut secs, mut calls, mut timings) = (0.0, 0usize, Vec::new());
     for r in reps {
         let mut ep = agent.start(&r.instruction)?;
         for f in r.frames.iter().step_by(e) {
             let t = Instant::now();
-            ep.step(f, size, size)?;
+            let out = ep.step(f, size, size)?;
             secs += t.elapsed().as_secs_f64();
             calls += 1;
+            timings.push(out.timings);
         }
     }
-    Ok(row(name, secs, calls, reps, e))
+    Ok((row(name, secs, calls, reps, e), timings))
+}
+
+/// The phases of our decision from the timed calls' `timings`, each against its floor at
+/// `peak` GFLOP/s and `bw` GB/s.
+fn phases(
+    cfg: &ModelConfig,
+    precision: Precision,
+    timings: &[pthink_runtime::Timings],
+    peak: f64,
+    bw: f64,
+) -> Vec<Phase> {
+    let n = timings.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&pthink_runtime::Timings) -> f64| timings.iter().map(f).sum::<f64>() / n;
+    let per = |p: f64| match precision {
+        Precision::F32 => 4.0 * p,
+        Precision::F16 => 2.0 * p,
+        Precision::Int8 => 1.0625 * p,
+    };
+    let floor = |flops: f64, bytes: f64| (flops / (peak * 1e9)).max(bytes / (bw * 1e9)) * 1e3;
+    let modules: Vec<&pthink_runtime::VlmConfig> = if cfg.use_progress {
+        vec![&cfg.prm, &cfg.pgvla]
+    } else {
+        vec![&cfg.pgvla]
+    };
+    // Vision: one new frame per module (the streaming history).
+    let (mut tower, mut projector) = (0.0, 0.0);
+    for v in &modules {
+        let c = weights::ParamCounts::of(v);
+        let patches = (v.vision.image_size / v.vision.patch_size).pow(2) as f64;
+        tower += floor(2.0 * c.vision as f64 * patches, per(c.vision as f64));
+        projector += floor(
+            2.0 * c.projector as f64 * v.tokens_per_frame() as f64,
+            per(c.projector as f64),
+        );
+    }
+    // A decoder phase: `tokens` through it in `passes` passes over a context of about the
+    // window's frames, one row of logits a pass.
+    let decoder = |v: &pthink_runtime::VlmConfig, tokens: f64, passes: f64| {
+        let c = weights::ParamCounts::of(v);
+        let vocab = (v.llm.vocab_size * v.llm.hidden_size) as f64;
+        let l = &v.llm;
+        let context = (40 + cfg.window * (v.tokens_per_frame() + 1)) as f64;
+        let attn = 4.0 * (l.num_hidden_layers * l.hidden_size) as f64 * tokens * context;
+        let flops = 2.0 * (c.llm as f64 - vocab) * tokens + attn + 2.0 * vocab * passes;
+        floor(flops, passes * per(c.llm as f64))
+    };
+    let mut out = Vec::new();
+    let mut push = |name: &str, ms: f64, tokens: f64, floor_ms: f64| {
+        out.push(Phase {
+            name: name.into(),
+            ms_per_call: ms,
+            tokens_per_call: tokens,
+            floor_ms,
+            over_floor: ms / floor_ms.max(1e-12),
+        })
+    };
+    let frames = modules.len() as f64;
+    push(
+        "vision tower",
+        mean(&|t| t.vision_ms - t.projector_ms),
+        frames,
+        tower,
+    );
+    push("projector", mean(&|t| t.projector_ms), frames, projector);
+    if cfg.use_progress {
+        let tokens = mean(&|t| t.prm_prefill_tokens as f64);
+        push(
+            "PRM prefill",
+            mean(&|t| t.prm_prefill_ms),
+            tokens,
+            decoder(&cfg.prm, tokens, 1.0),
+        );
+        // One pass: the draft scored (prefix decoding) or verified and accepted (speculative);
+        // a rejected draft costs more passes, which this floor does not count.
+        let tokens = mean(&|t| t.prm_decode_tokens as f64);
+        push(
+            "PRM decode",
+            mean(&|t| t.prm_decode_ms),
+            tokens,
+            decoder(&cfg.prm, tokens, 1.0),
+        );
+    }
+    let tokens = mean(&|t| t.pgvla_prefill_tokens as f64);
+    push(
+        "PG-VLA prefill",
+        mean(&|t| t.pgvla_prefill_ms),
+        tokens,
+        decoder(&cfg.pgvla, tokens, 1.0),
+    );
+    // The suffix in one pass, then one pass for each action fed back (K passes in all).
+    let tokens = mean(&|t| t.pgvla_decode_tokens as f64);
+    push(
+        "PG-VLA decode",
+        mean(&|t| t.pgvla_decode_ms),
+        tokens,
+        decoder(&cfg.pgvla, tokens, cfg.chunk as f64),
+    );
+    out
 }
 
 /// A row from the measured seconds and calls, projected to whole episodes of `executed`
@@ -348,6 +466,7 @@ pub fn run(
     let reps = replays(episodes, size as u32, max_actions).context("replays")?;
 
     let mut rows = Vec::new();
+    let mut first_timings = Vec::new();
     let variants: [(&str, bool, bool, usize, pthink_runtime::HistoryMode); 5] = [
         (
             "ours (all optimisations)",
@@ -392,7 +511,11 @@ pub fn run(
         a.options.speculative = spec;
         a.options.executed = e;
         a.config.history = hist;
-        rows.push(run_ours(&Arc::new(a), &reps, name)?);
+        let (row, timings) = run_ours(&Arc::new(a), &reps, name)?;
+        if rows.is_empty() {
+            first_timings = timings;
+        }
+        rows.push(row);
     }
     drop(base);
     progress("building the navila-style baseline");
@@ -445,6 +568,7 @@ pub fn run(
     let ours_floor = floor_ms(&ours_passes, peak, bw);
     let b_floor = floor_ms(&b_passes, peak, bw);
     let ours = rows[0].clone();
+    let phases = phases(&cfg, precision, &first_timings, peak, bw);
     Ok(Report {
         preset: preset_name.into(),
         precision: precision.name().into(),
@@ -471,6 +595,7 @@ pub fn run(
         ours,
         baseline: brow,
         ablations: rows[1..].to_vec(),
+        phases,
         peak_rss_mb,
     })
 }

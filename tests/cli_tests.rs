@@ -216,6 +216,34 @@ fn bench_episodes_smoke() {
         "{o}"
     );
     assert_eq!(o["calls_per_episode"], o["whole_calls_per_episode"], "{o}");
+    // The decision by phase: all six (tiny's PG-VLA reads progress), each with a positive
+    // floor, and together about the first row's time per call.
+    let phases = v["phases"].as_array().unwrap();
+    let names: Vec<&str> = phases.iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "vision tower",
+            "projector",
+            "PRM prefill",
+            "PRM decode",
+            "PG-VLA prefill",
+            "PG-VLA decode"
+        ]
+    );
+    assert!(
+        phases.iter().all(|p| p["floor_ms"].as_f64().unwrap() > 0.0),
+        "{v}"
+    );
+    let sum: f64 = phases
+        .iter()
+        .map(|p| p["ms_per_call"].as_f64().unwrap())
+        .sum();
+    let call = o["ms_per_call"].as_f64().unwrap();
+    assert!(
+        sum <= call * 1.01 && sum >= call * 0.5,
+        "phases {sum} ms of a {call} ms call"
+    );
     // Linux reports the peak resident memory (the process holds at least its models).
     if cfg!(target_os = "linux") {
         assert!(v["peak_rss_mb"].as_f64().is_some_and(|mb| mb > 1.0), "{v}");

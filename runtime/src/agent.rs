@@ -60,12 +60,40 @@ pub struct Progress {
     pub ids: Vec<u32>,
 }
 
+/// Where one decision's time went, by phase, and the sizes that set each phase's floor.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Timings {
+    /// Both modules' new frames through their vision tower and projector.
     pub vision_ms: f64,
+    /// The PRM: `prm_prefill_ms + prm_decode_ms`.
     pub prm_ms: f64,
+    /// The PG-VLA: `pgvla_prefill_ms + pgvla_decode_ms`.
     pub pgvla_ms: f64,
     pub total_ms: f64,
+    /// Of `vision_ms`, the projectors.
+    #[serde(default)]
+    pub projector_ms: f64,
+    /// The PRM's prompt (instruction, frames) into its cache.
+    #[serde(default)]
+    pub prm_prefill_ms: f64,
+    /// The PRM's progress, from its marker on.
+    #[serde(default)]
+    pub prm_decode_ms: f64,
+    /// The PG-VLA's prompt (instruction, frames) into its cache.
+    #[serde(default)]
+    pub pgvla_prefill_ms: f64,
+    /// The PG-VLA's suffix (progress, actions marker) and its K action tokens.
+    #[serde(default)]
+    pub pgvla_decode_ms: f64,
+    /// Tokens fed in each phase (the size of its cost; decode phases count every pass's).
+    #[serde(default)]
+    pub prm_prefill_tokens: usize,
+    #[serde(default)]
+    pub prm_decode_tokens: usize,
+    #[serde(default)]
+    pub pgvla_prefill_tokens: usize,
+    #[serde(default)]
+    pub pgvla_decode_tokens: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -286,7 +314,8 @@ impl ModuleState {
         image: u32,
         black: &Tensor,
         reuse: bool,
-    ) -> Result<usize> {
+    ) -> Result<(usize, usize)> {
+        let mut fed = 0;
         if !reuse || self.prefix_len == 0 {
             self.cache.truncate(0);
             vlm.forward(
@@ -295,6 +324,7 @@ impl ModuleState {
                 Mode::Infer,
             )?;
             self.prefix_len = self.cache.len();
+            fed += self.prefix_len;
             self.in_cache.clear();
         }
         // What the cache already holds is reused when it is a prefix of this call's history.
@@ -321,10 +351,12 @@ impl ModuleState {
                 .collect::<Result<Vec<_>>>()?;
             let marker = [image];
             let pieces = prompt::frame_pieces(&marker, frames);
+            let before = self.cache.len();
             vlm.forward(&pieces, Some(&mut self.cache), Mode::Infer)?;
+            fed += self.cache.len() - before;
             self.in_cache.extend_from_slice(new);
         }
-        Ok(self.cache.len())
+        Ok((self.cache.len(), fed))
     }
 }
 
@@ -396,6 +428,7 @@ impl Episode {
         let opts = &agent.options;
         let sp = &agent.tokenizer.special;
         let t0 = Instant::now();
+        let mut projector = std::time::Duration::ZERO;
         let size = agent.image_size();
         let pixels = preprocess(rgb, width, height, size)?;
         let n = self.steps + 1;
@@ -408,16 +441,13 @@ impl Episode {
         let none = || Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu);
         if reuse {
             self.prm.frames.push(if prm_on {
-                agent.prm.encode_frames(&pixels, Mode::Infer)?.squeeze(0)?
+                encode(&agent.prm, &pixels, &mut projector)?
             } else {
                 none()?
             });
-            self.pgvla.frames.push(
-                agent
-                    .pgvla
-                    .encode_frames(&pixels, Mode::Infer)?
-                    .squeeze(0)?,
-            );
+            self.pgvla
+                .frames
+                .push(encode(&agent.pgvla, &pixels, &mut projector)?);
             black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
             black_pg = black_prm.clone();
         } else {
@@ -433,11 +463,11 @@ impl Episode {
                 let (a, b) = if needed[i] {
                     (
                         if prm_on {
-                            agent.prm.encode_frames(px, Mode::Infer)?.squeeze(0)?
+                            encode(&agent.prm, px, &mut projector)?
                         } else {
                             none()?
                         },
-                        agent.pgvla.encode_frames(px, Mode::Infer)?.squeeze(0)?,
+                        encode(&agent.pgvla, px, &mut projector)?,
                     )
                 } else {
                     let z = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
@@ -451,23 +481,28 @@ impl Episode {
             if history.iter().any(|f| f.is_none()) {
                 let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
                 black_prm = if prm_on {
-                    agent.prm.encode_frames(&black, Mode::Infer)?.squeeze(0)?
+                    encode(&agent.prm, &black, &mut projector)?
                 } else {
                     none()?
                 };
-                black_pg = agent.pgvla.encode_frames(&black, Mode::Infer)?.squeeze(0)?;
+                black_pg = encode(&agent.pgvla, &black, &mut projector)?;
             } else {
                 black_prm = Tensor::zeros((1, 1), candle_core::DType::F32, &Device::Cpu)?;
                 black_pg = black_prm.clone();
             }
         }
+        agent.prm.device().synchronize()?;
         let t_vision = t0.elapsed();
 
         // PRM: progress text (not run at all when the PG-VLA does not read it).
+        let (mut prm_prefill, mut prm_fed, mut prm_decoded) = (t_vision, 0, 0);
         let progress = if cfg.use_progress {
-            let ck = self
+            let (ck, fed) = self
                 .prm
                 .sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
+            agent.prm.device().synchronize()?;
+            prm_prefill = t0.elapsed();
+            prm_fed = fed;
             let max = cfg.max_progress_tokens;
             let p = match cfg.progress {
                 ProgressKind::Numeric => {
@@ -493,17 +528,21 @@ impl Episode {
                     opts.speculative,
                 )?,
             };
+            prm_decoded = self.prm.cache.len() - ck;
             self.prm.cache.truncate(ck);
             p
         } else {
             Vec::new()
         };
+        agent.prm.device().synchronize()?;
         let t_prm = t0.elapsed();
 
         // PG-VLA: K actions conditioned on the progress.
-        let ck = self
+        let (ck, pg_fed) = self
             .pgvla
             .sync(&agent.pgvla, &history, sp.image, &black_pg, reuse)?;
+        agent.pgvla.device().synchronize()?;
+        let pg_prefill = t0.elapsed();
         let suffix = prompt::policy_suffix(sp, cfg.use_progress, &progress);
         let chunk = decode_actions(
             &agent.pgvla,
@@ -513,7 +552,9 @@ impl Episode {
             cfg.chunk,
             None,
         )?;
+        let pg_decoded = self.pgvla.cache.len() - ck;
         self.pgvla.cache.truncate(ck);
+        agent.pgvla.device().synchronize()?;
         let t_all = t0.elapsed();
 
         self.steps += 1;
@@ -537,9 +578,30 @@ impl Episode {
                 prm_ms: ms(t_prm - t_vision),
                 pgvla_ms: ms(t_all - t_prm),
                 total_ms: ms(t_all),
+                projector_ms: ms(projector),
+                prm_prefill_ms: ms(prm_prefill - t_vision),
+                prm_decode_ms: ms(t_prm - prm_prefill),
+                pgvla_prefill_ms: ms(pg_prefill - t_prm),
+                pgvla_decode_ms: ms(t_all - pg_prefill),
+                prm_prefill_tokens: prm_fed,
+                prm_decode_tokens: prm_decoded,
+                pgvla_prefill_tokens: pg_fed,
+                pgvla_decode_tokens: pg_decoded,
             },
         })
     }
+}
+
+/// A frame's image tokens through `vlm` (tower, then projector), adding the projector's time
+/// to `projector`.
+fn encode(vlm: &Vlm, pixels: &Tensor, projector: &mut std::time::Duration) -> Result<Tensor> {
+    let features = vlm.vision_features(pixels, Mode::Infer)?;
+    vlm.device().synchronize()?;
+    let t = Instant::now();
+    let tokens = vlm.project(&features, Mode::Infer)?.squeeze(0)?;
+    vlm.device().synchronize()?;
+    *projector += t.elapsed();
+    Ok(tokens)
 }
 
 fn named(a: &DecodedAction) -> ChosenAction {

@@ -8,11 +8,29 @@ fn an_episode_steps_and_reports_timings_and_progress() {
     let agent = common::agent(Precision::Int8, 3);
     let size = agent.image_size();
     let mut ep = agent.start(common::TEXTS[0]).unwrap();
+    let per_frame = agent.prm.config().tokens_per_frame() + 1; // <image> and its tokens
     for s in 0..5 {
         let out = ep.step(&common::frame(size, s), size, size).unwrap();
         assert_eq!(out.chunk.len(), 3);
         assert!(!out.actions.is_empty() && out.actions.len() <= 3);
-        assert!(out.timings.total_ms >= out.timings.vision_ms);
+        let t = &out.timings;
+        assert!(t.total_ms >= t.vision_ms && t.vision_ms >= t.projector_ms);
+        // The phases add up to each module's time.
+        assert!((t.prm_prefill_ms + t.prm_decode_ms - t.prm_ms).abs() < 1e-6);
+        assert!((t.pgvla_prefill_ms + t.pgvla_decode_ms - t.pgvla_ms).abs() < 1e-6);
+        // The first call prefills the instruction and a frame, the next ones one new frame
+        // (the window of 8 is not full yet); the PRM scores its draft after the marker, the
+        // PG-VLA feeds its suffix and the K - 1 actions before the last.
+        if s == 0 {
+            assert!(t.prm_prefill_tokens > per_frame && t.pgvla_prefill_tokens > per_frame);
+        } else {
+            assert_eq!(
+                (t.prm_prefill_tokens, t.pgvla_prefill_tokens),
+                (per_frame, per_frame)
+            );
+        }
+        assert!(t.prm_decode_tokens >= 1);
+        assert!(t.pgvla_decode_tokens >= 3);
         assert!(out.progress.tokens <= agent.config.max_progress_tokens);
     }
     assert_eq!(ep.steps(), 5);

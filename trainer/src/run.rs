@@ -482,17 +482,7 @@ impl Trainer {
             }
         };
         let n = self.base_len();
-        let mut todo = Vec::new();
-        for i in 0..n {
-            if self
-                .stage2_trajectory(i)?
-                .progress
-                .iter()
-                .any(Option::is_none)
-            {
-                todo.push(i);
-            }
-        }
+        let todo = self.unlabelled(0..n)?;
         obs.event(&Event::Info(format!(
             "labelling {} of {n} expert trajectories with the frozen PRM ({loaded} points read from {})",
             todo.len(),
@@ -985,20 +975,26 @@ impl Trainer {
         }
     }
 
-    /// Labels every decision point of stage 2's trajectories `idx` that has no progress yet,
-    /// in batched passes (`stages::label_progress_batch`); the labels stay with them.
-    fn label_many(&mut self, idx: &[usize], frozen: &pthink_runtime::Vlm) -> Result<()> {
-        let mut need = Vec::new();
-        for &i in idx {
+    /// Those of stage 2's trajectories `idx` with a decision point that has no progress yet.
+    fn unlabelled(&mut self, idx: impl IntoIterator<Item = usize>) -> Result<Vec<usize>> {
+        let mut out = Vec::new();
+        for i in idx {
             if self
                 .stage2_trajectory(i)?
                 .progress
                 .iter()
                 .any(Option::is_none)
             {
-                need.push(i);
+                out.push(i);
             }
         }
+        Ok(out)
+    }
+
+    /// Labels every decision point of stage 2's trajectories `idx` that has no progress yet,
+    /// in batched passes (`stages::label_progress_batch`); the labels stay with them.
+    fn label_many(&mut self, idx: &[usize], frozen: &pthink_runtime::Vlm) -> Result<()> {
+        let mut need = self.unlabelled(idx.iter().copied())?;
         need.sort_unstable();
         need.dedup();
         if need.is_empty() {
