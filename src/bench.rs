@@ -274,39 +274,46 @@ fn phases(
         tower,
     );
     push("projector", mean(&|t| t.projector_ms), frames, projector);
+    // Each decoder phase: its time, its tokens and its passes. The PRM decodes in one pass (its
+    // draft scored by prefix decoding, or verified and accepted by speculative decoding; a
+    // rejected draft costs more passes, which this floor does not count); the PG-VLA feeds its
+    // suffix in one pass, then each action but the last (K passes).
+    type Field = fn(&pthink_runtime::Timings) -> f64;
+    let mut decoders: Vec<(&str, &pthink_runtime::VlmConfig, Field, Field, f64)> = Vec::new();
     if cfg.use_progress {
-        let tokens = mean(&|t| t.prm_prefill_tokens as f64);
-        push(
+        decoders.push((
             "PRM prefill",
-            mean(&|t| t.prm_prefill_ms),
-            tokens,
-            decoder(&cfg.prm, tokens, 1.0),
-        );
-        // One pass: the draft scored (prefix decoding) or verified and accepted (speculative);
-        // a rejected draft costs more passes, which this floor does not count.
-        let tokens = mean(&|t| t.prm_decode_tokens as f64);
-        push(
+            &cfg.prm,
+            |t| t.prm_prefill_ms,
+            |t| t.prm_prefill_tokens as f64,
+            1.0,
+        ));
+        decoders.push((
             "PRM decode",
-            mean(&|t| t.prm_decode_ms),
-            tokens,
-            decoder(&cfg.prm, tokens, 1.0),
-        );
+            &cfg.prm,
+            |t| t.prm_decode_ms,
+            |t| t.prm_decode_tokens as f64,
+            1.0,
+        ));
     }
-    let tokens = mean(&|t| t.pgvla_prefill_tokens as f64);
-    push(
+    decoders.push((
         "PG-VLA prefill",
-        mean(&|t| t.pgvla_prefill_ms),
-        tokens,
-        decoder(&cfg.pgvla, tokens, 1.0),
-    );
-    // The suffix in one pass, then one pass for each action fed back (K passes in all).
-    let tokens = mean(&|t| t.pgvla_decode_tokens as f64);
-    push(
+        &cfg.pgvla,
+        |t| t.pgvla_prefill_ms,
+        |t| t.pgvla_prefill_tokens as f64,
+        1.0,
+    ));
+    decoders.push((
         "PG-VLA decode",
-        mean(&|t| t.pgvla_decode_ms),
-        tokens,
-        decoder(&cfg.pgvla, tokens, cfg.chunk as f64),
-    );
+        &cfg.pgvla,
+        |t| t.pgvla_decode_ms,
+        |t| t.pgvla_decode_tokens as f64,
+        cfg.chunk as f64,
+    ));
+    for (name, v, ms, tokens, passes) in decoders {
+        let tokens = mean(&tokens);
+        push(name, mean(&ms), tokens, decoder(v, tokens, passes));
+    }
     out
 }
 
