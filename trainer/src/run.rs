@@ -410,7 +410,6 @@ impl Trainer {
         if let Some(o) = pg_opt {
             o.save(&ck.join(safetensors_name("adam_pgvla")))?;
         }
-        self.save_labels()?;
         // The state last: a checkpoint counts only once its weights are written.
         write_json(&ck.join("state.json"), &self.state)
     }
@@ -429,7 +428,9 @@ impl Trainer {
     }
 
     /// Writes the expert data's progress labels during stage 2 when the PG-VLA reads progress
-    /// (the DAgger pool's travel in `state.json`: its rollouts label themselves).
+    /// (the DAgger pool's travel in `state.json`: its rollouts label themselves). Only
+    /// `label_experts` calls it: after it every expert point is labelled, and the labels never
+    /// change in the stage, so checkpoints do not rewrite them.
     fn save_labels(&self) -> Result<()> {
         if self.state.stage != Some(Stage::Pgpp) || !self.model.use_progress {
             return Ok(());
