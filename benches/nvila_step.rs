@@ -1,6 +1,8 @@
 //! One nvila-2b agent step with int8 weights: cold (first frame) and warm (the next ones),
 //! split into its phases (vision tower, projector, each module's prefill and decode) with the
-//! tokens each phase fed. Gated: it runs only with
+//! tokens each phase fed; then the warm steps' phases against their floors (the machine's copy
+//! bandwidth and int8 matmul peak, measured after the steps, as `pthink bench episodes` does).
+//! Gated: it runs only with
 //! `PTHINK_BENCH_NVILA=DIR`, a directory made by
 //! `pthink init --preset nvila-2b --precision int8 --out DIR` (minutes on 2 cores), e.g.
 //! `PTHINK_BENCH_NVILA=/tmp/nvila cargo bench --bench nvila_step`.
@@ -41,6 +43,7 @@ fn main() {
     println!(
         "step  tower_s  projector_s  prm_prefill_s (tokens)  prm_decode_s (tokens)  pgvla_prefill_s (tokens)  pgvla_decode_s (tokens)  total_s"
     );
+    let mut warm = Vec::new();
     for s in 0..steps {
         let frame = env.observe();
         let out = episode.step(&frame.data, size, size).expect("step");
@@ -60,6 +63,31 @@ fn main() {
             t.pgvla_decode_tokens,
             t.total_ms / 1e3
         );
+        if s > 0 {
+            warm.push(out.timings.clone());
+        }
         pthink_bridge::execute(&mut env, &out).expect("the model's actions");
     }
+    if warm.is_empty() {
+        return;
+    }
+    let dev = candle_core::Device::Cpu;
+    let (bw, f32_peak, q_peak) = pthink::bench::measure_machine(&dev).expect("the machine's floor");
+    // As `pthink bench episodes`: many-row multiplies of int8 weights run in f32 where that is
+    // faster, so the compute floor is the faster of the two kernels.
+    let peak = q_peak.max(f32_peak);
+    println!(
+        "\nwarm steps (2 to {steps}) by phase, mean; floor at {bw:.1} GB/s and {peak:.1} GFLOP/s (matmul: int8 {q_peak:.1}, f32 {f32_peak:.1}):"
+    );
+    let phases = pthink::bench::phases(&agent.config, Precision::Int8, &warm, peak, bw);
+    pthink::bench::print_phases(&phases);
+    let (ms, floor): (f64, f64) = phases
+        .iter()
+        .fold((0.0, 0.0), |(a, b), p| (a + p.ms_per_call, b + p.floor_ms));
+    println!(
+        "all phases: {:.2} s against a floor of {:.2} s ({:.1}x)",
+        ms / 1e3,
+        floor / 1e3,
+        ms / floor.max(1e-12)
+    );
 }

@@ -7,7 +7,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-step() { printf '\n==> %s\n' "$*"; }
+# Each step prints the seconds since the start, so a slow CI run shows where its time went.
+# candle 0.11 reads /proc/cpuinfo at every f32 matmul unless RAYON_NUM_THREADS is set (the
+# `pthink` binary sets it itself; the test binaries call the libraries directly): as many as
+# candle would pick, one a core.
+export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-$(nproc)}"
+
+step() { printf '\n==> %s (at %d s)\n' "$*" "$SECONDS"; }
 
 step "setup (scripts/setup.sh)"
 bash scripts/setup.sh
@@ -24,7 +30,8 @@ step "cargo test --release"
 cargo test --workspace --release
 
 step "two replicas behind nginx (tests/replicas.rs, deploy/nginx.conf)"
-cargo test --release -p pthink --test replicas -- --ignored
+# --workspace, as above: `-p pthink` would resolve other features and rebuild much of the tree.
+cargo test --workspace --release --test replicas -- --ignored
 
 step "schemathesis against a live server (server/tests/schemathesis/run.sh, about 2 minutes)"
 bash server/tests/schemathesis/run.sh
@@ -44,4 +51,4 @@ CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUNNER=wasm-bindgen-test-runner \
 step "the browser demo in headless Chromium (wasm/tests/browser.mjs)"
 node wasm/tests/browser.mjs
 
-printf '\nall checks passed\n'
+printf '\nall checks passed in %d s\n' "$SECONDS"

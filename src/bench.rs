@@ -86,6 +86,25 @@ pub struct Report {
     pub peak_rss_mb: Option<f64>,
 }
 
+/// Prints `phases` as a table: time and tokens a call, floor and ratio.
+pub fn print_phases(phases: &[Phase]) {
+    println!(
+        "{:<16} {:>12} {:>16} {:>12} {:>10}",
+        "phase", "ms/call", "tokens/call", "floor ms", "x floor"
+    );
+    for p in phases {
+        println!(
+            "{:<16} {:>12.2} {:>16.1} {:>12.3} {:>9.1}x",
+            p.name, p.ms_per_call, p.tokens_per_call, p.floor_ms, p.over_floor
+        );
+    }
+    if !phases.is_empty() {
+        println!(
+            "(the PRM decode floor is one pass over its draft, what prefix decoding and an accepted draft cost; random weights reject the draft and decode greedily, a pass a token)"
+        );
+    }
+}
+
 /// A field of `/proc/self/status` in MB (`VmRSS`: resident now, `VmHWM`: peak); `None` where
 /// there is no procfs.
 pub fn memory_mb(field: &str) -> Option<f64> {
@@ -214,7 +233,7 @@ fn run_ours(
 
 /// The phases of our decision from the timed calls' `timings`, each against its floor at
 /// `peak` GFLOP/s and `bw` GB/s.
-fn phases(
+pub fn phases(
     cfg: &ModelConfig,
     precision: Precision,
     timings: &[pthink_runtime::Timings],
@@ -365,9 +384,9 @@ fn best_of_4(dev: &Device, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(best)
 }
 
-/// Bandwidth of a large copy and the matmul peaks, on `dev` (a GPU's own memory for its
-/// copy; each timing waits for the device to finish).
-fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
+/// Bandwidth of a large copy (GB/s) and the f32 and int8 matmul peaks (GFLOP/s), on `dev` (a
+/// GPU's own memory for its copy; each timing waits for the device to finish).
+pub fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
     let n = 256 << 20;
     let best = if dev.is_cpu() {
         let src = vec![1u8; n];
@@ -546,8 +565,10 @@ pub fn run(
     let peak_rss_mb = memory_mb("VmHWM");
     progress("measuring the machine's floor");
     let (bw, f32_peak, q_peak) = measure_machine(device)?;
+    // Int8 weights multiply many rows in f32 where that is faster (no tiled int8 kernel on
+    // this CPU: `layers::untiled_dense`), so their compute floor is the faster of the two.
     let peak = if precision == Precision::Int8 {
-        q_peak
+        q_peak.max(f32_peak)
     } else {
         f32_peak
     };

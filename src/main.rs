@@ -343,22 +343,32 @@ fn keep_freed_memory() {
     }
 }
 
-/// Training gets its speed from running a step's shards, rollouts and labelling passes on
-/// every core at once (`pthink_trainer::parallel`); candle's matmuls are then fastest on one
-/// thread each, which candle reads from `RAYON_NUM_THREADS`. A value the user set is kept.
-fn one_thread_matmuls() {
+/// Sets `RAYON_NUM_THREADS`, which candle reads for the threads of each matmul, unless the user
+/// set it. Training gets its speed from running a step's shards, rollouts and labelling passes
+/// on every core at once (`pthink_trainer::parallel`), so its matmuls are fastest on one thread
+/// each (`training`); everything else gets the number candle would pick itself, one per
+/// physical core. Set either way, because without it candle 0.11 works that number out again
+/// at every f32 matmul by reading and parsing `/proc/cpuinfo`: on an AMD EPYC VM that made a
+/// test of small agents 3.5x slower (docs/BENCHMARKS.md, "candle's thread count").
+fn matmul_threads(training: bool) {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = if training {
+            1
+        } else {
+            num_cpus::get_physical().max(1)
+        };
         // Called before any other thread exists (nothing has touched rayon or candle yet).
-        std::env::set_var("RAYON_NUM_THREADS", "1");
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
 }
 
 fn main() -> Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
-    if matches!(cli.command, Command::Pretrain(_) | Command::Train(_)) {
-        one_thread_matmuls();
-    }
+    matmul_threads(matches!(
+        cli.command,
+        Command::Pretrain(_) | Command::Train(_)
+    ));
     match cli.command {
         Command::Sim { command } => match command {
             SimCommand::Generate {

@@ -20,7 +20,9 @@ have="$(wasm-bindgen --version 2>/dev/null | awk '{print $2}' || true)"
 if [ "$have" != "$want" ]; then
   echo "==> installing wasm-bindgen-cli $want (the wasm-bindgen of Cargo.lock; found: ${have:-none})"
   # Not --locked: the CLI's own lock file names a webpki-roots release the registry no longer has.
-  cargo install wasm-bindgen-cli --version "$want"
+  # No default features: they only add rustls (and aws-lc-sys, a long C build) for the test
+  # runner's WebDriver downloads, which the Node and Chromium tests here do not use.
+  cargo install wasm-bindgen-cli --version "$want" --no-default-features
 fi
 
 echo "==> cargo build -p pthink-wasm --target wasm32-unknown-unknown --release"

@@ -24,15 +24,38 @@ pub fn prefix(sp: &Special, instruction: &[u32]) -> Vec<u32> {
     p
 }
 
-/// `[image] frame-tokens` for each frame, in order. `marker` is `[sp.image]`, owned by the
-/// caller so that the pieces can borrow it.
+/// One place in a prompt whose frames the caller keys its own way (`F`): tokens, or one frame's
+/// image tokens. [`frame_pieces`] turns them into the runtime's [`Piece`]s; the trainer's batch
+/// layout writes the same slots into its packed sequences.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Slot<'a, F> {
+    Tokens(&'a [u32]),
+    Frame(F),
+}
+
+/// What opens each frame: `[image]`.
+pub fn frame_marker(sp: &Special) -> [u32; 1] {
+    [sp.image]
+}
+
+/// One frame's slots: `[image] frame-tokens`. `marker` is [`frame_marker`]'s, owned by the
+/// caller so that the slots can borrow it.
+pub fn frame_slots<F>(marker: &[u32; 1], frame: F) -> [Slot<'_, F>; 2] {
+    [Slot::Tokens(marker), Slot::Frame(frame)]
+}
+
+/// [`frame_slots`] for each frame, in order, as [`Piece`]s.
 pub fn frame_pieces<'a>(
     marker: &'a [u32; 1],
     frames: impl IntoIterator<Item = &'a Tensor>,
 ) -> Vec<Piece<'a>> {
     frames
         .into_iter()
-        .flat_map(|f| [Piece::Tokens(marker), Piece::Frame(f)])
+        .flat_map(|f| frame_slots(marker, f))
+        .map(|s| match s {
+            Slot::Tokens(t) => Piece::Tokens(t),
+            Slot::Frame(f) => Piece::Frame(f),
+        })
         .collect()
 }
 
@@ -77,7 +100,11 @@ mod tests {
         assert_eq!(policy_suffix(&sp, true, &[]), vec![5, 6]);
         assert_eq!(policy_suffix(&sp, false, &[20]), vec![6]);
         let f = Tensor::zeros((2, 3), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
-        let marker = [sp.image];
+        let marker = frame_marker(&sp);
+        assert_eq!(
+            frame_slots(&marker, 7),
+            [Slot::Tokens(&[4]), Slot::Frame(7)]
+        );
         let pieces = frame_pieces(&marker, [&f, &f]);
         assert_eq!(pieces.len(), 4);
         assert!(matches!(pieces[0], Piece::Tokens(&[4])));

@@ -168,10 +168,9 @@ fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
         .to_vec1()
         .unwrap();
     assert!(pad.iter().all(|&v| v == 0.0));
-    let plain = Linear::from_weight(
-        Weight::Q8(Arc::new(QMatMul::from_arc(Arc::new(q)).unwrap())),
-        None,
-    );
+    // Candle's own kernel on the unpadded weight (`Weight::Q8` multiplies many rows in f32 on
+    // CPUs without the tiled kernel, `layers::untiled_dense`).
+    let plain = QMatMul::from_arc(Arc::new(q)).unwrap();
     let padded = Linear::from_weight(
         Weight::Q8Padded(Arc::new(QMatMul::from_qtensor(p).unwrap()), width - inp),
         None,
@@ -186,7 +185,10 @@ fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
             let r = reference.sqr().unwrap().sum_all().unwrap();
             (d.to_scalar::<f32>().unwrap() / r.to_scalar::<f32>().unwrap()).sqrt()
         };
-        let (a, b) = (plain.forward(&x).unwrap(), padded.forward(&x).unwrap());
+        let (a, b) = (
+            candle_core::Module::forward(&plain, &x).unwrap(),
+            padded.forward(&x).unwrap(),
+        );
         let (ea, eb) = (err(&a), err(&b));
         eprintln!("{rows} rows: relative L2 error against f32, plain {ea:.2e}, padded {eb:.2e}");
         // Both quantise the activations to 8 bits (the tiled kernel in its own way) against
@@ -201,6 +203,57 @@ fn int8_layers_padded_for_the_tiled_kernel_match_unpadded() {
     assert_eq!(tile_width(384, 128), None);
     assert_eq!(tile_width(1150, 1152), None);
     assert!(matches!(tile_width(1152, 1152), None | Some(1280)));
+}
+
+#[test]
+fn wide_int8_layers_without_tiles_multiply_many_rows_in_f32() {
+    use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+    use pthink_runtime::model::layers::{tile_width, untiled_dense, Linear, Weight};
+    use pthink_runtime::weights::io;
+    use std::sync::Arc;
+    let (out, inp) = (96, 1024);
+    let w = Tensor::from_vec(wave(out * inp, 0.9, 0.05), (out, inp), &Device::Cpu).unwrap();
+    let q = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
+    // The parallel dequantiser gives candle's own values, bit for bit.
+    let ours: Vec<f32> = io::q8_to_f32(&q)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let dequant = q.dequantize(&Device::Cpu).unwrap();
+    assert_eq!(
+        ours,
+        dequant.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    );
+    let qm = Arc::new(QMatMul::from_arc(Arc::new(q)).unwrap());
+    let layer = Linear::from_weight(Weight::Q8(qm.clone()), None);
+    // Where candle has its tiled kernel, a layer as wide as SigLIP's is padded for it.
+    let tiles = tile_width(1152, 1152).is_some();
+    for rows in [1, 15, 16, 40] {
+        let x = Tensor::from_vec(wave(rows * inp, 0.4, 1.0), (rows, inp), &Device::Cpu).unwrap();
+        let reference = x.matmul(&dequant.t().unwrap()).unwrap();
+        let rel = |y: &Tensor| {
+            let d = (y - &reference).unwrap().sqr().unwrap().sum_all().unwrap();
+            let r = reference.sqr().unwrap().sum_all().unwrap();
+            (d.to_scalar::<f32>().unwrap() / r.to_scalar::<f32>().unwrap()).sqrt()
+        };
+        let dense = untiled_dense(&qm, &x).unwrap();
+        assert_eq!(
+            dense.is_some(),
+            rows >= 16 && !tiles,
+            "{rows} rows, tiles {tiles}"
+        );
+        let e = rel(&layer.forward(&x).unwrap());
+        eprintln!("{rows} rows: relative L2 error against the dequantised weight {e:.2e}");
+        if dense.is_some() {
+            // f32 against f32: only the summation order differs.
+            assert!(e < 1e-5, "{rows} rows: {e}");
+        } else {
+            // Candle's kernel also rounds the activations to 8 bits.
+            assert!(e < 0.01, "{rows} rows: {e}");
+        }
+    }
 }
 
 #[test]

@@ -75,21 +75,8 @@ pub(crate) fn bench_episodes(
         "fastest possible decision: ours {:.2} ms (achieved {:.1}x of it), baseline {:.2} ms (achieved {:.1}x)",
         f.ours_ms_per_decision, f.ours_achieved_over_floor, f.baseline_ms_per_decision, f.baseline_achieved_over_floor
     );
-    println!(
-        "\nour decision by phase (first row, mean of its timed calls):\n{:<16} {:>12} {:>16} {:>12} {:>10}",
-        "phase", "ms/call", "tokens/call", "floor ms", "x floor"
-    );
-    for p in &r.phases {
-        println!(
-            "{:<16} {:>12.2} {:>16.1} {:>12.3} {:>9.1}x",
-            p.name, p.ms_per_call, p.tokens_per_call, p.floor_ms, p.over_floor
-        );
-    }
-    if !r.phases.is_empty() {
-        println!(
-            "(the PRM decode floor is one pass over its draft, what prefix decoding and an accepted draft cost; random weights reject the draft and decode greedily, a pass a token)"
-        );
-    }
+    println!("\nour decision by phase (first row, mean of its timed calls):");
+    pthink::bench::print_phases(&r.phases);
     if let Some(mb) = r.peak_rss_mb {
         println!("peak resident memory: {mb:.0} MB (every model of the run built and run)");
     }

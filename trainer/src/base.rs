@@ -557,6 +557,7 @@ fn build(
     let sp = &tok.special;
     let size = model.pgvla.vision.image_size;
     let per_frame = model.pgvla.tokens_per_frame();
+    let marker = pthink_runtime::prompt::frame_marker(sp);
     let caption_marker = tok.encode("caption")?;
     let look = tok.encode("look")?;
     let categories: Vec<u32> = pthink_sim::house::Category::ALL
@@ -587,8 +588,7 @@ fn build(
                     let mut s = Seq::new();
                     s.tokens(&[sp.bos]);
                     s.tokens(&look);
-                    s.tokens(&[sp.image]);
-                    let at = s.frame(fi, per_frame);
+                    let at = s.image(&marker, fi, per_frame);
                     for (j, word) in semantic.iter().enumerate() {
                         let id = tok.encode(word)?[0];
                         s.targets(at + j, &[id], weights.semantic / per_frame as f32, 0);
@@ -597,8 +597,8 @@ fn build(
                     }
                     b.seqs.push(s);
                 }
-                q.tokens(&[sp.bos, sp.image]);
-                let at = q.frame(fi, per_frame);
+                q.tokens(&[sp.bos]);
+                let at = q.image(&marker, fi, per_frame);
                 if weights.depth > 0.0 {
                     for (j, band) in depth.iter().enumerate() {
                         let id = tok.encode(band)?;
@@ -630,10 +630,9 @@ fn build(
             } => {
                 let f0 = frame(&mut b, before)?;
                 let f1 = frame(&mut b, after)?;
-                q.tokens(&[sp.bos, sp.image]);
-                q.frame(f0, per_frame);
-                q.tokens(&[sp.image]);
-                q.frame(f1, per_frame);
+                q.tokens(&[sp.bos]);
+                q.image(&marker, f0, per_frame);
+                q.image(&marker, f1, per_frame);
                 let row = q.tokens(&[sp.actions]);
                 q.targets(row, &[sp.action[action.index()]], 1.0, 0);
                 b.kinds.push((Task::Dynamics, None));

@@ -11,6 +11,7 @@
 use crate::error::{Result, TrainError};
 use crate::losses;
 use candle_core::{DType, Device, Tensor};
+use pthink_runtime::prompt::{frame_slots, Slot};
 use pthink_runtime::{Mode, Vlm};
 
 /// Where one input row comes from.
@@ -76,6 +77,22 @@ impl Seq {
             self.pos.push(self.next_pos);
             self.owner.push(0);
             self.next_pos += 1;
+        }
+        at
+    }
+
+    /// Appends batch frame `f` as a prompt holds it (`pthink_runtime::prompt::frame_slots`: the
+    /// `marker`, then the frame's `per_frame` image tokens); returns the row of the first
+    /// image token.
+    pub fn image(&mut self, marker: &[u32; 1], f: usize, per_frame: usize) -> usize {
+        let mut at = self.src.len();
+        for s in frame_slots(marker, f) {
+            match s {
+                Slot::Tokens(t) => {
+                    self.tokens(t);
+                }
+                Slot::Frame(f) => at = self.frame(f, per_frame),
+            }
         }
         at
     }

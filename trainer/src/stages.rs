@@ -657,6 +657,7 @@ fn layout(
     use crate::batch::Seq;
     let sp = &ctx.tok.special;
     let per_frame = vlm.config().tokens_per_frame();
+    let marker = pthink_runtime::prompt::frame_marker(sp);
     let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
     let mut key_of = std::collections::HashMap::new();
     let mut frame =
@@ -690,8 +691,7 @@ fn layout(
             q.tokens(&pre);
             let mut next = points.iter().peekable();
             for f in s0..=last {
-                q.tokens(&[sp.image]);
-                q.frame(frame(&mut keys, ti, Some(f)), per_frame);
+                q.image(&marker, frame(&mut keys, ti, Some(f)), per_frame);
                 while let Some(&(t, j)) = next.next_if(|p| p.0 == f) {
                     let sfx = &suffixes[ti][j];
                     placed.push(Placed::at(ti, t, seqs.len(), q.branch(sfx), sfx.len()));
@@ -703,8 +703,7 @@ fn layout(
             let mut q = Seq::new();
             q.tokens(&pre);
             for f in prompt::history(ctx.model, t) {
-                q.tokens(&[sp.image]);
-                q.frame(frame(&mut keys, ti, f), per_frame);
+                q.image(&marker, frame(&mut keys, ti, f), per_frame);
             }
             let sfx = &suffixes[ti][j];
             placed.push(Placed::at(ti, t, seqs.len(), q.tokens(sfx), sfx.len()));

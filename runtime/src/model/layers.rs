@@ -20,7 +20,9 @@ pub enum Mode {
 pub enum Weight {
     /// f32 or f16 (f16 multiplies in f16: half the memory, and slower on most CPUs).
     Dense(Tensor),
-    /// Q8_0 blocks of 32 with f16 scales, multiplied by candle's quantized kernels.
+    /// Q8_0 blocks of 32 with f16 scales, multiplied by candle's quantized kernels; on a CPU
+    /// without candle's tiled kernel, a multiply of many rows dequantises the weight for the
+    /// call and multiplies in f32 instead ([`untiled_dense`]).
     Q8(Arc<QMatMul>),
     /// Q8_0 plus its dequantised f32 copy, for narrow layers: candle's Q8_0 kernel is several
     /// times slower than f32 on many rows at small widths (docs/BENCHMARKS.md, kernels), and
@@ -51,8 +53,14 @@ pub fn tile_width(out: usize, inp: usize) -> Option<usize> {
 }
 
 /// Whether candle has its tiled Q8_0 kernel on this CPU (the feature test of candle's
-/// `repack_x86::level`, which also honours its `MISTRALRS_FORCE_AVX2=1` override).
+/// `repack_x86::level`, which also honours its `MISTRALRS_FORCE_AVX2=1` override), tested
+/// once.
 fn q8_tiles() -> bool {
+    static TILES: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *TILES.get_or_init(q8_tiles_now)
+}
+
+fn q8_tiles_now() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         if std::env::var("MISTRALRS_FORCE_AVX2").as_deref() == Ok("1") {
@@ -67,8 +75,34 @@ fn q8_tiles() -> bool {
     }
 }
 
-/// Rows from which a narrow int8 layer multiplies its f32 copy instead.
+/// Rows from which a narrow int8 layer multiplies its f32 copy instead, and an untiled wide
+/// one its weight dequantised for the call.
 const DENSE_ROWS: usize = 16;
+/// The largest int8 weight (values) that a multiply dequantises for the call: 256 MB of f32
+/// (nvila-2b's largest layer is 14M values; its tied 151,936-row output head stays int8).
+const DEQUANT_MAX: usize = 64 << 20;
+
+/// For an int8 weight on a CPU where candle has no tiled Q8_0 kernel (x86 without VNNI, e.g.
+/// AMD Zen 3, and every other architecture), its f32 values when `x` has at least [`DENSE_ROWS`] rows, or `None`
+/// (keep candle's kernel). There candle's generic Q8_0 path multiplies several times slower
+/// than its f32 gemm (docs/BENCHMARKS.md: 17.9 against 103.9 GFLOP/s on a Zen 3 EPYC), so at
+/// prefill and vision widths dequantising the weight (a pass over it) and multiplying in f32
+/// costs less; single rows (decode), bound by reading the weight, keep int8. The f32 values are
+/// exact (each int8 value times its scale); the int8 kernel also rounds `x` to Q8_0, which
+/// this path does not, so it is the closer of the two to f32.
+pub fn untiled_dense(q: &QMatMul, x: &Tensor) -> Result<Option<Tensor>> {
+    let QMatMul::QTensor(qt) = q else {
+        return Ok(None);
+    };
+    if !x.device().is_cpu() || x.dtype() != DType::F32 || q8_tiles() {
+        return Ok(None);
+    }
+    let rows = x.elem_count() / x.dim(D::Minus1)?.max(1);
+    if rows < DENSE_ROWS || qt.shape().elem_count() > DEQUANT_MAX {
+        return Ok(None);
+    }
+    Ok(Some(crate::weights::io::q8_to_f32(qt)?))
+}
 /// Input widths up to which an int8 layer keeps an f32 copy.
 pub const NARROW_WIDTH: usize = 512;
 
@@ -128,7 +162,10 @@ impl Linear {
                     y.to_dtype(DType::F32)?
                 }
             }
-            Weight::Q8(q) => q.forward(x)?,
+            Weight::Q8(q) => match untiled_dense(q, x)? {
+                Some(w) => Linear::from_weight(Weight::Dense(w), None).forward(x)?,
+                None => q.forward(x)?,
+            },
             Weight::Q8Padded(q, pad) => q.forward(&x.pad_with_zeros(D::Minus1, 0, *pad)?)?,
             Weight::Q8Narrow(q, w) => {
                 let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?;

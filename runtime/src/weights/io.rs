@@ -134,6 +134,33 @@ pub fn q8_on(q: &QTensor, device: &Device) -> Result<QTensor> {
     )?)
 }
 
+/// A CPU Q8_0 tensor as f32 on the CPU, dequantised on rayon's pool: the same values as
+/// candle's `QTensor::dequantize` (each value times its block's scale), which runs on one
+/// thread.
+pub fn q8_to_f32(q: &QTensor) -> candle_core::Result<Tensor> {
+    use rayon::prelude::*;
+    if q.dtype() != GgmlDType::Q8_0 {
+        return q.dequantize(&Device::Cpu);
+    }
+    let data = q.data()?;
+    let mut out = vec![0f32; q.shape().elem_count()];
+    // 64 blocks a task: big enough to amortise the task, small enough to balance.
+    out.par_chunks_mut(32 * 64)
+        .zip(data.par_chunks(Q8_BLOCK_BYTES * 64))
+        .for_each(|(dst, src)| {
+            for (d, b) in dst
+                .chunks_exact_mut(32)
+                .zip(src.chunks_exact(Q8_BLOCK_BYTES))
+            {
+                let scale = f16::from_le_bytes([b[0], b[1]]).to_f32();
+                for (v, &x) in d.iter_mut().zip(&b[2..]) {
+                    *v = (x as i8) as f32 * scale;
+                }
+            }
+        });
+    Tensor::from_vec(out, q.shape().clone(), &Device::Cpu)
+}
+
 /// A Q8_0 `[rows, cols]` tensor widened to `[rows, width]` with zero blocks at the end of every
 /// row (a zero scale and zero values): exact, the extra columns multiply zeros.
 pub fn q8_pad_cols(q: &QTensor, width: usize) -> Result<QTensor> {
