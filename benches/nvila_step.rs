@@ -1,7 +1,8 @@
 //! One nvila-2b agent step with int8 weights: cold (first frame) and warm (the next ones),
 //! split into its phases (vision tower, projector, each module's prefill and decode) with the
 //! tokens each phase fed; then the warm steps' phases against their floors (the machine's copy
-//! bandwidth and int8 matmul peak, measured after the steps, as `pthink bench episodes` does).
+//! bandwidth and matmul peak, `pthink::bench::compute_peak`, measured after the steps, as
+//! `pthink bench episodes` does).
 //! Gated: it runs only with
 //! `PTHINK_BENCH_NVILA=DIR`, a directory made by
 //! `pthink init --preset nvila-2b --precision int8 --out DIR` (minutes on 2 cores), e.g.
@@ -73,9 +74,7 @@ fn main() {
     }
     let dev = candle_core::Device::Cpu;
     let (bw, f32_peak, q_peak) = pthink::bench::measure_machine(&dev).expect("the machine's floor");
-    // As `pthink bench episodes`: many-row multiplies of int8 weights run in f32 where that is
-    // faster, so the compute floor is the faster of the two kernels.
-    let peak = q_peak.max(f32_peak);
+    let peak = pthink::bench::compute_peak(Precision::Int8, f32_peak, q_peak);
     println!(
         "\nwarm steps (2 to {steps}) by phase, mean; floor at {bw:.1} GB/s and {peak:.1} GFLOP/s (matmul: int8 {q_peak:.1}, f32 {f32_peak:.1}):"
     );

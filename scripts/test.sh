@@ -7,12 +7,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Each step prints the seconds since the start, so a slow CI run shows where its time went.
 # candle 0.11 reads /proc/cpuinfo at every f32 matmul unless RAYON_NUM_THREADS is set (the
 # `pthink` binary sets it itself; the test binaries call the libraries directly): as many as
 # candle would pick, one a core.
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-$(nproc)}"
 
+# Each step prints the seconds since the start, so a slow CI run shows where its time went.
 step() { printf '\n==> %s (at %d s)\n' "$*" "$SECONDS"; }
 
 step "setup (scripts/setup.sh)"

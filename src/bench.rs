@@ -86,6 +86,17 @@ pub struct Report {
     pub peak_rss_mb: Option<f64>,
 }
 
+/// The matmul peak (GFLOP/s) that bounds `precision`'s compute, from [`measure_machine`]'s
+/// f32 and int8 peaks. Int8 weights multiply many rows in f32 where that is faster (no tiled
+/// int8 kernel on the CPU: `layers::untiled_dense`), so theirs is the faster of the two.
+pub fn compute_peak(precision: Precision, f32_peak: f64, q_peak: f64) -> f64 {
+    if precision == Precision::Int8 {
+        q_peak.max(f32_peak)
+    } else {
+        f32_peak
+    }
+}
+
 /// Prints `phases` as a table: time and tokens a call, floor and ratio.
 pub fn print_phases(phases: &[Phase]) {
     println!(
@@ -565,13 +576,7 @@ pub fn run(
     let peak_rss_mb = memory_mb("VmHWM");
     progress("measuring the machine's floor");
     let (bw, f32_peak, q_peak) = measure_machine(device)?;
-    // Int8 weights multiply many rows in f32 where that is faster (no tiled int8 kernel on
-    // this CPU: `layers::untiled_dense`), so their compute floor is the faster of the two.
-    let peak = if precision == Precision::Int8 {
-        q_peak.max(f32_peak)
-    } else {
-        f32_peak
-    };
+    let peak = compute_peak(precision, f32_peak, q_peak);
     // Our decision, warm: each module encodes one frame and prefills its tokens; the PRM
     // verifies its draft (instruction length + 1) in one pass; the PG-VLA prefills its
     // prompt and decodes 2 more action tokens one at a time.

@@ -349,7 +349,7 @@ fn keep_freed_memory() {
 /// each (`training`); everything else gets the number candle would pick itself, one per
 /// physical core. Set either way, because without it candle 0.11 works that number out again
 /// at every f32 matmul by reading and parsing `/proc/cpuinfo`: on an AMD EPYC VM that made a
-/// test of small agents 3.5x slower (docs/BENCHMARKS.md, "candle's thread count").
+/// test of small agents 3.5x slower (docs/BENCHMARKS.md, "nvila-2b phase by phase").
 fn matmul_threads(training: bool) {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let n = if training {

@@ -83,8 +83,8 @@ const DENSE_ROWS: usize = 16;
 const DEQUANT_MAX: usize = 64 << 20;
 
 /// For an int8 weight on a CPU where candle has no tiled Q8_0 kernel (x86 without VNNI, e.g.
-/// AMD Zen 3, and every other architecture), its f32 values when `x` has at least [`DENSE_ROWS`] rows, or `None`
-/// (keep candle's kernel). There candle's generic Q8_0 path multiplies several times slower
+/// AMD Zen 3, and every other architecture), its f32 values when `x` has at least
+/// [`DENSE_ROWS`] rows, or `None` (keep candle's kernel). There candle's generic Q8_0 path multiplies several times slower
 /// than its f32 gemm (docs/BENCHMARKS.md: 17.9 against 103.9 GFLOP/s on a Zen 3 EPYC), so at
 /// prefill and vision widths dequantising the weight (a pass over it) and multiplying in f32
 /// costs less; single rows (decode), bound by reading the weight, keep int8. The f32 values are
@@ -97,12 +97,16 @@ pub fn untiled_dense(q: &QMatMul, x: &Tensor) -> Result<Option<Tensor>> {
     if !x.device().is_cpu() || x.dtype() != DType::F32 || q8_tiles() {
         return Ok(None);
     }
-    let rows = x.elem_count() / x.dim(D::Minus1)?.max(1);
-    if rows < DENSE_ROWS || qt.shape().elem_count() > DEQUANT_MAX {
+    if rows(x)? < DENSE_ROWS || qt.shape().elem_count() > DEQUANT_MAX {
         return Ok(None);
     }
     Ok(Some(crate::weights::io::q8_to_f32(qt)?))
 }
+/// The rows of `x`: every dimension but the last.
+fn rows(x: &Tensor) -> Result<usize> {
+    Ok(x.elem_count() / x.dim(D::Minus1)?.max(1))
+}
+
 /// Input widths up to which an int8 layer keeps an f32 copy.
 pub const NARROW_WIDTH: usize = 512;
 
@@ -168,8 +172,7 @@ impl Linear {
             },
             Weight::Q8Padded(q, pad) => q.forward(&x.pad_with_zeros(D::Minus1, 0, *pad)?)?,
             Weight::Q8Narrow(q, w) => {
-                let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?;
-                if rows >= DENSE_ROWS {
+                if rows(x)? >= DENSE_ROWS {
                     Linear::from_weight(Weight::Dense(w.clone()), None).forward(x)?
                 } else {
                     q.forward(x)?
