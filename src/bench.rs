@@ -58,6 +58,7 @@ pub struct Phase {
 
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
+    /// The preset (random weights) or the trained model directory.
     pub preset: String,
     pub precision: String,
     pub episodes: usize,
@@ -66,6 +67,8 @@ pub struct Report {
     /// Expert actions in a whole episode, mean over the episodes.
     pub actions_per_episode: f64,
     pub cpu: String,
+    /// candle's matmul threads (`RAYON_NUM_THREADS`) in this run, ours and the baseline's.
+    pub threads: usize,
     /// Where the models ran (`cpu`, `cuda:N`, `metal:N`); the floor is this device's.
     pub device: String,
     pub ours_params_per_module: usize,
@@ -397,13 +400,31 @@ fn best_of_4(dev: &Device, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 
 /// Bandwidth of a large copy (GB/s) and the f32 and int8 matmul peaks (GFLOP/s), on `dev` (a
 /// GPU's own memory for its copy; each timing waits for the device to finish).
+///
+/// On the CPU these are the whole machine's, whatever this process's matmul threads
+/// (`RAYON_NUM_THREADS`): with fewer threads than cores, the work is split into as many
+/// independent parts as it takes to use every core, each on a thread of its own, so that an
+/// agent run on one thread is measured against every core's floor.
 pub fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = candle_core::utils::get_num_threads().max(1);
+    // Independent parts run at once; 1 where candle's own threads already span the cores.
+    let parts = if dev.is_cpu() {
+        (cores / threads).max(1)
+    } else {
+        1
+    };
     let n = 256 << 20;
     let best = if dev.is_cpu() {
         let src = vec![1u8; n];
         let mut dst = vec![0u8; n];
+        let chunk = n.div_ceil(parts);
         best_of_4(dev, || {
-            dst.copy_from_slice(&src);
+            std::thread::scope(|s| {
+                for (d, s_) in dst.chunks_mut(chunk).zip(src.chunks(chunk)) {
+                    s.spawn(move || d.copy_from_slice(s_));
+                }
+            });
             std::hint::black_box(&dst);
             Ok(())
         })?
@@ -416,13 +437,14 @@ pub fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
     };
     let bw = 2.0 * n as f64 / best / 1e9;
     let m = 1024;
-    let a = Tensor::randn(0f32, 1.0, (m, m), dev)?;
+    let a: Vec<Tensor> = (0..parts)
+        .map(|_| Tensor::randn(0f32, 1.0, (m / parts, m), dev))
+        .collect::<candle_core::Result<_>>()?;
     let b = Tensor::randn(0f32, 1.0, (m, m), dev)?;
     let best = best_of_4(dev, || {
-        std::hint::black_box(a.matmul(&b)?);
-        Ok(())
+        at_once(&a, |a| Ok(std::hint::black_box(a.matmul(&b)?)))
     })?;
-    let f32_gflops = 2.0 * (m as f64).powi(3) / best / 1e9;
+    let f32_gflops = 2.0 * ((m / parts * parts) * m * m) as f64 / best / 1e9;
     let (rows, k, out) = (256, 2048, 2048);
     // Quantised on the CPU (as the weights are), then copied to the device.
     let w = Tensor::randn(0f32, 1.0, (out, k), &Device::Cpu)?;
@@ -430,13 +452,33 @@ pub fn measure_machine(dev: &Device) -> Result<(f64, f64, f64)> {
         &QTensor::quantize(&w, GgmlDType::Q8_0)?,
         dev,
     )?)?;
-    let x = Tensor::randn(0f32, 1.0, (rows, k), dev)?;
+    let x: Vec<Tensor> = (0..parts)
+        .map(|_| Tensor::randn(0f32, 1.0, (rows / parts, k), dev))
+        .collect::<candle_core::Result<_>>()?;
     let best = best_of_4(dev, || {
-        std::hint::black_box(q.forward(&x)?);
-        Ok(())
+        at_once(&x, |x| Ok(std::hint::black_box(q.forward(x)?)))
     })?;
-    let q_gflops = 2.0 * (rows * k * out) as f64 / best / 1e9;
+    let q_gflops = 2.0 * ((rows / parts * parts) * k * out) as f64 / best / 1e9;
     Ok((bw, f32_gflops, q_gflops))
+}
+
+/// `f` on each input at once, one thread each (inline for a single input).
+fn at_once(
+    inputs: &[Tensor],
+    f: impl Fn(&Tensor) -> candle_core::Result<Tensor> + Sync,
+) -> Result<()> {
+    if let [x] = inputs {
+        f(x)?;
+        return Ok(());
+    }
+    std::thread::scope(|s| {
+        let handles: Vec<_> = inputs.iter().map(|x| s.spawn(|| f(x))).collect();
+        for h in handles {
+            h.join()
+                .map_err(|_| anyhow::anyhow!("a floor measurement thread panicked"))??;
+        }
+        Ok(())
+    })
 }
 
 /// One forward pass of `tokens` through a module's decoder (or `patches` through its ViT):
@@ -476,8 +518,16 @@ fn floor_ms(passes: &[(f64, f64)], peak_gflops: f64, bw_gbs: f64) -> f64 {
         * 1e3
 }
 
+/// The agent a bench times: a preset with seeded random weights, or a trained model directory
+/// (its weights decide how long the PRM's progress is, and whether its draft is accepted).
+#[derive(Clone, Copy, Debug)]
+pub enum Models<'a> {
+    Preset(&'a str),
+    Trained(&'a std::path::Path),
+}
+
 pub fn run(
-    preset_name: &str,
+    models: Models,
     precision: Precision,
     episodes: usize,
     max_actions: Option<usize>,
@@ -488,16 +538,27 @@ pub fn run(
         anyhow::bail!("--max-actions 0 replays nothing (leave it out for whole episodes)");
     }
     progress("building our models");
-    let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
-    let mut cfg = preset(preset_name, tok.vocab_size())?;
-    // Random weights never emit <eos>: cap the progress at about half an R2R instruction.
-    cfg.max_progress_tokens = 24;
     // One set of our weights; each row below runs a clone (shared weights) with its options.
     // Ours and the baseline are never in memory together: on x86 with AVX-512 VNNI, candle
     // keeps a repacked copy of every int8 weight it has multiplied with (k a multiple of
     // 256), so after their first calls nvila-2b's models hold their int8 weights twice, and
     // the 8B baseline alone then needs about 17 GB.
-    let base = agent(&tok, &cfg, precision, 1, device)?;
+    let (base, preset_name) = match models {
+        Models::Preset(name) => {
+            let tok = Tokenizer::word_level(texts()?.iter().map(|s| s.as_str()))?;
+            let mut cfg = preset(name, tok.vocab_size())?;
+            // Random weights never emit <eos>: cap the progress at about half an R2R
+            // instruction.
+            cfg.max_progress_tokens = 24;
+            (agent(&tok, &cfg, precision, 1, device)?, name.to_string())
+        }
+        Models::Trained(dir) => (
+            Agent::load_on(dir, precision, device)
+                .with_context(|| format!("loading the model directory {}", dir.display()))?,
+            dir.display().to_string(),
+        ),
+    };
+    let (tok, cfg) = (base.tokenizer.clone(), base.config.clone());
     let size = base.image_size();
     progress("rendering the expert trajectories");
     let reps = replays(episodes, size as u32, max_actions).context("replays")?;
@@ -558,7 +619,7 @@ pub fn run(
     progress("building the navila-style baseline");
     // Random weights go straight into the model (no file bytes in between), so that at
     // nvila-2b (an 8B decoder) every weight exists once before candle's repacking.
-    let bcfg = baseline_config(&cfg.prm, preset_name);
+    let bcfg = baseline_config(&cfg.prm, &preset_name);
     let baseline = Baseline::new(
         Vlm::load(
             &bcfg,
@@ -603,13 +664,14 @@ pub fn run(
     let ours = rows[0].clone();
     let phases = phases(&cfg, precision, &first_timings, peak, bw);
     Ok(Report {
-        preset: preset_name.into(),
+        preset: preset_name,
         precision: precision.name().into(),
         episodes: reps.len(),
         max_actions,
         actions_per_episode: reps.iter().map(|r| r.actions).sum::<usize>() as f64
             / reps.len().max(1) as f64,
         cpu: cpu_name(),
+        threads: candle_core::utils::get_num_threads(),
         device: pthink_runtime::device::name(device),
         ours_params_per_module: weights::parameter_count(&cfg.prm),
         baseline_params: weights::parameter_count(&bcfg),

@@ -126,8 +126,13 @@ enum BenchCommand {
     /// Time per episode: our agent against a NaVILA-style baseline on the same expert
     /// trajectories, an ablation of each optimisation, and the machine's floor.
     Episodes {
+        /// A preset with seeded random weights
         #[arg(long, default_value = "small")]
         preset: String,
+        /// Time a trained model directory instead of a preset's random weights (its PRM's
+        /// progress, unlike random weights', is a prefix of the instruction)
+        #[arg(long, conflicts_with = "preset")]
+        model: Option<PathBuf>,
         #[arg(long, default_value = "int8")]
         precision: Precision,
         #[arg(long, default_value_t = 5)]
@@ -343,32 +348,54 @@ fn keep_freed_memory() {
     }
 }
 
-/// Sets `RAYON_NUM_THREADS`, which candle reads for the threads of each matmul, unless the user
-/// set it. Training gets its speed from running a step's shards, rollouts and labelling passes
-/// on every core at once (`pthink_trainer::parallel`), so its matmuls are fastest on one thread
-/// each (`training`); everything else gets the number candle would pick itself, one per
-/// physical core. Set either way, because without it candle 0.11 works that number out again
-/// at every f32 matmul by reading and parsing `/proc/cpuinfo`: on an AMD EPYC VM that made a
-/// test of small agents 3.5x slower (docs/BENCHMARKS.md, "nvila-2b phase by phase").
-fn matmul_threads(training: bool) {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = if training {
-            1
-        } else {
-            num_cpus::get_physical().max(1)
-        };
-        // Called before any other thread exists (nothing has touched rayon or candle yet).
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+/// Sets candle's matmul threads (`RAYON_NUM_THREADS`) for `command`, unless the user did.
+/// Set either way, because without it candle 0.11 works that number out again at every f32
+/// matmul by reading and parsing `/proc/cpuinfo`: on an AMD EPYC VM that made a test of small
+/// agents 3.5x slower (docs/BENCHMARKS.md, "nvila-2b phase by phase").
+/// - Commands that run many episodes or samples at once (train, pretrain, eval, demo, report,
+///   export) get their speed from running them on every core (`pthink_trainer::parallel`),
+///   so each matmul gets one thread.
+/// - `serve` and `bench` run one decision at a time: the threads that suit their model's width
+///   ([`pthink_runtime::device::cpu_threads`]; one at `small`, every physical core at nvila-2b).
+/// - Everything else: one per physical core, candle's own choice.
+fn matmul_threads(command: &Command) {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return;
     }
+    let cores = num_cpus::get_physical().max(1);
+    let for_model = |cfg: Option<pthink_runtime::ModelConfig>| {
+        // A model that cannot be read is the command's own error to report.
+        cfg.map_or(cores, |c| pthink_runtime::device::cpu_threads(&c, cores))
+    };
+    let dir_config = |dir: Option<&std::path::Path>| {
+        let dir = dir.map(PathBuf::from).or_else(cli::bundled_model)?;
+        pthink_runtime::ModelDir::at(dir).config().ok()
+    };
+    let n = match command {
+        Command::Pretrain(_)
+        | Command::Train(_)
+        | Command::Eval(_)
+        | Command::Demo(_)
+        | Command::Report(_)
+        | Command::Export(_) => 1,
+        Command::Serve(args) => for_model(dir_config(args.load.model.as_deref())),
+        Command::Bench {
+            command: BenchCommand::Episodes { preset, model, .. },
+        } => for_model(match model {
+            Some(dir) => dir_config(Some(dir)),
+            // The preset's widths do not depend on the vocabulary.
+            None => pthink_runtime::preset(preset, 1024).ok(),
+        }),
+        _ => cores,
+    };
+    // Called before any other thread exists (nothing has touched rayon or candle yet).
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
 }
 
 fn main() -> Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
-    matmul_threads(matches!(
-        cli.command,
-        Command::Pretrain(_) | Command::Train(_)
-    ));
+    matmul_threads(&cli.command);
     match cli.command {
         Command::Sim { command } => match command {
             SimCommand::Generate {
@@ -423,6 +450,7 @@ fn main() -> Result<()> {
             command:
                 BenchCommand::Episodes {
                     preset,
+                    model,
                     precision,
                     episodes,
                     max_actions,
@@ -430,7 +458,10 @@ fn main() -> Result<()> {
                     device,
                 },
         } => cli::bench::bench_episodes(
-            &preset,
+            match &model {
+                Some(dir) => pthink::bench::Models::Trained(dir),
+                None => pthink::bench::Models::Preset(&preset),
+            },
             precision,
             episodes,
             max_actions,

@@ -292,6 +292,49 @@ fn bench_episodes_cut_to_the_first_actions() {
 }
 
 #[test]
+fn bench_episodes_times_a_model_directory() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("tiny");
+    let dir_s = dir.to_str().unwrap();
+    pthink_ok(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--precision",
+        "int8",
+        "--out",
+        dir_s,
+    ]);
+    // Without the variable that scripts/test.sh exports, so that the binary picks.
+    let v = json(
+        &Command::new(env!("CARGO_BIN_EXE_pthink"))
+            .args([
+                "bench",
+                "episodes",
+                "--model",
+                dir_s,
+                "--episodes",
+                "1",
+                "--max-actions",
+                "3",
+                "--json",
+            ])
+            .env_remove("RAYON_NUM_THREADS")
+            .output()
+            .expect("run pthink"),
+    );
+    assert_eq!(v["preset"], dir_s, "{v}");
+    assert_eq!(v["ours"]["calls_per_episode"].as_f64(), Some(1.0), "{v}");
+    // tiny is narrow: the binary runs it on one matmul thread unless told otherwise.
+    assert_eq!(v["threads"], 1, "{v}");
+    let missing = d.path().join("missing");
+    let e = pthink_err(&["bench", "episodes", "--model", missing.to_str().unwrap()]);
+    assert!(e.contains(missing.to_str().unwrap()), "{e}");
+    let e = pthink_err(&["bench", "episodes", "--model", dir_s, "--preset", "tiny"]);
+    assert!(e.contains("cannot be used with"), "{e}");
+}
+
+#[test]
 fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
     let d = tempfile::tempdir().unwrap();
     let base = d.path().join("base");

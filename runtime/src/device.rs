@@ -51,3 +51,35 @@ pub fn name(device: &Device) -> String {
         candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
     }
 }
+
+/// The matmul threads (`RAYON_NUM_THREADS`, which candle reads) for running `cfg`'s agent one
+/// decision at a time on `cores` CPU cores: one for a decoder narrower than
+/// [`crate::model::layers::NARROW_WIDTH`], else `cores`.
+///
+/// At such widths every matmul is too small to pay for waking a second thread: on a 2-core
+/// AMD EPYC VM a `small` decision was about 1.4x faster on one thread than on two
+/// (docs/BENCHMARKS.md, "How many matmul threads"). A wide model (nvila-2b) is compute-bound and uses
+/// them all. Work that runs several episodes at once (training, evaluation) wants one thread
+/// a matmul at any width: its parallelism is the episodes.
+pub fn cpu_threads(cfg: &crate::ModelConfig, cores: usize) -> usize {
+    let width = cfg.prm.llm.hidden_size.max(cfg.pgvla.llm.hidden_size);
+    if width < crate::model::layers::NARROW_WIDTH {
+        1
+    } else {
+        cores.max(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn narrow_models_run_on_one_thread_and_wide_ones_on_every_core() {
+        let small = crate::preset("small", 1000).unwrap();
+        let wide = crate::preset("nvila-2b", 1000).unwrap();
+        assert_eq!(cpu_threads(&small, 8), 1);
+        assert_eq!(cpu_threads(&wide, 8), 8);
+        assert_eq!(cpu_threads(&wide, 0), 1);
+    }
+}

@@ -5,7 +5,7 @@ use anyhow::Result;
 use pthink_runtime::Precision;
 
 pub(crate) fn bench_episodes(
-    preset: &str,
+    models: pthink::bench::Models,
     precision: Precision,
     episodes: usize,
     max_actions: Option<usize>,
@@ -14,7 +14,7 @@ pub(crate) fn bench_episodes(
 ) -> Result<()> {
     let bar = spinner("bench");
     let t0 = std::time::Instant::now();
-    let r = pthink::bench::run(preset, precision, episodes, max_actions, device, |m| {
+    let r = pthink::bench::run(models, precision, episodes, max_actions, device, |m| {
         if bar.is_hidden() {
             // Not a terminal (a log file): one line a phase, with the time and memory so far.
             let rss = pthink::bench::memory_mb("VmRSS")
@@ -31,8 +31,8 @@ pub(crate) fn bench_episodes(
         return Ok(());
     }
     println!(
-        "bench episodes: preset {} ({}), {} val_unseen episodes (expert trajectories replayed), device {}, CPU: {}",
-        r.preset, r.precision, r.episodes, r.device, r.cpu
+        "bench episodes: {} ({}), {} val_unseen episodes (expert trajectories replayed), device {}, CPU: {}, {} matmul thread(s)",
+        r.preset, r.precision, r.episodes, r.device, r.cpu, r.threads
     );
     if let Some(n) = r.max_actions {
         println!(
