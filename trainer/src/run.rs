@@ -94,6 +94,10 @@ struct RunState {
     opt_steps: [usize; 2],
     pool: Vec<TrajectoryRecord>,
     seconds: HashMap<String, f64>,
+    /// The length of `log.jsonl` when this checkpoint was written: a resumed run cuts the log
+    /// back to it, so that the steps it redoes are logged once (absent in older checkpoints).
+    #[serde(default)]
+    log_bytes: Option<u64>,
 }
 
 pub struct Trainer {
@@ -169,6 +173,21 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T> {
 pub(crate) fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
     let s = serde_json::to_string_pretty(v).map_err(|e| file_err(p, e))?;
     write_atomic(p, s.as_bytes())
+}
+
+/// Cuts a run directory's `log.jsonl` back to its first `len` bytes (the lines written after
+/// the checkpoint a resumed run starts from); a shorter log is left as it is.
+fn cut_log(dir: &Path, len: u64) -> Result<()> {
+    let p = dir.join("log.jsonl");
+    let f = match std::fs::OpenOptions::new().write(true).open(&p) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(file_err(&p, e)),
+    };
+    if f.metadata().map_err(|e| file_err(&p, e))?.len() > len {
+        f.set_len(len).map_err(|e| file_err(&p, e))?;
+    }
+    Ok(())
 }
 
 /// Appends one line to a run directory's `log.jsonl`.
@@ -248,6 +267,9 @@ impl Trainer {
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             t.state = read_json(&ck.join("state.json"))?;
+            if let Some(n) = t.state.log_bytes {
+                cut_log(dir, n)?;
+            }
             t.prm.load(&ck.join(safetensors_name(Module::Prm.name())))?;
             t.pg.load(&ck.join(safetensors_name(Module::PgVla.name())))?;
             let mut runner = Runner::new(&t.train, t.camera());
@@ -411,7 +433,12 @@ impl Trainer {
             o.save(&ck.join(safetensors_name("adam_pgvla")))?;
         }
         // The state last: a checkpoint counts only once its weights are written.
-        write_json(&ck.join("state.json"), &self.state)
+        let log = self.dir.join("log.jsonl");
+        let state = RunState {
+            log_bytes: std::fs::metadata(&log).ok().map(|m| m.len()),
+            ..self.state.clone()
+        };
+        write_json(&ck.join("state.json"), &state)
     }
 
     /// Where stage 2 keeps the frozen PRM's labels of the expert data (`labels`).

@@ -279,6 +279,22 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     assert_eq!(labels[0]["loaded_points"], 0);
     assert!(labels[1]["loaded_points"].as_u64().unwrap() > 0);
     assert_eq!(labels[1]["trajectories"], 0);
+    // Every step is logged once: the line of the step that was lost and redone was cut.
+    let steps = |dir: &std::path::Path| -> Vec<(String, u64)> {
+        std::fs::read_to_string(dir.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["step"].is_u64() && v["event"].is_null())
+            .map(|v| {
+                (
+                    v["stage"].as_str().unwrap().to_string(),
+                    v["step"].as_u64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(steps(b.path()), steps(a.path()));
     for f in ["prm.f32.safetensors", "pgvla.f32.safetensors"] {
         let x = std::fs::read(a.path().join("model").join(f)).unwrap();
         let y = std::fs::read(b.path().join("model").join(f)).unwrap();

@@ -97,9 +97,7 @@ impl Vit {
             let q = split(b.q.forward(&h)?)?;
             let k = split(b.k.forward(&h)?)?;
             let v = split(b.v.forward(&h)?)?;
-            let att = softmax(&(q.matmul(&k.t()?)? * scale)?, mode)?;
-            let o = att
-                .matmul(&v)?
+            let o = attention(&q, &k, &v, scale, mode, heads_per_pass(heads, n, t))?
                 .transpose(1, 2)?
                 .reshape((n, t, heads * hd))?;
             x = (x + b.o.forward(&o)?)?;
@@ -113,6 +111,46 @@ impl Vit {
     }
 }
 
+/// Attention scores (f32 values) one pass may hold: 16 MB. glibc serves larger blocks with
+/// fresh pages from the kernel, which zeroes them, so at SigLIP-so400m's 1,024 patches the
+/// 16 heads' scores at once (67 MB, three such buffers a layer) cost page faults and zeroing at
+/// every layer; a pass over a few heads at a time reuses heap blocks instead. Each head's
+/// scores are the same either way.
+const MAX_SCORES: usize = 4 << 20;
+
+/// Heads per attention pass over `n` sequences of `t` tokens, so that one pass's scores stay
+/// within [`MAX_SCORES`] (at least one head; all of them when they fit).
+fn heads_per_pass(heads: usize, n: usize, t: usize) -> usize {
+    (MAX_SCORES / (n * t * t).max(1)).clamp(1, heads.max(1))
+}
+
+/// Unmasked attention over `[n, heads, t, hd]` queries, keys and values, `per` heads a pass.
+fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    mode: Mode,
+    per: usize,
+) -> Result<Tensor> {
+    let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> Result<Tensor> {
+        softmax(&(q.matmul(&k.t()?)? * scale)?, mode)?.matmul(v)
+    };
+    let heads = q.dim(1)?;
+    if per >= heads {
+        return attend(q, k, v);
+    }
+    let parts = (0..heads)
+        .step_by(per.max(1))
+        .map(|h0| {
+            let w = per.max(1).min(heads - h0);
+            let part = |x: &Tensor| x.narrow(1, h0, w)?.contiguous();
+            attend(&part(q)?, &part(k)?, &part(v)?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 1)
+}
+
 /// Layers run for the configured output layer.
 pub fn used_layers(cfg: &VitConfig) -> usize {
     let n = cfg.num_hidden_layers as i32;
@@ -120,5 +158,37 @@ pub fn used_layers(cfg: &VitConfig) -> usize {
         (n + 1 + cfg.select_layer) as usize
     } else {
         cfg.select_layer as usize
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn attention_a_few_heads_a_pass_equals_all_heads_at_once() {
+        let dev = Device::Cpu;
+        let shape = (2, 5, 33, 8);
+        let q = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+        let all = attention(&q, &k, &v, 0.35, Mode::Infer, 5).unwrap();
+        for per in [1, 2, 3] {
+            let some = attention(&q, &k, &v, 0.35, Mode::Infer, per).unwrap();
+            let diff = (&all - &some)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff <= 1e-6, "{per} heads a pass: max difference {diff}");
+        }
+        // One pass's scores stay within the bound; all heads go at once when they fit.
+        assert_eq!(heads_per_pass(16, 1, 1024), 4);
+        assert_eq!(heads_per_pass(16, 1, 64), 16);
+        assert_eq!(heads_per_pass(16, 8, 1024), 1);
     }
 }
