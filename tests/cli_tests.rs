@@ -9,6 +9,19 @@ fn pthink(args: &[&str]) -> std::process::Output {
         .expect("run pthink")
 }
 
+/// Writes a tiny model directory with seeded random int8 weights at `dir`.
+fn init_tiny_int8(dir: &str) {
+    pthink_ok(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--precision",
+        "int8",
+        "--out",
+        dir,
+    ]);
+}
+
 /// Runs a command that must fail; returns its stderr.
 fn pthink_err(args: &[&str]) -> String {
     let out = pthink(args);
@@ -296,15 +309,7 @@ fn bench_episodes_times_a_model_directory() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path().join("tiny");
     let dir_s = dir.to_str().unwrap();
-    pthink_ok(&[
-        "init",
-        "--preset",
-        "tiny",
-        "--precision",
-        "int8",
-        "--out",
-        dir_s,
-    ]);
+    init_tiny_int8(dir_s);
     // Without the variable that scripts/test.sh exports, so that the binary picks.
     let v = json(
         &Command::new(env!("CARGO_BIN_EXE_pthink"))
@@ -550,15 +555,7 @@ fn info_loads_every_weights_file_and_names_a_truncated_one() {
     let dir = tempfile::tempdir().unwrap();
     let m = dir.path().join("m");
     let ms = m.to_str().unwrap();
-    pthink_ok(&[
-        "init",
-        "--preset",
-        "tiny",
-        "--precision",
-        "int8",
-        "--out",
-        ms,
-    ]);
+    init_tiny_int8(ms);
     let out = pthink_ok(&["info", "--model", ms]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert_eq!(text.matches("tensors, loads").count(), 2, "{text}");

@@ -136,14 +136,14 @@ fn attention(
     let attend = |q: &Tensor, k: &Tensor, v: &Tensor| -> Result<Tensor> {
         softmax(&(q.matmul(&k.t()?)? * scale)?, mode)?.matmul(v)
     };
-    let heads = q.dim(1)?;
+    let (heads, per) = (q.dim(1)?, per.max(1));
     if per >= heads {
         return attend(q, k, v);
     }
     let parts = (0..heads)
-        .step_by(per.max(1))
+        .step_by(per)
         .map(|h0| {
-            let w = per.max(1).min(heads - h0);
+            let w = per.min(heads - h0);
             let part = |x: &Tensor| x.narrow(1, h0, w)?.contiguous();
             attend(&part(q)?, &part(k)?, &part(v)?)
         })
@@ -176,14 +176,7 @@ mod tests {
         let all = attention(&q, &k, &v, 0.35, Mode::Infer, 5).unwrap();
         for per in [1, 2, 3] {
             let some = attention(&q, &k, &v, 0.35, Mode::Infer, per).unwrap();
-            let diff = (&all - &some)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::model::max_abs_diff(&all, &some);
             assert!(diff <= 1e-6, "{per} heads a pass: max difference {diff}");
         }
         // One pass's scores stay within the bound; all heads go at once when they fit.
