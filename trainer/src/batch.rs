@@ -135,15 +135,37 @@ pub struct Scored {
     pub targets: Vec<Target>,
 }
 
-/// Runs `seqs` as one padded batch. `frames` holds the image tokens of the batch's frames
-/// (`[F, per_frame, hidden]`, already projected).
+/// How [`forward`] lays a batch out.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// Every sequence padded to the longest, one `[b, n, n]` mask
+    /// (`Decoder::forward_batch`): the reference.
+    Dense,
+    /// The shared rows of each sequence as a trunk and each branch on its own row, reading
+    /// its trunk's keys (`Decoder::forward_tree`): no scores between branches, none between a
+    /// trunk and the branches after it, and no branch padded to the longest sequence. A batch
+    /// without branches takes the dense layout, which is then the same.
+    Tree,
+}
+
+/// Runs `seqs` as one padded batch, laid out as trees ([`Layout::Tree`]). `frames` holds the
+/// image tokens of the batch's frames (`[F, per_frame, hidden]`, already projected).
 pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> Result<Scored> {
+    forward_as(vlm, seqs, frames, mode, Layout::Tree)
+}
+
+/// [`forward`] with the layout given: both give the same scores (up to float rounding).
+pub fn forward_as(
+    vlm: &Vlm,
+    seqs: &[Seq],
+    frames: Option<&Tensor>,
+    mode: Mode,
+    layout: Layout,
+) -> Result<Scored> {
     if seqs.is_empty() {
         return Err(TrainError::Invalid("empty batch".into()));
     }
     let dev = Device::Cpu;
-    let b = seqs.len();
-    let n = seqs.iter().map(Seq::len).max().unwrap_or(0).max(1);
     let vocab = vlm.config().llm.vocab_size;
     let hidden = vlm.config().llm.hidden_size;
     // One source table: every token embedding, then every frame token, then a zero row.
@@ -157,55 +179,152 @@ pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> 
         }
         None => 0,
     };
-    let zero_row = vocab + parts.get(1).map_or(0, |p| p.dim(0).unwrap_or(0));
+    let zero_row = (vocab + parts.get(1).map_or(0, |p| p.dim(0).unwrap_or(0))) as u32;
     parts.push(Tensor::zeros((1, hidden), DType::F32, &dev)?);
     let table = Tensor::cat(&parts, 0)?;
-    let mut idx = vec![zero_row as u32; b * n];
-    let mut pos = vec![0u32; b * n];
-    let mut mask = vec![f32::NEG_INFINITY; b * n * n];
-    for (s, q) in seqs.iter().enumerate() {
-        for (i, src) in q.src.iter().enumerate() {
-            idx[s * n + i] = match *src {
-                Src::Tok(t) => {
-                    if t as usize >= vocab {
-                        return Err(TrainError::Invalid(format!(
-                            "token {t} is outside the vocabulary of {vocab}"
-                        )));
-                    }
-                    t
-                }
-                Src::Frame(f, j) => {
-                    if frames.is_none() {
-                        return Err(TrainError::Invalid(
-                            "a sequence has frames but the batch has none".into(),
-                        ));
-                    }
-                    (vocab + f * per_frame + j) as u32
-                }
-            };
-            pos[s * n + i] = q.pos[i];
+    let source = |src: Src| -> Result<u32> {
+        match src {
+            Src::Tok(t) if t as usize >= vocab => Err(TrainError::Invalid(format!(
+                "token {t} is outside the vocabulary of {vocab}"
+            ))),
+            Src::Tok(t) => Ok(t),
+            Src::Frame(..) if frames.is_none() => Err(TrainError::Invalid(
+                "a sequence has frames but the batch has none".into(),
+            )),
+            Src::Frame(f, j) => Ok((vocab + f * per_frame + j) as u32),
         }
-        let base = s * n * n;
-        for i in 0..n {
-            if i >= q.len() {
-                mask[base + i * n + i] = 0.0;
-                continue;
+    };
+    let embed = |idx: Vec<u32>, rows: usize| -> Result<Tensor> {
+        Ok(table
+            .index_select(&Tensor::from_vec(idx, rows, &dev)?, 0)?
+            .reshape((rows, hidden))?)
+    };
+    let tree = TreeShape::of(seqs);
+    // The tree layout was faster in every batch measured (docs/METHOD.md, "Training
+    // throughput"); without a branch it is the dense one.
+    let use_tree = match layout {
+        Layout::Dense => false,
+        Layout::Tree => !tree.branches.is_empty(),
+    };
+    // Each sequence's rows, as rows of the decoder's output `[rows, hidden]`.
+    let (h, row_of) = if use_tree {
+        let (bt, nt, nb, lb) = (seqs.len(), tree.nt, tree.branches.len(), tree.lb);
+        let mut t_idx = vec![zero_row; bt * nt];
+        let mut t_pos = vec![0u32; bt * nt];
+        let mut t_mask = vec![f32::NEG_INFINITY; bt * nt * nt];
+        let mut b_idx = vec![zero_row; nb * lb];
+        let mut b_pos = vec![0u32; nb * lb];
+        let mut b_mask = vec![f32::NEG_INFINITY; nb * lb * (nt + lb)];
+        let mut row_of: Vec<Vec<usize>> = Vec::with_capacity(seqs.len());
+        for (s, q) in seqs.iter().enumerate() {
+            let mut rows = Vec::with_capacity(q.len());
+            let mut trunk = 0;
+            for i in 0..q.len() {
+                if q.owner[i] == 0 {
+                    t_idx[s * nt + trunk] = source(q.src[i])?;
+                    t_pos[s * nt + trunk] = q.pos[i];
+                    rows.push(s * nt + trunk);
+                    trunk += 1;
+                } else {
+                    let (br, j) = tree.at[s][i];
+                    b_idx[br * lb + j] = source(q.src[i])?;
+                    b_pos[br * lb + j] = q.pos[i];
+                    rows.push(bt * nt + br * lb + j);
+                }
             }
-            let oi = q.owner[i];
-            for j in 0..=i {
-                let oj = q.owner[j];
-                if oj == 0 || oj == oi {
-                    mask[base + i * n + j] = 0.0;
+            let m = &mut t_mask[s * nt * nt..(s + 1) * nt * nt];
+            for i in 0..nt {
+                // Padding rows see themselves.
+                let see = if i < trunk { i + 1 } else { 0 };
+                m[i * nt..i * nt + see].fill(0.0);
+                if i >= trunk {
+                    m[i * nt + i] = 0.0;
+                }
+            }
+            row_of.push(rows);
+        }
+        for (br, b) in tree.branches.iter().enumerate() {
+            let m = &mut b_mask[br * lb * (nt + lb)..(br + 1) * lb * (nt + lb)];
+            for part in &b.parts {
+                for i in part.start..part.start + part.len {
+                    let row = &mut m[i * (nt + lb)..(i + 1) * (nt + lb)];
+                    row[..part.sees].fill(0.0);
+                    row[nt + part.start..=nt + i].fill(0.0);
+                }
+            }
+            // Padding rows see themselves.
+            for i in b.len..lb {
+                m[i * (nt + lb) + nt + i] = 0.0;
+            }
+        }
+        let of: Vec<u32> = tree.branches.iter().map(|b| b.trunk as u32).collect();
+        let trunk = embed(t_idx, bt * nt)?.reshape((bt, nt, hidden))?;
+        let branch = embed(b_idx, nb * lb)?.reshape((nb, lb, hidden))?;
+        let t_pos = Tensor::from_vec(t_pos, (bt, nt), &dev)?;
+        let t_mask = Tensor::from_vec(t_mask, (bt, nt, nt), &dev)?;
+        let b_pos = Tensor::from_vec(b_pos, (nb, lb), &dev)?;
+        let b_of = Tensor::from_vec(of, nb, &dev)?;
+        let b_mask = Tensor::from_vec(b_mask, (nb, lb, nt + lb), &dev)?;
+        let (ht, hb) = vlm.decoder().forward_tree(
+            &pthink_runtime::model::decoder::Tree {
+                trunk: &trunk,
+                trunk_pos: &t_pos,
+                trunk_mask: &t_mask,
+                branch: &branch,
+                branch_pos: &b_pos,
+                branch_of: &b_of,
+                branch_mask: &b_mask,
+            },
+            mode,
+        )?;
+        let h = Tensor::cat(
+            &[
+                ht.reshape((bt * nt, hidden))?,
+                hb.reshape((nb * lb, hidden))?,
+            ],
+            0,
+        )?;
+        (h, row_of)
+    } else {
+        let b = seqs.len();
+        let n = seqs.iter().map(Seq::len).max().unwrap_or(0).max(1);
+        let mut idx = vec![zero_row; b * n];
+        let mut pos = vec![0u32; b * n];
+        let mut mask = vec![f32::NEG_INFINITY; b * n * n];
+        for (s, q) in seqs.iter().enumerate() {
+            for (i, src) in q.src.iter().enumerate() {
+                idx[s * n + i] = source(*src)?;
+                pos[s * n + i] = q.pos[i];
+            }
+            let base = s * n * n;
+            for i in 0..n {
+                if i >= q.len() {
+                    mask[base + i * n + i] = 0.0;
+                    continue;
+                }
+                let oi = q.owner[i];
+                for j in 0..=i {
+                    let oj = q.owner[j];
+                    if oj == 0 || oj == oi {
+                        mask[base + i * n + j] = 0.0;
+                    }
                 }
             }
         }
-    }
-    let x = table
-        .index_select(&Tensor::from_vec(idx, b * n, &dev)?, 0)?
-        .reshape((b, n, hidden))?;
-    let positions = Tensor::from_vec(pos, (b, n), &dev)?;
-    let mask = Tensor::from_vec(mask, (b, n, n), &dev)?;
-    let h = vlm.decoder().forward_batch(&x, &positions, &mask, mode)?;
+        let x = embed(idx, b * n)?.reshape((b, n, hidden))?;
+        let positions = Tensor::from_vec(pos, (b, n), &dev)?;
+        let mask = Tensor::from_vec(mask, (b, n, n), &dev)?;
+        let h = vlm
+            .decoder()
+            .forward_batch(&x, &positions, &mask, mode)?
+            .reshape((b * n, hidden))?;
+        let row_of = seqs
+            .iter()
+            .enumerate()
+            .map(|(s, q)| (0..q.len()).map(|i| s * n + i).collect())
+            .collect();
+        (h, row_of)
+    };
     let mut rows = Vec::new();
     let mut toks = Vec::new();
     let mut targets = Vec::new();
@@ -218,7 +337,7 @@ pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> 
                     q.len()
                 )));
             }
-            rows.push((s * n + t.row) as u32);
+            rows.push(row_of[s][t.row] as u32);
             toks.push(t.token);
             targets.push(*t);
         }
@@ -227,9 +346,7 @@ pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> 
         return Err(TrainError::Invalid("a batch without targets".into()));
     }
     let r = rows.len();
-    let hr = h
-        .reshape((b * n, hidden))?
-        .index_select(&Tensor::from_vec(rows, r, &dev)?, 0)?;
+    let hr = h.index_select(&Tensor::from_vec(rows, r, &dev)?, 0)?;
     let lsm = losses::log_softmax(&vlm.logits(&hr)?)?;
     let logprob = lsm
         .gather(&Tensor::from_vec(toks, (r, 1), &dev)?, 1)?
@@ -239,6 +356,105 @@ pub fn forward(vlm: &Vlm, seqs: &[Seq], frames: Option<&Tensor>, mode: Mode) -> 
         rows: lsm,
         targets,
     })
+}
+
+/// One branch row of a [`Layout::Tree`] batch: the branches of one sequence packed
+/// end to end, each seeing its part of the trunk and itself.
+struct BranchRow {
+    /// Its sequence, whose shared rows are its trunk.
+    trunk: usize,
+    len: usize,
+    parts: Vec<Part>,
+}
+
+/// One branch in a [`BranchRow`]: where it starts in the row, its length, and how many of the
+/// trunk's rows it sees (those before it in its sequence).
+struct Part {
+    start: usize,
+    len: usize,
+    sees: usize,
+}
+
+/// The shape of a batch as trees: the longest trunk, the longest branch (the rows' length),
+/// the branch rows, and where each branch token of each sequence goes (`(row, index)`).
+struct TreeShape {
+    nt: usize,
+    lb: usize,
+    branches: Vec<BranchRow>,
+    at: Vec<Vec<(usize, usize)>>,
+}
+
+impl TreeShape {
+    fn of(seqs: &[Seq]) -> TreeShape {
+        // Each sequence's branches in order: (trunk rows before it, its token rows).
+        let mut per_seq: Vec<Vec<(usize, Vec<usize>)>> = Vec::with_capacity(seqs.len());
+        let mut nt = 1;
+        for q in seqs {
+            let mut trunk = 0;
+            let mut ids = std::collections::HashMap::new();
+            let mut branches: Vec<(usize, Vec<usize>)> = Vec::new();
+            for i in 0..q.len() {
+                if q.owner[i] == 0 {
+                    trunk += 1;
+                    continue;
+                }
+                let k = *ids.entry(q.owner[i]).or_insert_with(|| {
+                    branches.push((trunk, Vec::new()));
+                    branches.len() - 1
+                });
+                branches[k].1.push(i);
+            }
+            nt = nt.max(trunk);
+            per_seq.push(branches);
+        }
+        let lb = per_seq
+            .iter()
+            .flatten()
+            .map(|(_, rows)| rows.len())
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let mut shape = TreeShape {
+            nt,
+            lb,
+            branches: Vec::new(),
+            at: seqs.iter().map(|q| vec![(0, 0); q.len()]).collect(),
+        };
+        // Each sequence's branches packed into rows of `lb`, longest first, each into the
+        // first row it fits (so most rows are short branches side by side, not padding).
+        for (s, branches) in per_seq.iter().enumerate() {
+            let mut order: Vec<usize> = (0..branches.len()).collect();
+            order.sort_by_key(|&k| std::cmp::Reverse(branches[k].1.len()));
+            let first = shape.branches.len();
+            for k in order {
+                let (sees, rows) = &branches[k];
+                let r = match (first..shape.branches.len())
+                    .find(|&r| shape.branches[r].len + rows.len() <= lb)
+                {
+                    Some(r) => r,
+                    None => {
+                        shape.branches.push(BranchRow {
+                            trunk: s,
+                            len: 0,
+                            parts: Vec::new(),
+                        });
+                        shape.branches.len() - 1
+                    }
+                };
+                let row = &mut shape.branches[r];
+                for (j, &i) in rows.iter().enumerate() {
+                    shape.at[s][i] = (r, row.len + j);
+                }
+                row.parts.push(Part {
+                    start: row.len,
+                    len: rows.len(),
+                    sees: *sees,
+                });
+                row.len += rows.len();
+            }
+        }
+        shape
+    }
 }
 
 impl Scored {

@@ -214,17 +214,20 @@ pub fn label_progress_batch(
         return Ok(());
     }
     // Trajectories in runs whose sequences fill about one batch, each run's passes on one of
-    // rayon's threads.
-    let mut runs = Vec::new();
+    // rayon's threads; in order of instruction length, so that a run's trunks and branches
+    // (the instruction is the draft) are padded little.
+    let mut order: Vec<usize> = (0..trajs.len()).collect();
+    order.sort_by_key(|&i| (trajs[i].instruction.len(), trajs[i].len()));
+    let mut runs: Vec<Vec<usize>> = Vec::new();
     let mut start = 0;
-    while start < trajs.len() {
+    while start < order.len() {
         let mut end = start;
         let mut seqs_est = 0;
-        while end < trajs.len() && (end == start || seqs_est + trajs[end].len() <= batch) {
-            seqs_est += trajs[end].len();
+        while end < order.len() && (end == start || seqs_est + trajs[order[end]].len() <= batch) {
+            seqs_est += trajs[order[end]].len();
             end += 1;
         }
-        runs.push(start..end);
+        runs.push(order[start..end].to_vec());
         start = end;
     }
     use rayon::prelude::*;
@@ -234,26 +237,26 @@ pub fn label_progress_batch(
     let labels: Vec<Result<Labels>> = crate::parallel::install(|| {
         runs.par_iter()
             .map(|run| {
-                let chunk = &shared[run.clone()];
-                let todo: Vec<Vec<usize>> = chunk
+                let todo: Vec<Vec<usize>> = run
                     .iter()
-                    .map(|t| (0..t.len()).filter(|&i| t.progress[i].is_none()).collect())
+                    .map(|&i| {
+                        let t = &shared[i];
+                        (0..t.len()).filter(|&j| t.progress[j].is_none()).collect()
+                    })
                     .collect();
-                let items: Vec<(&Trajectory, Vec<usize>)> = chunk
-                    .iter()
-                    .zip(&todo)
-                    .filter(|(_, s)| !s.is_empty())
-                    .map(|(t, s)| (&**t, s.clone()))
-                    .collect();
-                if items.is_empty() {
+                let which: Vec<usize> = (0..run.len()).filter(|&k| !todo[k].is_empty()).collect();
+                if which.is_empty() {
                     return Ok(Vec::new());
                 }
-                let which: Vec<usize> = (0..chunk.len()).filter(|&i| !todo[i].is_empty()).collect();
+                let items: Vec<(&Trajectory, Vec<usize>)> = which
+                    .iter()
+                    .map(|&k| (&*shared[run[k]], todo[k].clone()))
+                    .collect();
                 let mut out = Vec::new();
                 for (item, t, ll) in prefix_scores(prm, &items, ctx)? {
                     let draft = &items[item].0.instruction;
                     out.push((
-                        run.start + which[item],
+                        run[which[item]],
                         t,
                         draft[..most_likely_prefix_len(&ll)].to_vec(),
                     ));

@@ -1,5 +1,5 @@
 //! Stage 0 and the batched pass: captions state what the scene holds, the batched decoder pass
-//! equals one pass per prompt, a killed and resumed base run ends where an uninterrupted one
+//! (dense or as trees) equals one pass per prompt, a killed and resumed base run ends where an uninterrupted one
 //! does, and the base's model directory starts a training run.
 
 use candle_core::Tensor;
@@ -96,7 +96,8 @@ fn batched_pass_equals_one_pass_per_prompt() {
     let px = Tensor::rand(-1f32, 1f32, (3, 3, 32, 32), &candle_core::Device::Cpu).unwrap();
     let frames = vlm.encode_frames(&px, Mode::Train).unwrap();
     let pf = model.pgvla.tokens_per_frame();
-    // Sequence 1: prefix, frame 0, branch A, frame 1, branch B (packed); sequence 2: short.
+    // Sequence 1: prefix, frame 0, branch A, frame 1, branches B and C (packed); sequence 2:
+    // short, without branches.
     let mut a = Seq::new();
     a.tokens(&[sp.bos]);
     a.tokens(&ins);
@@ -108,13 +109,15 @@ fn batched_pass_equals_one_pass_per_prompt() {
     a.frame(1, pf);
     let rb = a.branch(&[sp.actions, sp.action[1]]);
     a.targets(rb, &[sp.action[1], sp.action[2]], 0.5, 1);
+    // A third branch, short enough to share B's row in the tree layout.
+    let rc = a.branch(&[sp.actions]);
+    a.targets(rc, &[sp.action[5]], 1.0, 3);
     let mut b = Seq::new();
     b.tokens(&[sp.bos, sp.image]);
     b.frame(2, pf);
-    let rc = b.tokens(&[sp.actions]);
-    b.targets(rc, &[sp.action[4]], 2.0, 2);
-    let scored = batch::forward(vlm, &[a, b], Some(&frames), Mode::Train).unwrap();
-    let got: Vec<f32> = scored.logprob.to_vec1().unwrap();
+    let rs = b.tokens(&[sp.actions]);
+    b.targets(rs, &[sp.action[4]], 2.0, 2);
+    let seqs = [a, b];
     // The same log-probs from one unpacked, unbatched pass per prompt.
     let f = |i: usize| frames.get(i).unwrap();
     let lp = |pieces: &[Piece], rows: usize, targets: &[u32]| -> Vec<f32> {
@@ -159,6 +162,18 @@ fn batched_pass_equals_one_pass_per_prompt() {
     ));
     want.extend(lp(
         &[
+            Piece::Tokens(&pre),
+            Piece::Tokens(&img),
+            Piece::Frame(&f0),
+            Piece::Tokens(&img),
+            Piece::Frame(&f1),
+            Piece::Tokens(&[sp.actions]),
+        ],
+        1,
+        &[sp.action[5]],
+    ));
+    want.extend(lp(
+        &[
             Piece::Tokens(&[sp.bos, sp.image]),
             Piece::Frame(&f2),
             Piece::Tokens(&[sp.actions]),
@@ -166,23 +181,42 @@ fn batched_pass_equals_one_pass_per_prompt() {
         1,
         &[sp.action[4]],
     ));
-    assert_eq!(got.len(), want.len());
-    for (g, w) in got.iter().zip(&want) {
-        assert!(
-            (g - w).abs() < 1e-4,
-            "batched {got:?} vs one by one {want:?}"
-        );
-    }
-    // Every trainable variable gets a gradient through the batched pass.
-    let loss = scored.weighted_nll(3.0).unwrap();
-    let grads = loss.backward().unwrap();
-    for (name, v) in m.vars() {
-        if name.starts_with("progress_head") {
-            continue;
+    // Both layouts of the batched pass give them, and the same gradients.
+    let mut grads = Vec::new();
+    for layout in [batch::Layout::Dense, batch::Layout::Tree] {
+        let scored = batch::forward_as(vlm, &seqs, Some(&frames), Mode::Train, layout).unwrap();
+        let got: Vec<f32> = scored.logprob.to_vec1().unwrap();
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() < 1e-4,
+                "{layout:?}: batched {got:?} vs one by one {want:?}"
+            );
         }
+        // Every trainable variable gets a gradient through the batched pass.
+        let loss = scored.weighted_nll(3.0).unwrap();
+        let g = loss.backward().unwrap();
+        let mut each = Vec::new();
+        for (name, v) in m.vars() {
+            if name.starts_with("progress_head") {
+                continue;
+            }
+            let gv = g
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("{layout:?}: {name} received no gradient"));
+            each.push((name, gv.flatten_all().unwrap().to_vec1::<f32>().unwrap()));
+        }
+        grads.push(each);
+    }
+    for ((name, dense), (_, tree)) in grads[0].iter().zip(&grads[1]) {
+        let scale = dense.iter().fold(1e-3f32, |a, x| a.max(x.abs()));
+        let diff = dense
+            .iter()
+            .zip(tree)
+            .fold(0f32, |a, (x, y)| a.max((x - y).abs()));
         assert!(
-            grads.get(v.as_tensor()).is_some(),
-            "{name} received no gradient"
+            diff <= 1e-4 * scale,
+            "{name}: the tree layout's gradient is {diff} from the dense one's (largest {scale})"
         );
     }
 }

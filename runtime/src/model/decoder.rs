@@ -32,6 +32,22 @@ pub struct Decoder {
     sin: Tensor,
 }
 
+/// A batch of prompt trees for [`Decoder::forward_tree`]: `trunk` `[bt, nt, hidden]` rows
+/// (shared prefixes, each attending within its own trunk under `trunk_mask` `[bt, nt, nt]`)
+/// and `branch` `[nb, lb, hidden]` rows (suffixes; branch `i` reads the keys of trunk
+/// `branch_of[i]` and then its own, under `branch_mask` `[nb, lb, nt + lb]`). Masks are
+/// additive (0 or -inf) and every row must see at least one key; positions are u32 RoPE
+/// positions (`[bt, nt]`, `[nb, lb]`).
+pub struct Tree<'a> {
+    pub trunk: &'a Tensor,
+    pub trunk_pos: &'a Tensor,
+    pub trunk_mask: &'a Tensor,
+    pub branch: &'a Tensor,
+    pub branch_pos: &'a Tensor,
+    pub branch_of: &'a Tensor,
+    pub branch_mask: &'a Tensor,
+}
+
 impl Decoder {
     pub fn load(cfg: &DecoderConfig, lw: &Loader, max_positions: usize) -> crate::Result<Decoder> {
         let (h, eps) = (cfg.hidden_size, cfg.rms_norm_eps);
@@ -150,15 +166,122 @@ impl Decoder {
                 mask.dims()
             );
         }
+        let (cos, sin) = self.rope_at(positions)?;
+        self.run(x, &cos, &sin, Some(mask), None, mode)
+    }
+
+    /// RoPE tables `[b, t, head_dim / 2]` for per-row positions `[b, t]` (u32).
+    fn rope_at(&self, positions: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, t) = positions.dims2()?;
         let max = self.cos.dim(0)? as u32;
-        if positions.max_all()?.to_scalar::<u32>()? >= max {
+        if b * t > 0 && positions.max_all()?.to_scalar::<u32>()? >= max {
             candle_core::bail!("a position exceeds the {max} positions of this model");
         }
         let idx = positions.flatten_all()?;
         let half = self.cos.dim(1)?;
         let cos = self.cos.index_select(&idx, 0)?.reshape((b, t, half))?;
         let sin = self.sin.index_select(&idx, 0)?.reshape((b, t, half))?;
-        self.run(x, &cos, &sin, Some(mask), None, mode)
+        Ok((cos, sin))
+    }
+
+    /// Runs a batch of prompt trees (no cache): [`Tree`]'s trunks attend within themselves,
+    /// its branches to a part of one trunk and within themselves, in one pass whose linear
+    /// layers see every row at once. Equal to [`Decoder::forward_batch`] on the same prompts
+    /// packed as dense sequences, without the dense pass's branch-by-branch and
+    /// branch-by-trunk scores that its mask throws away. Returns the final-norm hidden states
+    /// of the trunks `[bt, nt, hidden]` and of the branches `[nb, lb, hidden]`.
+    pub fn forward_tree(&self, tree: &Tree, mode: Mode) -> Result<(Tensor, Tensor)> {
+        let (bt, nt, hidden) = tree.trunk.dims3()?;
+        let (nb, lb, hb) = tree.branch.dims3()?;
+        let expect = |what: &str, got: &[usize], want: &[usize]| -> Result<()> {
+            if got != want {
+                candle_core::bail!("tree: {what} is {got:?}, expected {want:?}");
+            }
+            Ok(())
+        };
+        expect("the branches' width", &[hb], &[hidden])?;
+        expect("trunk_pos", tree.trunk_pos.dims(), &[bt, nt])?;
+        expect("trunk_mask", tree.trunk_mask.dims(), &[bt, nt, nt])?;
+        expect("branch_pos", tree.branch_pos.dims(), &[nb, lb])?;
+        expect("branch_of", tree.branch_of.dims(), &[nb])?;
+        expect("branch_mask", tree.branch_mask.dims(), &[nb, lb, nt + lb])?;
+        if nb > 0 && tree.branch_of.max_all()?.to_scalar::<u32>()? as usize >= bt {
+            candle_core::bail!("tree: a branch reads a trunk past the {bt} trunks");
+        }
+        let (ct, st) = self.rope_at(tree.trunk_pos)?;
+        let (cb, sb) = self.rope_at(tree.branch_pos)?;
+        let heads = self.cfg.num_attention_heads;
+        let kvh = self.cfg.num_key_value_heads;
+        let hd = self.cfg.hidden_size / heads;
+        let (rt, rb) = (bt * nt, nb * lb);
+        let mut x = Tensor::cat(
+            &[
+                tree.trunk.reshape((rt, hidden))?,
+                tree.branch.reshape((rb, hidden))?,
+            ],
+            0,
+        )?;
+        // Rows `0..rt` are the trunks', `rt..` the branches'; `[b, heads, t, hd]` of each.
+        let split = |y: &Tensor, nh: usize| -> Result<(Tensor, Tensor)> {
+            let yt = y.narrow(0, 0, rt)?.reshape((bt, nt, nh, hd))?;
+            let yb = y.narrow(0, rt, rb)?.reshape((nb, lb, nh, hd))?;
+            Ok((
+                yt.transpose(1, 2)?.contiguous()?,
+                yb.transpose(1, 2)?.contiguous()?,
+            ))
+        };
+        for l in &self.layers {
+            let h = l.ln1.forward(&x, mode)?;
+            let (qt, qb) = split(&l.q.forward(&h)?, heads)?;
+            let (kt, kb) = split(&l.k.forward(&h)?, kvh)?;
+            let (vt, vb) = split(&l.v.forward(&h)?, kvh)?;
+            let (qt, kt) = (rope_batched(&qt, &ct, &st)?, rope_batched(&kt, &ct, &st)?);
+            let (qb, kb) = (rope_batched(&qb, &cb, &sb)?, rope_batched(&kb, &cb, &sb)?);
+            let ot = self.attend(&qt, &kt, &vt, Some(tree.trunk_mask), mode)?;
+            let o = if nb > 0 {
+                // Each branch's keys: its trunk's, then its own.
+                let keys = Tensor::cat(&[kt.index_select(tree.branch_of, 0)?, kb], 2)?;
+                let values = Tensor::cat(&[vt.index_select(tree.branch_of, 0)?, vb], 2)?;
+                let ob = self.attend(&qb, &keys, &values, Some(tree.branch_mask), mode)?;
+                Tensor::cat(&[ot.reshape((rt, hidden))?, ob.reshape((rb, hidden))?], 0)?
+            } else {
+                ot.reshape((rt, hidden))?
+            };
+            x = (x + l.o.forward(&o)?)?;
+            let h = l.ln2.forward(&x, mode)?;
+            let mlp = l
+                .down
+                .forward(&(candle_nn::ops::silu(&l.gate.forward(&h)?)? * l.up.forward(&h)?)?)?;
+            x = (x + mlp)?;
+        }
+        let x = self.norm.forward(&x, mode)?;
+        Ok((
+            x.narrow(0, 0, rt)?.reshape((bt, nt, hidden))?,
+            x.narrow(0, rt, rb)?.reshape((nb, lb, hidden))?,
+        ))
+    }
+
+    /// Grouped-query attention of `q` `[b, heads, t, hd]` over `k`, `v` `[b, kv heads, s, hd]`
+    /// with an additive mask (`[t, s]` or `[b, t, s]`), without copying K/V: the query heads
+    /// that share a KV head are folded into the row dimension. Returns `[b, t, heads * hd]`.
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let (b, heads, t, hd) = q.dims4()?;
+        let kvh = k.dim(1)?;
+        let qg = q.reshape((b, kvh, heads / kvh * t, hd))?;
+        // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, keys]).
+        let qg = (qg * (1.0 / (hd as f64).sqrt()))?;
+        let att = super::fused::masked_softmax(qg.matmul(&k.t()?)?, mask, mode)?;
+        att.matmul(v)?
+            .reshape((b, heads, t, hd))?
+            .transpose(1, 2)?
+            .reshape((b, t, heads * hd))
     }
 
     fn run(
@@ -177,8 +300,6 @@ impl Decoder {
         let heads = self.cfg.num_attention_heads;
         let kvh = self.cfg.num_key_value_heads;
         let hd = self.cfg.hidden_size / heads;
-        let rep = heads / kvh;
-        let scale = 1.0 / (hd as f64).sqrt();
         let mut x = x.clone();
         for (li, l) in self.layers.iter().enumerate() {
             let h = l.ln1.forward(&x, mode)?;
@@ -212,17 +333,7 @@ impl Decoder {
                 Some(c) => c.append(li, &k, &v)?,
                 None => (k, v),
             };
-            // Grouped-query attention without copying K/V: fold the query heads that share a
-            // KV head into the row dimension.
-            let qg = q.reshape((b, kvh, rep * t, hd))?;
-            // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, keys]).
-            let qg = (qg * scale)?;
-            let att = super::fused::masked_softmax(qg.matmul(&k.t()?)?, mask, mode)?;
-            let o = att
-                .matmul(&v)?
-                .reshape((b, heads, t, hd))?
-                .transpose(1, 2)?
-                .reshape((b, t, heads * hd))?;
+            let o = self.attend(&q, &k, &v, mask, mode)?;
             x = (x + l.o.forward(&o)?)?;
             let h = l.ln2.forward(&x, mode)?;
             let mlp = l
