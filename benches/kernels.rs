@@ -87,6 +87,28 @@ fn vit(c: &mut Criterion) {
     g.finish();
 }
 
+/// tanh-GELU on one `small` frame's FFN activations (64 patches x 384) and on nvila-2b's
+/// (1,024 x 4,304): candle's `gelu` (libm's `tanhf` per element) against ours
+/// (`layers::gelu`, a rational tanh).
+fn gelu(c: &mut Criterion) {
+    let mut g = c.benchmark_group("gelu");
+    g.sample_size(20);
+    for (label, rows, width) in [
+        ("small_frame", 64usize, 384usize),
+        ("nvila_frame", 1024, 4304),
+    ] {
+        let x = Tensor::randn(0f32, 1.5, (rows, width), &Device::Cpu).expect("x");
+        g.throughput(Throughput::Elements((rows * width) as u64));
+        g.bench_function(format!("{label}/candle"), |b| {
+            b.iter(|| black_box(x.gelu().expect("gelu")))
+        });
+        g.bench_function(format!("{label}/ours"), |b| {
+            b.iter(|| black_box(pthink_runtime::model::layers::gelu(&x).expect("gelu")))
+        });
+    }
+    g.finish();
+}
+
 fn siglip_linear(c: &mut Criterion) {
     use pthink_runtime::model::layers::{Linear, Weight};
     use pthink_runtime::weights::io;
@@ -125,5 +147,5 @@ fn siglip_linear(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, matmuls, attention, vit, siglip_linear);
+criterion_group!(benches, matmuls, attention, vit, gelu, siglip_linear);
 criterion_main!(benches);

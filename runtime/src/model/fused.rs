@@ -1,14 +1,17 @@
-//! Fused CPU kernels for the training path that keep their gradients.
+//! Fused CPU kernels that keep their gradients.
 //!
 //! Candle's own fused softmax and RMSNorm have no backward (they cut gradients silently), so
 //! training used to compose them from five or six elementwise ops, each a pass over memory with
-//! its own backward. These two do the same work in one pass forward and one pass backward:
+//! its own backward. These do the same work in one pass forward and one pass backward:
 //! - [`masked_softmax`]: `softmax(scores + mask)` over the last dimension, the mask broadcast
-//!   over heads, as attention needs it;
+//!   over heads, as attention needs it (training);
 //! - [`rms_normalize`]: `x / sqrt(mean(x^2) + eps)` over the last dimension (the weight is then
-//!   a plain `broadcast_mul`, which candle differentiates).
+//!   a plain `broadcast_mul`, which candle differentiates; training);
+//! - [`gelu`]: tanh-GELU with a tanh from a rational function instead of libm's `tanhf`
+//!   (training and inference). Candle calls `tanhf` once per element, and in the vision tower
+//!   that was 38% of a frame's encoding (`perf`, the trainer's expert rollout).
 //!
-//! Both are f32 on the CPU; anything else (another dtype, a GPU tensor, a layout they do not
+//! All are f32 on the CPU; anything else (another dtype, a GPU tensor, a layout they do not
 //! take) goes through the composed ops, which give the same values. Tests check values and
 //! gradients against those composed ops.
 
@@ -60,6 +63,102 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
         x.contiguous()?.apply_op1(Softmax)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// tanh-GELU, `0.5 x (1 + tanh(sqrt(2 / pi) (x + 0.044715 x^3)))` (SigLIP's
+/// `gelu_pytorch_tanh`), differentiable. On the CPU at f32 one vectorisable pass (within 1e-6
+/// of candle's `gelu`); elsewhere candle's.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if cpu_f32(x) {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        x.gelu()
+    }
+}
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const GELU_CUBIC: f32 = 0.044_715;
+
+/// tanh(x) as Eigen's rational approximation (a degree-13 odd polynomial over a degree-6
+/// even one, clamped where tanh is 1 in f32): a few ulp from the true value, no libm call, so
+/// the loops around it vectorise.
+#[inline(always)]
+fn tanh_rational(x: f32) -> f32 {
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16_f32;
+    p = p * x2 + 2.000_188e-13;
+    p = p * x2 - 8.604_672e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    let mut q = 1.198_258_4e-6_f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525e-3;
+    x * p / q
+}
+
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh_rational(SQRT_2_OVER_PI * x * (1.0 + GELU_CUBIC * x * x)))
+}
+
+#[inline(always)]
+fn gelu_grad_one(x: f32) -> f32 {
+    let t = tanh_rational(SQRT_2_OVER_PI * x * (1.0 + GELU_CUBIC * x * x));
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
+}
+
+/// `f` on every element of a contiguous f32 input, in chunks on rayon's threads.
+fn map_elements(
+    s: &CpuStorage,
+    l: &Layout,
+    what: &str,
+    f: impl Fn(f32) -> f32 + Sync + Send,
+) -> Result<(CpuStorage, Shape)> {
+    let src = contiguous(s, l, what)?;
+    let mut dst = vec![0f32; src.len()];
+    dst.par_chunks_mut(1 << 14)
+        .zip(src.par_chunks(1 << 14))
+        .for_each(|(d, x)| {
+            for (d, &x) in d.iter_mut().zip(x) {
+                *d = f(x);
+            }
+        });
+    Ok((CpuStorage::F32(dst), l.shape().clone()))
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "pthink-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        map_elements(s, l, self.name(), gelu_one)
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            (grad * arg.contiguous()?.apply_op1_no_bwd(&GeluGrad)?)?,
+        ))
+    }
+}
+
+/// The derivative of [`gelu`] at each element (its backward; no gradient of its own).
+struct GeluGrad;
+
+impl CustomOp1 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "pthink-gelu-grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        map_elements(s, l, self.name(), gelu_grad_one)
     }
 }
 
@@ -354,6 +453,32 @@ mod tests {
             .backward()
             .unwrap();
         close(g1.get(&s).unwrap(), g2.get(&s).unwrap(), 1e-5);
+    }
+
+    #[test]
+    fn gelu_matches_candles_with_gradients() {
+        let dev = Device::Cpu;
+        // Every value from -12 to 12 in steps of 1/256, and the extremes.
+        let mut v: Vec<f32> = (-3072..=3072).map(|i| i as f32 / 256.0).collect();
+        v.extend([-1e4, -50.0, 1e-8, -1e-8, 50.0, 1e4]);
+        let w = Tensor::from_vec(v.clone(), v.len(), &dev).unwrap();
+        let x = Var::from_tensor(&w).unwrap();
+        let ours = gelu(x.as_tensor()).unwrap();
+        let theirs = x.as_tensor().gelu().unwrap();
+        let (a, b): (Vec<f32>, Vec<f32>) = (ours.to_vec1().unwrap(), theirs.to_vec1().unwrap());
+        for ((x, a), b) in v.iter().zip(&a).zip(&b) {
+            assert!(
+                (a - b).abs() <= 1e-6 * x.abs().max(1.0),
+                "gelu({x}): {a} against candle's {b}"
+            );
+        }
+        // The gradient against candle's composed derivative (of `x.gelu()`).
+        let g1 = ours.sum_all().unwrap().backward().unwrap();
+        let g2 = theirs.sum_all().unwrap().backward().unwrap();
+        close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
+        // A strided input is made contiguous first.
+        let m = Tensor::randn(0f32, 2.0, (6, 5), &dev).unwrap().t().unwrap();
+        close(&gelu(&m).unwrap(), &m.gelu().unwrap(), 1e-6);
     }
 
     #[test]

@@ -244,5 +244,5 @@ pub fn softmax(x: &Tensor, mode: Mode) -> Result<Tensor> {
 /// GELU with the tanh approximation (SigLIP's `gelu_pytorch_tanh`, NVILA's projector uses
 /// the same approximation here; the difference to erf-GELU is below 1e-3).
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    x.gelu()
+    super::fused::gelu(x)
 }
