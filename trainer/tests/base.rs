@@ -148,30 +148,27 @@ fn batched_pass_equals_one_pass_per_prompt() {
         3,
         &[sp.action[0], sp.action[3], sp.action[9]],
     );
-    want.extend(lp(
-        &[
-            Piece::Tokens(&pre),
-            Piece::Tokens(&img),
-            Piece::Frame(&f0),
-            Piece::Tokens(&img),
-            Piece::Frame(&f1),
-            Piece::Tokens(&[sp.actions, sp.action[1]]),
-        ],
-        2,
-        &[sp.action[1], sp.action[2]],
-    ));
-    want.extend(lp(
-        &[
-            Piece::Tokens(&pre),
-            Piece::Tokens(&img),
-            Piece::Frame(&f0),
-            Piece::Tokens(&img),
-            Piece::Frame(&f1),
-            Piece::Tokens(&[sp.actions]),
-        ],
-        1,
-        &[sp.action[5]],
-    ));
+    // Branches B and C: the prompt up to frame 1, then each suffix alone.
+    for (suffix, targets) in [
+        (
+            vec![sp.actions, sp.action[1]],
+            vec![sp.action[1], sp.action[2]],
+        ),
+        (vec![sp.actions], vec![sp.action[5]]),
+    ] {
+        want.extend(lp(
+            &[
+                Piece::Tokens(&pre),
+                Piece::Tokens(&img),
+                Piece::Frame(&f0),
+                Piece::Tokens(&img),
+                Piece::Frame(&f1),
+                Piece::Tokens(&suffix),
+            ],
+            targets.len(),
+            &targets,
+        ));
+    }
     want.extend(lp(
         &[
             Piece::Tokens(&[sp.bos, sp.image]),

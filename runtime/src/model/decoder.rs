@@ -21,6 +21,18 @@ struct Layer {
     down: Linear,
 }
 
+impl Layer {
+    /// The rest of a layer after attention: `x + o_proj(o)`, then its SwiGLU MLP, residual.
+    fn residual_and_mlp(&self, x: &Tensor, o: &Tensor, mode: Mode) -> Result<Tensor> {
+        let x = (x + self.o.forward(o)?)?;
+        let h = self.ln2.forward(&x, mode)?;
+        let mlp = self
+            .down
+            .forward(&(candle_nn::ops::silu(&self.gate.forward(&h)?)? * self.up.forward(&h)?)?)?;
+        x + mlp
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Decoder {
     cfg: DecoderConfig,
@@ -247,12 +259,7 @@ impl Decoder {
             } else {
                 ot.reshape((rt, hidden))?
             };
-            x = (x + l.o.forward(&o)?)?;
-            let h = l.ln2.forward(&x, mode)?;
-            let mlp = l
-                .down
-                .forward(&(candle_nn::ops::silu(&l.gate.forward(&h)?)? * l.up.forward(&h)?)?)?;
-            x = (x + mlp)?;
+            x = l.residual_and_mlp(&x, &o, mode)?;
         }
         let x = self.norm.forward(&x, mode)?;
         Ok((
@@ -334,12 +341,7 @@ impl Decoder {
                 None => (k, v),
             };
             let o = self.attend(&q, &k, &v, mask, mode)?;
-            x = (x + l.o.forward(&o)?)?;
-            let h = l.ln2.forward(&x, mode)?;
-            let mlp = l
-                .down
-                .forward(&(candle_nn::ops::silu(&l.gate.forward(&h)?)? * l.up.forward(&h)?)?)?;
-            x = (x + mlp)?;
+            x = l.residual_and_mlp(&x, &o, mode)?;
         }
         if let Some(c) = cache {
             c.advance(t);
