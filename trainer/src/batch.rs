@@ -141,10 +141,10 @@ pub enum Layout {
     /// Every sequence padded to the longest, one `[b, n, n]` mask
     /// (`Decoder::forward_batch`): the reference.
     Dense,
-    /// The shared rows of each sequence as a trunk and each branch on its own row, reading
-    /// its trunk's keys (`Decoder::forward_tree`): no scores between branches, none between a
-    /// trunk and the branches after it, and no branch padded to the longest sequence. A batch
-    /// without branches takes the dense layout, which is then the same.
+    /// The shared rows of each sequence as a trunk, its branches packed end to end into branch
+    /// rows that read the trunk's keys (`Decoder::forward_tree`): no scores between branches,
+    /// none between a trunk and the branches after it, and no branch padded to the longest
+    /// sequence. A batch without branches takes the dense layout, which is then the same.
     Tree,
 }
 
@@ -234,10 +234,10 @@ pub fn forward_as(
             }
             let m = &mut t_mask[s * nt * nt..(s + 1) * nt * nt];
             for i in 0..nt {
-                // Padding rows see themselves.
-                let see = if i < trunk { i + 1 } else { 0 };
-                m[i * nt..i * nt + see].fill(0.0);
-                if i >= trunk {
+                if i < trunk {
+                    m[i * nt..=i * nt + i].fill(0.0);
+                } else {
+                    // Padding rows see themselves.
                     m[i * nt + i] = 0.0;
                 }
             }

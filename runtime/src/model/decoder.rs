@@ -249,12 +249,12 @@ impl Decoder {
             let (vt, vb) = split(&l.v.forward(&h)?, kvh)?;
             let (qt, kt) = (rope_batched(&qt, &ct, &st)?, rope_batched(&kt, &ct, &st)?);
             let (qb, kb) = (rope_batched(&qb, &cb, &sb)?, rope_batched(&kb, &cb, &sb)?);
-            let ot = self.attend(&qt, &kt, &vt, Some(tree.trunk_mask), mode)?;
+            let ot = attend(&qt, &kt, &vt, Some(tree.trunk_mask), mode)?;
             let o = if nb > 0 {
                 // Each branch's keys: its trunk's, then its own.
                 let keys = Tensor::cat(&[kt.index_select(tree.branch_of, 0)?, kb], 2)?;
                 let values = Tensor::cat(&[vt.index_select(tree.branch_of, 0)?, vb], 2)?;
-                let ob = self.attend(&qb, &keys, &values, Some(tree.branch_mask), mode)?;
+                let ob = attend(&qb, &keys, &values, Some(tree.branch_mask), mode)?;
                 Tensor::cat(&[ot.reshape((rt, hidden))?, ob.reshape((rb, hidden))?], 0)?
             } else {
                 ot.reshape((rt, hidden))?
@@ -266,29 +266,6 @@ impl Decoder {
             x.narrow(0, 0, rt)?.reshape((bt, nt, hidden))?,
             x.narrow(0, rt, rb)?.reshape((nb, lb, hidden))?,
         ))
-    }
-
-    /// Grouped-query attention of `q` `[b, heads, t, hd]` over `k`, `v` `[b, kv heads, s, hd]`
-    /// with an additive mask (`[t, s]` or `[b, t, s]`), without copying K/V: the query heads
-    /// that share a KV head are folded into the row dimension. Returns `[b, t, heads * hd]`.
-    fn attend(
-        &self,
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        mask: Option<&Tensor>,
-        mode: Mode,
-    ) -> Result<Tensor> {
-        let (b, heads, t, hd) = q.dims4()?;
-        let kvh = k.dim(1)?;
-        let qg = q.reshape((b, kvh, heads / kvh * t, hd))?;
-        // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, keys]).
-        let qg = (qg * (1.0 / (hd as f64).sqrt()))?;
-        let att = super::fused::masked_softmax(qg.matmul(&k.t()?)?, mask, mode)?;
-        att.matmul(v)?
-            .reshape((b, heads, t, hd))?
-            .transpose(1, 2)?
-            .reshape((b, t, heads * hd))
     }
 
     fn run(
@@ -340,7 +317,7 @@ impl Decoder {
                 Some(c) => c.append(li, &k, &v)?,
                 None => (k, v),
             };
-            let o = self.attend(&q, &k, &v, mask, mode)?;
+            let o = attend(&q, &k, &v, mask, mode)?;
             x = l.residual_and_mlp(&x, &o, mode)?;
         }
         if let Some(c) = cache {
@@ -353,6 +330,22 @@ impl Decoder {
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         self.lm_head.forward(hidden)
     }
+}
+
+/// Grouped-query attention of `q` `[b, heads, t, hd]` over `k`, `v` `[b, kv heads, s, hd]`
+/// with an additive mask (`[t, s]` or `[b, t, s]`), without copying K/V: the query heads
+/// that share a KV head are folded into the row dimension. Returns `[b, t, heads * hd]`.
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, mode: Mode) -> Result<Tensor> {
+    let (b, heads, t, hd) = q.dims4()?;
+    let kvh = k.dim(1)?;
+    let qg = q.reshape((b, kvh, heads / kvh * t, hd))?;
+    // The scale goes on the queries ([.., t, hd]), not on the scores ([.., t, keys]).
+    let qg = (qg * (1.0 / (hd as f64).sqrt()))?;
+    let att = super::fused::masked_softmax(qg.matmul(&k.t()?)?, mask, mode)?;
+    att.matmul(v)?
+        .reshape((b, heads, t, hd))?
+        .transpose(1, 2)?
+        .reshape((b, t, heads * hd))
 }
 
 /// RoPE (non-interleaved halves) with per-sequence tables `cos`, `sin` `[b, t, head_dim / 2]`

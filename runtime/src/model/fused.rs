@@ -112,25 +112,6 @@ fn gelu_grad_one(x: f32) -> f32 {
     0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x * x)
 }
 
-/// `f` on every element of a contiguous f32 input, in chunks on rayon's threads.
-fn map_elements(
-    s: &CpuStorage,
-    l: &Layout,
-    what: &str,
-    f: impl Fn(f32) -> f32 + Sync + Send,
-) -> Result<(CpuStorage, Shape)> {
-    let src = contiguous(s, l, what)?;
-    let mut dst = vec![0f32; src.len()];
-    dst.par_chunks_mut(1 << 14)
-        .zip(src.par_chunks(1 << 14))
-        .for_each(|(d, x)| {
-            for (d, &x) in d.iter_mut().zip(x) {
-                *d = f(x);
-            }
-        });
-    Ok((CpuStorage::F32(dst), l.shape().clone()))
-}
-
 struct Gelu;
 
 impl CustomOp1 for Gelu {
@@ -139,26 +120,23 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        map_elements(s, l, self.name(), gelu_one)
+        map_rows(s, l, self.name(), |row| {
+            for v in row.iter_mut() {
+                *v = gelu_one(*v);
+            }
+        })
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let op = RowGrad {
+            name: "pthink-gelu-grad",
+            kernel: gelu_grad_row,
+            eps: 0.0,
+        };
         Ok(Some(
-            (grad * arg.contiguous()?.apply_op1_no_bwd(&GeluGrad)?)?,
+            arg.contiguous()?
+                .apply_op2_no_bwd(&grad.contiguous()?, &op)?,
         ))
-    }
-}
-
-/// The derivative of [`gelu`] at each element (its backward; no gradient of its own).
-struct GeluGrad;
-
-impl CustomOp1 for GeluGrad {
-    fn name(&self) -> &'static str {
-        "pthink-gelu-grad"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        map_elements(s, l, self.name(), gelu_grad_one)
     }
 }
 
@@ -336,6 +314,13 @@ fn softmax_grad_row(d: &mut [f32], y: &[f32], g: &[f32], _: f32) {
     let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
     for ((d, y), g) in d.iter_mut().zip(y).zip(g) {
         *d = y * (g - dot);
+    }
+}
+
+/// `dx = g * gelu'(x)`.
+fn gelu_grad_row(d: &mut [f32], x: &[f32], g: &[f32], _: f32) {
+    for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
+        *d = g * gelu_grad_one(*x);
     }
 }
 
