@@ -848,8 +848,8 @@ impl Trainer {
     }
 
     /// One stage-1 step's gradients, loss and metrics: `episodes_per_step` episodes drawn in
-    /// order, their losses (each over `steps_per_episode` points, divided by the step's points)
-    /// back-propagated at once (`stages::grads_in_parallel`).
+    /// order, each with `steps_per_episode` points; the loss (divided by the step's points) of
+    /// `shards` batched parts back-propagated at once (`stages::grads_in_parallel`).
     fn sapp_step(&mut self, rng: &mut ChaCha8Rng) -> Result<(GradStore, f64, Metrics)> {
         let numeric = self.model.progress == ProgressKind::Numeric;
         let mono = self.spec.train.variant.mono();
@@ -863,14 +863,23 @@ impl Trainer {
         let n = picks.iter().map(|(_, s)| s.len()).sum::<usize>().max(1) as f64;
         let ctx = self.ctx();
         let prm = &self.prm.vlm;
-        let (grads, loss, m) = stages::grads_in_parallel(&picks, |(traj, steps)| {
-            let (l, m) = if numeric {
-                stages::numeric(prm, traj, steps, &ctx)?
-            } else {
-                stages::sapp(prm, traj, steps, &ctx, mono)?
-            };
-            Ok(((l / n)?, m))
-        })?;
+        let (grads, loss, m) = if numeric {
+            stages::grads_in_parallel(&picks, |(traj, steps)| {
+                let (l, m) = stages::numeric(prm, traj, steps, &ctx)?;
+                Ok(((l / n)?, m))
+            })?
+        } else {
+            // One batched pass per shard (`stages::sapp_batch`), the shards at once.
+            let sizes: Vec<usize> = picks.iter().map(|(_, s)| s.len()).collect();
+            let parts = stages::balance(&sizes, self.spec.train.shards);
+            stages::grads_in_parallel(&parts, |part| {
+                let sub: Vec<(&Trajectory, Vec<usize>)> = part
+                    .iter()
+                    .map(|&i| (&picks[i].0, picks[i].1.clone()))
+                    .collect();
+                stages::sapp_batch(prm, &sub, &ctx, mono, n)
+            })?
+        };
         Ok((grads, loss, per_sample(m)))
     }
 

@@ -45,9 +45,10 @@ pub(crate) fn merge(into: &mut Metrics, m: Metrics) {
     }
 }
 
-/// SAPP over decision points `steps` of one trajectory: the sum over samples of L_prefix (or
-/// the final-step anchor CE_L, or the start anchor), plus L_mono over the pairs, plus the
-/// time prior when enabled. Returns (loss, metrics summed over samples).
+/// SAPP over decision points `steps` of one trajectory, one pass per point (the reference
+/// for [`sapp_batch`]): the sum over samples of L_prefix (or the final-step anchor CE_L, or
+/// the start anchor), plus L_mono over the pairs, plus the time prior when enabled. Returns
+/// (loss, metrics summed over samples).
 pub fn sapp(
     prm: &Vlm,
     traj: &Trajectory,
@@ -59,51 +60,135 @@ pub fn sapp(
     let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
     let pre = prompt::prefix(sp, &traj.instruction);
     let l = traj.instruction.len();
-    let mut suffix = prompt::prm_suffix(sp).to_vec();
-    suffix.extend_from_slice(&traj.instruction);
-    let mut total = Vec::new();
-    let mut k_hats = Vec::new();
+    let suffix = sapp_suffix(ctx, traj);
+    let mut points = Vec::new();
     let mut m = Metrics::new();
-    let last = traj.len() - 1;
     for &t in steps {
         let hist = prompt::history(ctx.model, t);
         let h =
             prompt::Prompt::new(&bank, &pre, sp.image).forward(prm, &hist, &suffix, Mode::Train)?;
         let rows = prompt::last_rows_logsoftmax(prm, &h, l + 1)?;
-        let ce = losses::prefix_ce(&rows, &traj.instruction, sp.eos)?; // CE_0..CE_L
-        let terms = losses::prefix_terms(&ce.narrow(0, 1, l)?, ctx.cfg.tau)?;
-        let loss = if t == last {
-            add(&mut m, "anchor_final", 1.0);
-            ce.get(l)?
-        } else if t == 0 && ctx.cfg.start_anchor {
-            add(&mut m, "anchor_start", 1.0);
-            ce.get(0)?
-        } else {
-            terms.loss.clone()
-        };
-        add(&mut m, "prefix", terms.loss.to_scalar::<f32>()? as f64);
-        let mut loss = loss;
-        if ctx.cfg.time_prior > 0.0 {
-            let center = l as f64 * traj.fraction(t);
-            let tp = losses::time_prior(&terms.log_p, center, ctx.cfg.time_prior_sigma * l as f64)?;
-            add(&mut m, "time_prior", tp.to_scalar::<f32>()? as f64);
-            loss = (loss + (tp * ctx.cfg.time_prior)?)?;
-        }
-        let kh = terms.k_hat.to_scalar::<f32>()? as f64;
-        add(&mut m, "k_hat_frac", kh / l as f64);
-        add(&mut m, "elapsed_frac", traj.fraction(t));
-        add(&mut m, "samples", 1.0);
-        k_hats.push((t, terms.k_hat));
-        total.push(loss);
+        points.push(sapp_point(&rows, traj, t, ctx, &mut m)?);
     }
+    let loss = sapp_sum(points, mono, ctx, &mut m)?;
+    Ok((loss, m))
+}
+
+/// SAPP's suffix after the prompt: `<progress> w_1 .. w_L`.
+fn sapp_suffix(ctx: &Ctx, traj: &Trajectory) -> Vec<u32> {
+    let mut suffix = prompt::prm_suffix(&ctx.tok.special).to_vec();
+    suffix.extend_from_slice(&traj.instruction);
+    suffix
+}
+
+/// One SAPP decision point from its `L + 1` log-softmax rows (at `<progress>`, w_1 .. w_L):
+/// its loss (L_prefix, or an anchor, plus the time prior when enabled) and k_hat, at step `t`.
+fn sapp_point(
+    rows: &Tensor,
+    traj: &Trajectory,
+    t: usize,
+    ctx: &Ctx,
+    m: &mut Metrics,
+) -> Result<(usize, Tensor, Tensor)> {
+    let l = traj.instruction.len();
+    let ce = losses::prefix_ce(rows, &traj.instruction, ctx.tok.special.eos)?; // CE_0..CE_L
+    let terms = losses::prefix_terms(&ce.narrow(0, 1, l)?, ctx.cfg.tau)?;
+    let mut loss = if t == traj.len() - 1 {
+        add(m, "anchor_final", 1.0);
+        ce.get(l)?
+    } else if t == 0 && ctx.cfg.start_anchor {
+        add(m, "anchor_start", 1.0);
+        ce.get(0)?
+    } else {
+        terms.loss.clone()
+    };
+    add(m, "prefix", terms.loss.to_scalar::<f32>()? as f64);
+    if ctx.cfg.time_prior > 0.0 {
+        let center = l as f64 * traj.fraction(t);
+        let tp = losses::time_prior(&terms.log_p, center, ctx.cfg.time_prior_sigma * l as f64)?;
+        add(m, "time_prior", tp.to_scalar::<f32>()? as f64);
+        loss = (loss + (tp * ctx.cfg.time_prior)?)?;
+    }
+    let kh = terms.k_hat.to_scalar::<f32>()? as f64;
+    add(m, "k_hat_frac", kh / l as f64);
+    add(m, "elapsed_frac", traj.fraction(t));
+    add(m, "samples", 1.0);
+    Ok((t, loss, terms.k_hat))
+}
+
+/// One trajectory's SAPP loss from its points' `(t, loss, k_hat)`: the sum of the losses, plus
+/// L_mono over the pairs when `mono`.
+fn sapp_sum(
+    points: Vec<(usize, Tensor, Tensor)>,
+    mono: bool,
+    ctx: &Ctx,
+    m: &mut Metrics,
+) -> Result<Tensor> {
+    let n = points.len();
+    let (total, k_hats): (Vec<Tensor>, Vec<(usize, Tensor)>) =
+        points.into_iter().map(|(t, l, k)| (l, (t, k))).unzip();
     let mut loss = Tensor::stack(&total, 0)?.sum_all()?;
     if mono {
         if let Some(lm) = losses::mono(&k_hats)? {
-            add(&mut m, "mono", lm.to_scalar::<f32>()? as f64);
+            add(m, "mono", lm.to_scalar::<f32>()? as f64);
             // L_mono is one term per episode; weight it like one sample per pair-set.
-            loss = (loss + (lm * (ctx.cfg.mono_weight * steps.len() as f64))?)?;
+            loss = (loss + (lm * (ctx.cfg.mono_weight * n as f64))?)?;
         }
     }
+    Ok(loss)
+}
+
+/// [`sapp`] over many trajectories in one batched pass (`crate::batch`, decision points laid
+/// out as [`pgpp_batch`] lays them out): the sum of each trajectory's SAPP loss, divided by
+/// `norm`, and the metrics summed over samples. Equals the per-point passes up to float
+/// rounding.
+pub fn sapp_batch(
+    prm: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    ctx: &Ctx,
+    mono: bool,
+    norm: f64,
+) -> Result<(Tensor, Metrics)> {
+    let eos = ctx.tok.special.eos;
+    let suffixes: Vec<Vec<Vec<u32>>> = items
+        .iter()
+        .map(|(traj, steps)| vec![sapp_suffix(ctx, traj); steps.len()])
+        .collect();
+    let (mut seqs, keys, placed) = layout(ctx, prm, items, &suffixes);
+    for (g, p) in placed.iter().enumerate() {
+        let instr = &items[p.item].0.instruction;
+        let mut toks = instr.clone();
+        toks.push(eos);
+        // The rows at `<progress>`, w_1 .. w_L: the suffix's last L + 1.
+        seqs[p.seq].targets(p.row + p.len - toks.len(), &toks, 1.0, g);
+    }
+    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
+    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Train)?;
+    let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Train)?;
+    // Each point's rows are consecutive in the scored order.
+    let mut first = vec![usize::MAX; placed.len()];
+    for (r, t) in scored.targets.iter().enumerate() {
+        if first[t.group] == usize::MAX {
+            first[t.group] = r;
+        }
+    }
+    let mut m = Metrics::new();
+    let mut per_item: Vec<Vec<(usize, Tensor, Tensor)>> = vec![Vec::new(); items.len()];
+    let mut order: Vec<usize> = (0..placed.len()).collect();
+    order.sort_by_key(|&g| (placed[g].item, placed[g].t));
+    for g in order {
+        let p = &placed[g];
+        let traj = items[p.item].0;
+        let rows = scored
+            .rows
+            .narrow(0, first[g], traj.instruction.len() + 1)?;
+        per_item[p.item].push(sapp_point(&rows, traj, p.t, ctx, &mut m)?);
+    }
+    let mut losses = Vec::with_capacity(items.len());
+    for points in per_item.into_iter().filter(|p| !p.is_empty()) {
+        losses.push(sapp_sum(points, mono, ctx, &mut m)?);
+    }
+    let loss = (Tensor::stack(&losses, 0)?.sum_all()? / norm.max(1e-9))?;
     Ok((loss, m))
 }
 

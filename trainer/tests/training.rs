@@ -379,6 +379,84 @@ fn policy_probe_scores_every_expert_decision_point() {
 }
 
 #[test]
+fn batched_sapp_equals_one_pass_per_decision_point() {
+    let s = setup();
+    let (prm, _) = modules(&s);
+    let mut cfg = s.cfg.clone();
+    cfg.start_anchor = true;
+    cfg.time_prior = 2.0;
+    let ctx = Ctx {
+        model: &s.model,
+        tok: &s.tok,
+        cfg: &cfg,
+    };
+    // Every point of the longest trajectory (both anchors, histories past the window), a few
+    // of the others'.
+    let longest = (0..s.trajs.len())
+        .max_by_key(|&i| s.trajs[i].len())
+        .unwrap();
+    assert!(s.trajs[longest].len() > s.model.window);
+    let items: Vec<(&Trajectory, Vec<usize>)> = s
+        .trajs
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let steps: Vec<usize> = if i == longest {
+                (0..t.len()).collect()
+            } else {
+                (0..t.len()).filter(|j| (j + i) % 3 == 0).collect()
+            };
+            (t, steps)
+        })
+        .collect();
+    let mut reference: Option<Tensor> = None;
+    let mut mr = std::collections::BTreeMap::new();
+    for (t, steps) in &items {
+        let (l, m) = stages::sapp(&prm.vlm, t, steps, &ctx, true).unwrap();
+        reference = Some(match reference {
+            None => l,
+            Some(r) => (r + l).unwrap(),
+        });
+        for (k, v) in m {
+            *mr.entry(k).or_insert(0.0) += v;
+        }
+    }
+    let reference = reference.unwrap();
+    let (batched, mb) = stages::sapp_batch(&prm.vlm, &items, &ctx, true, 1.0).unwrap();
+    let (r, b) = (
+        reference.to_scalar::<f32>().unwrap(),
+        batched.to_scalar::<f32>().unwrap(),
+    );
+    assert!(
+        (r - b).abs() <= 1e-4 * r.abs(),
+        "batched {b} vs per point {r}"
+    );
+    for key in ["samples", "anchor_final", "anchor_start"] {
+        assert_eq!(mb[key], mr[key], "{key}");
+    }
+    for key in ["prefix", "time_prior", "mono", "k_hat_frac"] {
+        assert!(
+            (mb[key] - mr[key]).abs() <= 1e-3 * mr[key].abs().max(1.0),
+            "{key}"
+        );
+    }
+    let (gr, gb) = (reference.backward().unwrap(), batched.backward().unwrap());
+    for (name, v) in prm.vars() {
+        let (x, y) = (gb.get(v.as_tensor()), gr.get(v.as_tensor()));
+        let (Some(x), Some(y)) = (x, y) else {
+            assert!(
+                x.is_none() && y.is_none(),
+                "{name}: gradient in one pass only"
+            );
+            continue;
+        };
+        let d = max_abs(&(x - y).unwrap());
+        let scale = max_abs(y);
+        assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
+    }
+}
+
+#[test]
 fn packed_pgpp_equals_one_pass_per_decision_point() {
     let s = setup();
     let (prm, pg) = modules(&s);
