@@ -474,8 +474,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
     if a.episodes > 0 {
         plots::granularity(&for_plot, &a.out)?;
     }
-    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | policy NLL: frames / black / prior / step prior | s/episode |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | policy NLL: frames / black / prior / step prior | NLL with true / empty progress | s/episode |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (n, v, r) in &rows {
         let s = &v.summary;
         let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| {
@@ -496,13 +496,19 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 p.nll, p.nll_black_frames, p.prior_nll, p.prior_step_nll
             )
         });
+        let oracle = v.policy.as_ref().map_or("-".into(), |p| {
+            match (p.nll_true_progress, p.nll_empty_progress) {
+                (Some(t), Some(e)) => format!("{t:.2} / {e:.2}"),
+                _ => "-".into(),
+            }
+        });
         let closed = if s.episodes == 0 {
             "- | - | - | - ".to_string()
         } else {
             format!("{:.2} | {:.1} | {:.1} | {:.1} ", s.ne, s.osr, s.sr, s.spl)
         };
         println!(
-            "| {n} | {closed}| {rs} | {rp} | {ae} | {ins} | {probe} | {:.2} |",
+            "| {n} | {closed}| {rs} | {rp} | {ae} | {ins} | {probe} | {oracle} | {:.2} |",
             v.seconds_per_episode
         );
     }

@@ -6,7 +6,7 @@ use crate::data::{self, Driver};
 use crate::error::Result;
 use crate::stages::{self, Ctx};
 use crate::{TrainConfig, Variant};
-use pthink_runtime::Agent;
+use pthink_runtime::{Agent, ProgressKind};
 use pthink_sim::{Dataset, Episode, Runner, Split, Summary};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -94,6 +94,15 @@ pub struct PolicyProbe {
     pub acc_first_majority: f64,
     /// Train-split episodes the priors were fitted on.
     pub prior_episodes: usize,
+    /// Variants whose policy reads progress text: the NLL with the ground-truth progress in
+    /// the prompt (the instruction's first round(k_true) tokens, [`true_progress`]) instead of
+    /// the PRM's. Far below `nll`: the PRM's errors cost the policy; equal: it ignores them.
+    #[serde(default)]
+    pub nll_true_progress: Option<f64>,
+    /// The same with no progress made (an empty progress text) at every point. Equal to
+    /// `nll`: the policy ignores the progress.
+    #[serde(default)]
+    pub nll_empty_progress: Option<f64>,
 }
 
 /// A split's data set with its first `n` episodes (the sim's default generator).
@@ -349,6 +358,8 @@ pub fn policy_probe(
         ..PolicyProbe::default()
     };
     let (mut nll, mut nll_black, mut acc, mut acc_black, mut acc_major) = (0.0, 0.0, 0.0, 0.0, 0);
+    let text = agent.config.use_progress && agent.config.progress == ProgressKind::Text;
+    let (mut nll_true, mut nll_empty) = (0.0, 0.0);
     for ep in ds.episodes.iter().take(n) {
         let traj = expert_with_progress(&mut runner, ep, agent, &mut rng)?;
         if traj.is_empty() {
@@ -356,6 +367,28 @@ pub fn policy_probe(
         }
         let steps: Vec<usize> = (0..traj.len()).collect();
         let (_, m) = stages::pgpp(&agent.pgvla, &traj, &steps, &ctx)?;
+        if text {
+            let subs = ds
+                .ground_truth
+                .get(&ep.episode_id)
+                .map_or(&[][..], |g| &g.sub_instructions[..]);
+            let max = agent.config.max_progress_tokens.min(traj.instruction.len());
+            let mut truth = traj.clone();
+            for (t, p) in truth.progress.iter_mut().enumerate() {
+                let k = true_progress(subs, traj.decisions[t])
+                    .map_or(0, |(_, k)| (k.round() as usize).min(max));
+                *p = Some(traj.instruction[..k].to_vec());
+            }
+            let (_, mt) = stages::pgpp(&agent.pgvla, &truth, &steps, &ctx)?;
+            nll_true += mt.get("nll").copied().unwrap_or(0.0);
+            let mut empty = traj.clone();
+            empty
+                .progress
+                .iter_mut()
+                .for_each(|p| *p = Some(Vec::new()));
+            let (_, me) = stages::pgpp(&agent.pgvla, &empty, &steps, &ctx)?;
+            nll_empty += me.get("nll").copied().unwrap_or(0.0);
+        }
         let mut black = traj.clone();
         for f in &mut black.frames {
             f.iter_mut().for_each(|v| *v = 0);
@@ -381,6 +414,10 @@ pub fn policy_probe(
     p.acc_first = 100.0 * acc / s;
     p.acc_first_black_frames = 100.0 * acc_black / s;
     p.acc_first_majority = 100.0 * acc_major as f64 / s;
+    if text {
+        p.nll_true_progress = Some(nll_true / s);
+        p.nll_empty_progress = Some(nll_empty / s);
+    }
     Ok(p)
 }
 

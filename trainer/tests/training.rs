@@ -376,6 +376,12 @@ fn policy_probe_scores_every_expert_decision_point() {
     assert!(p.prior_nll < p.nll - 1.0, "{p:?}");
     assert!(p.nll_black_frames.is_finite() && p.prior_step_nll.is_finite());
     assert!((0.0..=100.0).contains(&p.acc_first_majority));
+    // The tiny preset's policy reads progress text: both counterfactual prompts are scored.
+    assert!(model.use_progress);
+    for v in [p.nll_true_progress, p.nll_empty_progress] {
+        let v = v.expect("a progress-reading policy gets both counterfactual NLLs");
+        assert!((v - uniform).abs() < 0.5, "{v} vs {uniform}");
+    }
 }
 
 #[test]
