@@ -222,8 +222,8 @@ pub struct TrainConfig {
     /// per-trajectory path with `episodes_per_step` x `steps_per_episode` points).
     #[serde(default)]
     pub batch_trajectories: usize,
-    /// Stage 2's batch in this many data-parallel parts, one batched pass each on rayon's pool,
-    /// gradients summed (`stages::pgpp_sharded`). Part of the run's definition, like the batch:
+    /// Stage 1's and stage 2's batches in this many data-parallel parts, one batched pass
+    /// each on rayon's pool, gradients summed (`stages::pgpp_sharded`). Part of the run's definition, like the batch:
     /// the same value gives the same weights on any number of threads. Runs written before it
     /// existed read 1.
     #[serde(default = "one")]
@@ -237,6 +237,11 @@ pub struct TrainConfig {
     pub align_every: usize,
     #[serde(default = "default_align_episodes")]
     pub align_episodes: usize,
+    /// Keep the expert trajectories (frames, labels, frozen-tower features) in
+    /// `checkpoint/experts.bin`, so that a resumed run reads them instead of rolling the expert
+    /// out again. Costs about 24 KB a decision point on disk at `small`.
+    #[serde(default = "yes")]
+    pub expert_cache: bool,
 }
 
 fn default_align_episodes() -> usize {
@@ -249,6 +254,10 @@ fn default_train_houses() -> usize {
 
 fn one() -> usize {
     1
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn default_inflection() -> f64 {
@@ -302,6 +311,7 @@ impl TrainConfig {
             inflection_weight: 3.2,
             align_every: 100,
             align_episodes: 30,
+            expert_cache: true,
         };
         match preset {
             "small" => {}

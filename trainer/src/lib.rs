@@ -12,6 +12,7 @@ pub mod config;
 pub mod data;
 mod error;
 pub mod eval;
+mod experts;
 pub mod export;
 mod labels;
 pub mod losses;

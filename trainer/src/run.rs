@@ -13,6 +13,7 @@ use crate::config::{Stage, TrainConfig, Variant};
 use crate::data::{self, Driver, Trajectory, TrajectoryRecord};
 use crate::error::{file_err, Result, TrainError};
 use crate::eval;
+use crate::experts;
 use crate::labels;
 use crate::module::{self, write_atomic, TrainModule};
 use crate::optim::AdamW;
@@ -133,6 +134,8 @@ pub struct PgppBench {
 
 /// Names of the vision tower's variables.
 const VISION_PREFIX: &str = "vision_tower.";
+/// The most decisions of an expert rollout.
+const EXPERT_DECISIONS: usize = 200;
 /// Sequences per batched labelling pass of the frozen PRM (stage 2).
 const LABEL_BATCH: usize = 128;
 /// Expert trajectories labelled per call before stage 2 (`Trainer::label_experts`).
@@ -561,10 +564,74 @@ impl Trainer {
         Ok(secs)
     }
 
+    /// [`Trainer::prepare_experts`] through `checkpoint/experts.bin` (`expert_cache`): the
+    /// trajectories are read from it when it was made from the same data (split, camera, chunk,
+    /// frozen tower), else rolled out and written to it. Returns the seconds spent.
+    fn cached_experts(&mut self, obs: &mut dyn Observer) -> Result<f64> {
+        if self.offline.is_some() || !self.spec.train.expert_cache {
+            return self.prepare_experts();
+        }
+        let path = self.dir.join("checkpoint").join("experts.bin");
+        let tower: Option<Vec<(String, Tensor)>> = (!self.spec.train.train_vision).then(|| {
+            self.pg
+                .vars()
+                .into_iter()
+                .filter(|(n, _)| n.starts_with(VISION_PREFIX))
+                .map(|(n, v)| (n, v.as_tensor().clone()))
+                .collect()
+        });
+        let Some(first) = self.train.episodes.first() else {
+            return self.prepare_experts();
+        };
+        let chunk = self.model.chunk;
+        let mut runner = Runner::new(&self.train, self.camera());
+        let probe = data::rollout(
+            &mut runner,
+            first,
+            &self.tok,
+            chunk,
+            chunk,
+            EXPERT_DECISIONS,
+            Driver::Expert,
+        )?;
+        let fp = experts::fingerprint(
+            &self.train,
+            &probe,
+            chunk,
+            EXPERT_DECISIONS,
+            tower.as_deref(),
+        )?;
+        let t0 = Instant::now();
+        let n = self.train.episodes.len();
+        if let Some(done) = experts::read(&path, fp, &self.train, &self.tok)? {
+            if done.len() == n {
+                self.experts.extend(done);
+                let secs = t0.elapsed().as_secs_f64();
+                self.log(serde_json::json!({"event": "experts", "trajectories": n,
+                    "seconds": secs, "read": path.display().to_string()}))?;
+                return Ok(secs);
+            }
+        }
+        let secs = self.prepare_experts()?;
+        obs.event(&Event::Info(format!("writing {}", path.display())));
+        let t1 = Instant::now();
+        let mut all: Vec<(usize, &Trajectory)> =
+            self.experts.iter().map(|(i, t)| (*i, t)).collect();
+        all.sort_unstable_by_key(|(i, _)| *i);
+        experts::write(&path, fp, &all)?;
+        let bytes = std::fs::metadata(&path).map_or(0, |m| m.len());
+        self.log(
+            serde_json::json!({"event": "experts_written", "bytes": bytes,
+            "seconds": t1.elapsed().as_secs_f64()}),
+        )?;
+        Ok(secs + t1.elapsed().as_secs_f64())
+    }
+
     /// The expert trajectories of training episodes `todo` (on all cores), with a frozen
     /// tower's features, added to the expert data.
     fn make_experts(&mut self, todo: &[usize]) -> Result<()> {
-        let picks: Vec<(usize, usize, u64)> = todo.iter().map(|&i| (i, 200, 0)).collect();
+        let picks: Vec<(usize, usize, u64)> =
+            todo.iter().map(|&i| (i, EXPERT_DECISIONS, 0)).collect();
         let done = self.rollouts(&picks, None)?;
         self.experts.extend(done);
         Ok(())
@@ -639,7 +706,7 @@ impl Trainer {
             obs.event(&Event::Info(format!(
                 "rolling out the expert on {n} training episodes"
             )));
-            let secs = self.prepare_experts()?;
+            let secs = self.cached_experts(obs)?;
             obs.event(&Event::Info(format!(
                 "{n} expert trajectories ready in {secs:.1} s"
             )));

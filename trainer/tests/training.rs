@@ -279,6 +279,20 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     assert_eq!(labels[0]["loaded_points"], 0);
     assert!(labels[1]["loaded_points"].as_u64().unwrap() > 0);
     assert_eq!(labels[1]["trajectories"], 0);
+    // And its expert trajectories from checkpoint/experts.bin, written by the first attempt.
+    let experts: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["event"] == "experts")
+        .collect();
+    assert_eq!(experts.len(), 2, "{experts:?}");
+    assert!(experts[0]["read"].is_null(), "{experts:?}");
+    assert!(
+        experts[1]["read"]
+            .as_str()
+            .is_some_and(|p| p.ends_with("experts.bin")),
+        "{experts:?}"
+    );
     // Every step is logged once: the line of the step that was lost and redone was cut.
     let steps = |dir: &std::path::Path| -> Vec<(String, u64)> {
         std::fs::read_to_string(dir.join("log.jsonl"))
