@@ -446,6 +446,40 @@ const FLOOR_PALETTE: [Rgb; 10] = [
     [205, 205, 200],
 ];
 
+/// How a room of a kind looks, so that one frame of a wall tells the kind as a kitchen or a
+/// bathroom does in a real home: a wall colour of its own (each room varies it by a few
+/// levels), a wall texture, a floor texture and one of two floor colours (`FLOOR_PALETTE`
+/// indices).
+struct Look {
+    wall: Rgb,
+    wall_pattern: WallPattern,
+    floor_pattern: FloorPattern,
+    floors: [usize; 2],
+}
+
+fn look(kind: RoomKind) -> Look {
+    let l = |wall, wall_pattern, floor_pattern, floors| Look {
+        wall,
+        wall_pattern,
+        floor_pattern,
+        floors,
+    };
+    use FloorPattern as F;
+    use WallPattern as W;
+    match kind {
+        RoomKind::Bedroom => l([205, 190, 230], W::Wainscot, F::Carpet, [6, 4]),
+        RoomKind::Kitchen => l([240, 228, 160], W::Plain, F::Tiles, [9, 3]),
+        RoomKind::LivingRoom => l([240, 196, 150], W::Stripes, F::Planks, [0, 1]),
+        RoomKind::Bathroom => l([160, 225, 225], W::Plain, F::Tiles, [9, 5]),
+        RoomKind::Hallway => l([210, 210, 210], W::Plain, F::Planks, [2, 8]),
+        RoomKind::Office => l([165, 190, 235], W::Stripes, F::Carpet, [4, 7]),
+        RoomKind::DiningRoom => l([230, 165, 155], W::Wainscot, F::Planks, [2, 0]),
+        RoomKind::LaundryRoom => l([235, 190, 215], W::Plain, F::Tiles, [3, 5]),
+        RoomKind::Library => l([185, 200, 150], W::Wainscot, F::Planks, [2, 6]),
+        RoomKind::Gym => l([170, 230, 175], W::Stripes, F::Carpet, [7, 4]),
+    }
+}
+
 /// Why a house could not be generated (only for absurd configurations; seeds always succeed).
 #[derive(Debug, thiserror::Error)]
 #[error("house generation failed for seed {seed}: {reason}")]
@@ -543,37 +577,40 @@ fn try_generate(seed: u64, n_rooms: usize, attempt: u32, rng: &mut ChaCha8Rng) -
         .zip(&kinds)
         .enumerate()
         .map(|(i, (r, &kind))| {
-            let floor_pattern = match kind {
-                RoomKind::Kitchen | RoomKind::Bathroom | RoomKind::LaundryRoom => {
-                    FloorPattern::Tiles
-                }
-                RoomKind::Bedroom | RoomKind::Gym => FloorPattern::Carpet,
-                RoomKind::Hallway | RoomKind::Library => FloorPattern::Planks,
-                _ => *[
-                    FloorPattern::Planks,
-                    FloorPattern::Carpet,
-                    FloorPattern::Tiles,
-                ]
-                .choose(rng)
-                .unwrap_or(&FloorPattern::Planks),
-            };
-            let wall_pattern = *[
-                WallPattern::Plain,
-                WallPattern::Stripes,
-                WallPattern::Wainscot,
-            ]
-            .choose(rng)
-            .unwrap_or(&WallPattern::Plain);
+            // The draws of the first sim, which picked these at random, are kept (and feed
+            // the jitter) so that every house, episode and path is the same as before; only
+            // the rooms' looks follow their kind now.
+            if !matches!(
+                kind,
+                RoomKind::Kitchen
+                    | RoomKind::Bathroom
+                    | RoomKind::LaundryRoom
+                    | RoomKind::Bedroom
+                    | RoomKind::Gym
+                    | RoomKind::Hallway
+                    | RoomKind::Library
+            ) {
+                let _ = [0u8; 3].choose(rng);
+            }
+            let _ = [0u8; 3].choose(rng);
+            let floor_draw = rng.random_range(0..FLOOR_PALETTE.len());
+            let lk = look(kind);
+            let jitter = wall_colours[i % wall_colours.len()];
+            let mut wall_rgb = lk.wall;
+            for c in 0..3 {
+                let d = (jitter[c] as i32 - 200) / 8; // -4..=5
+                wall_rgb[c] = (wall_rgb[c] as i32 + d).clamp(0, 255) as u8;
+            }
             Room {
                 kind,
                 x0: r.x0,
                 y0: r.y0,
                 x1: r.x1,
                 y1: r.y1,
-                wall_rgb: wall_colours[i % wall_colours.len()],
-                floor_rgb: FLOOR_PALETTE[rng.random_range(0..FLOOR_PALETTE.len())],
-                floor_pattern,
-                wall_pattern,
+                wall_rgb,
+                floor_rgb: FLOOR_PALETTE[lk.floors[floor_draw % 2]],
+                floor_pattern: lk.floor_pattern,
+                wall_pattern: lk.wall_pattern,
             }
         })
         .collect();

@@ -122,3 +122,56 @@ fn quaternion_round_trip() {
     ])
     .is_none());
 }
+
+/// Rooms look like their kind (as kitchens and bathrooms do in real homes): one wall texture
+/// and floor texture per kind, and a wall colour nearer its own kind's than any other kind's,
+/// learned on train houses and checked on unseen ones. The first sim drew wall colours at
+/// random per room, and a room's kind could not be told from its walls.
+#[test]
+fn a_room_looks_like_its_kind() {
+    use pthink_sim::house::{House, RoomKind};
+    use std::collections::HashMap;
+    let mut sums: HashMap<RoomKind, ([f64; 3], f64)> = HashMap::new();
+    let mut textures = HashMap::new();
+    for seed in 0..60 {
+        for r in House::generate(seed).unwrap().rooms {
+            let e = sums.entry(r.kind).or_insert(([0.0; 3], 0.0));
+            for c in 0..3 {
+                e.0[c] += r.wall_rgb[c] as f64;
+            }
+            e.1 += 1.0;
+            let t = textures
+                .entry(r.kind)
+                .or_insert((r.wall_pattern, r.floor_pattern));
+            assert_eq!(*t, (r.wall_pattern, r.floor_pattern), "{:?}", r.kind);
+        }
+    }
+    assert_eq!(sums.len(), RoomKind::ALL.len(), "every kind appears");
+    let means: Vec<(RoomKind, [f64; 3])> = sums
+        .iter()
+        .map(|(k, (s, n))| (*k, [s[0] / n, s[1] / n, s[2] / n]))
+        .collect();
+    let (mut rooms, mut right) = (0, 0);
+    for seed in 500_000..500_030 {
+        for r in House::generate(seed).unwrap().rooms {
+            let d = |m: &[f64; 3]| -> f64 {
+                (0..3).map(|c| (m[c] - r.wall_rgb[c] as f64).powi(2)).sum()
+            };
+            let nearest = means
+                .iter()
+                .min_by(|a, b| d(&a.1).total_cmp(&d(&b.1)))
+                .unwrap()
+                .0;
+            rooms += 1;
+            right += (nearest == r.kind) as usize;
+            assert_eq!(
+                textures[&r.kind],
+                (r.wall_pattern, r.floor_pattern),
+                "{:?}",
+                r.kind
+            );
+        }
+    }
+    assert!(rooms > 100, "{rooms}");
+    assert_eq!(right, rooms, "rooms whose wall colour names their kind");
+}

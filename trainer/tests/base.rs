@@ -333,8 +333,10 @@ fn dump_caption_samples() {
 }
 
 /// How well can any model name the room from one frame? The best guess of the room kind from
-/// what a frame shows of it (the floor pattern, and the categories of the visible landmarks),
-/// fitted on train houses and scored on unseen ones. Prints the ceiling; run by hand.
+/// what a frame shows of it (its walls' colour, to 16 levels, and texture, the floor pattern,
+/// and the categories of the visible landmarks), fitted on train houses and scored on unseen
+/// ones. Prints the ceiling; run by hand. (The first sim's walls were random per room; from
+/// the floor and the landmarks alone the ceiling was 52.7%.)
 #[test]
 #[ignore]
 fn room_caption_ceiling() {
@@ -346,8 +348,14 @@ fn room_caption_ceiling() {
         let c = caption(world, pose);
         let mut cats = words(&c, Attribute::Category);
         cats.sort();
+        let w = room.wall_rgb.map(|c| c / 16);
         Some((
-            format!("{:?} {}", room.floor_pattern, cats.join(",")),
+            format!(
+                "{w:?} {:?} {:?} {}",
+                room.wall_pattern,
+                room.floor_pattern,
+                cats.join(",")
+            ),
             room.kind.name().to_string(),
         ))
     };
@@ -390,7 +398,7 @@ fn room_caption_ceiling() {
         })
         .count();
     println!(
-        "room from floor pattern + visible categories: {:.1}% of {} unseen-house frames",
+        "room from its walls, floor and visible categories: {:.1}% of {} unseen-house frames",
         100.0 * hits as f64 / test.len() as f64,
         test.len()
     );
