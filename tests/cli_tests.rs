@@ -423,6 +423,21 @@ fn train_export_demo_on_the_tiny_preset() {
     assert!(pthink(&["train", "--resume", "--out", run_s])
         .status
         .success());
+    // Settings given with --resume are refused by name, not silently ignored.
+    let e = pthink_err(&[
+        "train",
+        "--resume",
+        "--out",
+        run_s,
+        "--max-steps",
+        "9",
+        "--set",
+        "dagger_rounds=0",
+    ]);
+    assert!(
+        e.contains("--max-steps, --set") && e.contains("run.json"),
+        "{e}"
+    );
     let model = d.path().join("model");
     let v = json(&pthink(&[
         "export",

@@ -247,6 +247,15 @@ pub fn pretrain(a: PretrainArgs) -> Result<()> {
     if a.resume && a.init.is_some() {
         anyhow::bail!("--init starts a new base run; --resume continues {} from its own checkpoint (drop one of them)", a.out.display());
     }
+    if a.resume {
+        refuse_on_resume(
+            &a.out,
+            &[
+                ("--max-steps", a.max_steps.is_some()),
+                ("--set", !a.sets.is_empty()),
+            ],
+        )?;
+    }
     let mut p = if a.resume {
         Pretrainer::resume(&a.out)
             .with_context(|| format!("resuming the base run in {}", a.out.display()))?
@@ -285,8 +294,39 @@ fn finished(t0: std::time::Instant, what: &str, out: &std::path::Path) {
     );
 }
 
+/// A resumed run keeps the settings it was created with: refuses the flags that would set
+/// them, by name, instead of ignoring them.
+fn refuse_on_resume(out: &std::path::Path, given: &[(&str, bool)]) -> Result<()> {
+    let flags: Vec<&str> = given.iter().filter(|(_, g)| *g).map(|(f, _)| *f).collect();
+    if !flags.is_empty() {
+        anyhow::bail!(
+            "--resume continues {} with the settings it was created with (its run.json); {} would change them and is not applied: drop it, or start a new run",
+            out.display(),
+            flags.join(", ")
+        );
+    }
+    Ok(())
+}
+
 pub fn train(a: TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
+    if a.resume {
+        refuse_on_resume(
+            &a.out,
+            &[
+                ("--max-steps", a.max_steps.is_some()),
+                ("--stages", a.stages.is_some()),
+                ("--base", a.base.is_some()),
+                ("--init", a.init.is_some()),
+                ("--offline", a.offline.is_some()),
+                ("--time-prior", a.time_prior.is_some()),
+                ("--set", !a.sets.is_empty()),
+                ("--train-vision", a.train_vision),
+                ("--start-anchor", a.start_anchor),
+                ("--prefix-progress", a.prefix_progress),
+            ],
+        )?;
+    }
     let mut trainer = if a.resume {
         Trainer::resume(&a.out)
             .with_context(|| format!("resuming the run in {}", a.out.display()))?
