@@ -458,6 +458,19 @@ impl TreeShape {
 }
 
 impl Scored {
+    /// The first scored row of each of `groups` target groups (`usize::MAX` for a group
+    /// without targets): a group whose targets were added together has its rows consecutive
+    /// from there.
+    pub fn first_rows(&self, groups: usize) -> Vec<usize> {
+        let mut first = vec![usize::MAX; groups];
+        for (r, t) in self.targets.iter().enumerate() {
+            if first[t.group] == usize::MAX {
+                first[t.group] = r;
+            }
+        }
+        first
+    }
+
     /// `-sum_r w_r log p_r / norm`.
     pub fn weighted_nll(&self, norm: f64) -> Result<Tensor> {
         let w: Vec<f32> = self.targets.iter().map(|t| t.weight).collect();

@@ -223,9 +223,9 @@ pub struct TrainConfig {
     #[serde(default)]
     pub batch_trajectories: usize,
     /// Stage 1's and stage 2's batches in this many data-parallel parts, one batched pass
-    /// each on rayon's pool, gradients summed (`stages::pgpp_sharded`). Part of the run's definition, like the batch:
-    /// the same value gives the same weights on any number of threads. Runs written before it
-    /// existed read 1.
+    /// each on rayon's pool, gradients summed (`stages::pgpp_sharded`). Part of the run's
+    /// definition, like the batch: the same value gives the same weights on any number of
+    /// threads. Runs written before it existed read 1.
     #[serde(default = "one")]
     pub shards: usize,
     /// Loss weight of a decision point where the expert's action changes (VLN-CE: 3.2).

@@ -166,12 +166,7 @@ pub fn sapp_batch(
     let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Train)?;
     let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Train)?;
     // Each point's rows are consecutive in the scored order.
-    let mut first = vec![usize::MAX; placed.len()];
-    for (r, t) in scored.targets.iter().enumerate() {
-        if first[t.group] == usize::MAX {
-            first[t.group] = r;
-        }
-    }
+    let first = scored.first_rows(placed.len());
     let mut m = Metrics::new();
     let mut per_item: Vec<Vec<(usize, Tensor, Tensor)>> = vec![Vec::new(); items.len()];
     let mut order: Vec<usize> = (0..placed.len()).collect();
@@ -391,12 +386,7 @@ pub fn prefix_scores(
     let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Infer)?;
     let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Infer)?;
     // Each point's rows are consecutive in the scored order.
-    let mut first = vec![usize::MAX; placed.len()];
-    for (r, t) in scored.targets.iter().enumerate() {
-        if first[t.group] == usize::MAX {
-            first[t.group] = r;
-        }
-    }
+    let first = scored.first_rows(placed.len());
     let mut out = Vec::with_capacity(placed.len());
     for (g, p) in placed.iter().enumerate() {
         let d = drafts[p.item];

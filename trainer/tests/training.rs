@@ -3,6 +3,7 @@
 //! run ends with the same parameters as one that never stopped, and the offline layout
 //! round-trips.
 
+use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::decode::Sampler;
 use pthink_runtime::{preset, Mode, Tokenizer};
@@ -461,19 +462,7 @@ fn batched_sapp_equals_one_pass_per_decision_point() {
         );
     }
     let (gr, gb) = (reference.backward().unwrap(), batched.backward().unwrap());
-    for (name, v) in prm.vars() {
-        let (x, y) = (gb.get(v.as_tensor()), gr.get(v.as_tensor()));
-        let (Some(x), Some(y)) = (x, y) else {
-            assert!(
-                x.is_none() && y.is_none(),
-                "{name}: gradient in one pass only"
-            );
-            continue;
-        };
-        let d = max_abs(&(x - y).unwrap());
-        let scale = max_abs(y);
-        assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
-    }
+    assert_grads_match(&prm, &gb, &gr);
 }
 
 #[test]
@@ -498,26 +487,7 @@ fn packed_pgpp_equals_one_pass_per_decision_point() {
         assert_eq!(ma["acc_first"], mb["acc_first"]);
         assert_eq!(ma["samples"], mb["samples"]);
         let (ga, gb) = (a.backward().unwrap(), b.backward().unwrap());
-        for (name, v) in pg.vars() {
-            let (x, y) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
-            let (Some(x), Some(y)) = (x, y) else {
-                assert!(
-                    x.is_none() && y.is_none(),
-                    "{name}: gradient in one pass only"
-                );
-                continue;
-            };
-            let d: f32 = (x - y)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap();
-            let scale: f32 = y.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
-            assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
-        }
+        assert_grads_match(&pg, &ga, &gb);
     }
     // The packed path was taken (and, past the window, the unpacked one alongside it).
     assert!(packed_points > 4, "{packed_points}");
@@ -579,6 +549,24 @@ fn batched_pgpp_equals_one_pass_per_decision_point() {
         weighted.to_scalar::<f32>().unwrap(),
         cached.to_scalar::<f32>().unwrap()
     );
+}
+
+/// Every variable of `m` has a gradient in both stores or in neither, and where it has, `got`
+/// is within 1e-3 of the largest element of `reference`'s.
+fn assert_grads_match(m: &TrainModule, got: &GradStore, reference: &GradStore) {
+    for (name, v) in m.vars() {
+        let (x, y) = (got.get(v.as_tensor()), reference.get(v.as_tensor()));
+        let (Some(x), Some(y)) = (x, y) else {
+            assert!(
+                x.is_none() && y.is_none(),
+                "{name}: gradient in one pass only"
+            );
+            continue;
+        };
+        let d = max_abs(&(x - y).unwrap());
+        let scale = max_abs(y);
+        assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
+    }
 }
 
 /// Largest absolute element.
