@@ -48,6 +48,11 @@ pub struct TrainArgs {
     /// Train on offline trajectories (episodes.json + PNG frames) instead of the simulator's.
     #[arg(long)]
     offline: Option<PathBuf>,
+    /// Start from another run's expert data (its `checkpoint/experts.bin`, or the run
+    /// directory): used when it was made from the same split, camera, chunk and frozen tower,
+    /// else the expert is rolled out as usual.
+    #[arg(long)]
+    experts_from: Option<PathBuf>,
     /// Named SAPP remedy: the empty progress is the target at the first decision point.
     #[arg(long)]
     start_anchor: bool,
@@ -319,6 +324,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 ("--base", a.base.is_some()),
                 ("--init", a.init.is_some()),
                 ("--offline", a.offline.is_some()),
+                ("--experts-from", a.experts_from.is_some()),
                 ("--time-prior", a.time_prior.is_some()),
                 ("--set", !a.sets.is_empty()),
                 ("--train-vision", a.train_vision),
@@ -368,6 +374,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 offline: a.offline.clone(),
                 init: a.init.clone(),
                 base: a.base.clone(),
+                experts_from: a.experts_from.as_ref().map(|p| {
+                    if p.is_dir() {
+                        p.join("checkpoint").join("experts.bin")
+                    } else {
+                        p.clone()
+                    }
+                }),
             },
         )?
     };

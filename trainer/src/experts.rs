@@ -182,6 +182,36 @@ pub fn write(path: &Path, fingerprint: u64, trajs: &[(usize, &Trajectory)]) -> R
     std::fs::rename(&tmp, path).map_err(|e| file_err(path, e))
 }
 
+/// The fingerprint an expert data file was written with. A missing or damaged file is an
+/// error that names it.
+pub fn stored_fingerprint(path: &Path) -> Result<u64> {
+    let f = std::fs::File::open(path).map_err(|e| file_err(path, e))?;
+    let mut r = Reader {
+        r: BufReader::new(f),
+        at: 0,
+        path,
+    };
+    if r.take(8)? != MAGIC {
+        return Err(file_err(path, "not an expert data file (bad magic)"));
+    }
+    Ok(u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes")))
+}
+
+/// Puts the expert data file `src` at `dst`: a hard link where the file system allows one (no
+/// copy of the gigabytes; a later [`write`] to `dst` replaces the link, never `src`), else a
+/// copy through a temporary file.
+pub fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
+    if let Some(d) = dst.parent() {
+        std::fs::create_dir_all(d).map_err(|e| file_err(d, e))?;
+    }
+    if std::fs::hard_link(src, dst).is_ok() {
+        return Ok(());
+    }
+    let tmp = dst.with_extension("bin.tmp");
+    std::fs::copy(src, &tmp).map_err(|e| file_err(src, e))?;
+    std::fs::rename(&tmp, dst).map_err(|e| file_err(dst, e))
+}
+
 /// Reads the trajectories at `path` when its fingerprint is `fingerprint` (`Ok(None)` when
 /// there is no file or it was made from other data); their instructions and names come from
 /// `train`, tokenized by `tok`. A damaged file is an error that names it.

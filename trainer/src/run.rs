@@ -85,6 +85,11 @@ pub struct RunSpec {
     /// model directory.
     #[serde(default)]
     pub base: Option<PathBuf>,
+    /// Another run's expert data (`checkpoint/experts.bin`) to start from: hard-linked (or
+    /// copied) into this run when it was made from the same data, so that runs on one split
+    /// roll the expert out once.
+    #[serde(default)]
+    pub experts_from: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -603,6 +608,23 @@ impl Trainer {
         )?;
         let t0 = Instant::now();
         let n = self.train.episodes.len();
+        if let Some(src) = self.spec.experts_from.clone() {
+            if !path.exists() {
+                let msg = if experts::stored_fingerprint(&src)? == fp {
+                    experts::link_or_copy(&src, &path)?;
+                    format!(
+                        "expert data from {} (made from the same data)",
+                        src.display()
+                    )
+                } else {
+                    format!(
+                        "{} was made from other data (split, camera, chunk or tower); rolling the expert out",
+                        src.display()
+                    )
+                };
+                obs.event(&Event::Info(msg));
+            }
+        }
         if let Some(done) = experts::read(&path, fp, &self.train, &self.tok)? {
             if done.len() == n {
                 self.experts.extend(done);

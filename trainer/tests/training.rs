@@ -247,6 +247,7 @@ fn tiny_spec(dir_cfg: impl FnOnce(&mut TrainConfig)) -> RunSpec {
         offline: None,
         init: None,
         base: None,
+        experts_from: None,
     }
 }
 
@@ -695,4 +696,57 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
             assert!(!label.is_empty() && t.instruction.starts_with(&label));
         }
     }
+}
+
+#[test]
+fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_same_data() {
+    let events = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["event"] == "experts")
+            .collect()
+    };
+    let a = tempfile::tempdir().unwrap();
+    let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    let src = a.path().join("checkpoint").join("experts.bin");
+    let before = std::fs::read(&src).unwrap();
+    assert!(events(a.path())[0]["read"].is_null());
+
+    // Same split, chunk and tower: the file is taken over, not rolled out again.
+    let b = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(|_| {});
+    spec.experts_from = Some(src.clone());
+    let mut t = Trainer::create(b.path(), spec).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    let e = events(b.path());
+    assert_eq!(e.len(), 1, "{e:?}");
+    assert!(e[0]["read"].as_str().is_some(), "{e:?}");
+    assert_eq!(
+        std::fs::read(b.path().join("checkpoint").join("experts.bin")).unwrap(),
+        before
+    );
+
+    // Another split: rolled out as usual, and the other run's file is left as it was.
+    let c = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(|c| c.train_episodes += 1);
+    spec.experts_from = Some(src.clone());
+    let mut t = Trainer::create(c.path(), spec).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    let e = events(c.path());
+    assert!(e[0]["read"].is_null(), "{e:?}");
+    assert_eq!(std::fs::read(&src).unwrap(), before);
+
+    // A file that is not there is an error that names it.
+    let d = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(|_| {});
+    spec.experts_from = Some(d.path().join("missing.bin"));
+    let mut t = Trainer::create(d.path(), spec).unwrap();
+    let err = t.run(&mut Quiet).unwrap_err().to_string();
+    assert!(err.contains("missing.bin"), "{err}");
 }
