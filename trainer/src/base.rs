@@ -724,6 +724,8 @@ pub struct Pretrainer {
     unseen: Houses,
     /// Stop after this many optimiser steps in this process (tests: simulate a kill).
     pub stop_after: Option<usize>,
+    /// The run directory's lock (`crate::run::lock_run`), held while this pretrainer lives.
+    _lock: std::fs::File,
 }
 
 /// The model directory a `--base` argument names: a base run (its `model/`) or a model
@@ -749,14 +751,21 @@ impl Pretrainer {
                 dir.display()
             )));
         }
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let lock = crate::run::lock_run(dir)?;
+        if dir.join("run.json").exists() {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                dir.display()
+            )));
+        }
         write_json(&dir.join("run.json"), &cfg)?;
-        Pretrainer::open(dir, cfg)
+        Pretrainer::open(dir, cfg, lock)
     }
 
     pub fn resume(dir: &Path) -> Result<Pretrainer> {
         let cfg: BaseConfig = read_json(&dir.join("run.json"))?;
-        let mut p = Pretrainer::open(dir, cfg)?;
+        let lock = crate::run::lock_run(dir)?;
+        let mut p = Pretrainer::open(dir, cfg, lock)?;
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             p.state = read_json(&ck.join("state.json"))?;
@@ -765,7 +774,7 @@ impl Pretrainer {
         Ok(p)
     }
 
-    fn open(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
+    fn open(dir: &Path, cfg: BaseConfig, lock: std::fs::File) -> Result<Pretrainer> {
         let tok = sim_tokenizer()?;
         let model = preset(&cfg.preset, tok.vocab_size())?;
         let max_pos = model.max_sequence(&model.pgvla) + model.max_instruction_tokens;
@@ -792,6 +801,7 @@ impl Pretrainer {
             train,
             unseen,
             stop_after: None,
+            _lock: lock,
         })
     }
 

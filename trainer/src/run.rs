@@ -120,6 +120,31 @@ pub struct Trainer {
     pool: Vec<Trajectory>,
     /// Stop after this many optimiser steps in this process (tests: simulate a kill).
     pub stop_after: Option<usize>,
+    /// The run directory's lock ([`lock_run`]), held while this trainer lives.
+    _lock: std::fs::File,
+}
+
+/// Takes the run directory's lock (`DIR/.lock`, an advisory file lock that the OS releases
+/// when the process ends, however it ends), so that two trainers never write one run: a
+/// second `pthink train` or `pretrain` on the same `--out` is refused while the first lives.
+pub fn lock_run(dir: &Path) -> Result<std::fs::File> {
+    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    let path = dir.join(".lock");
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| file_err(&path, e))?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Invalid(format!(
+            "{} is in use by another training process (it holds {}); wait for it to end or stop it first",
+            dir.display(),
+            path.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(file_err(&path, e)),
+    }
 }
 
 /// Stage-2 training throughput, the per-trajectory path that trains the tower (pthink before
@@ -253,14 +278,21 @@ impl Trainer {
                 )));
             }
         }
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let lock = lock_run(dir)?;
+        // Another process may have made the run between the check above and the lock.
+        if dir.join("run.json").exists() {
+            return Err(TrainError::Invalid(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                dir.display()
+            )));
+        }
         let tok = sim_tokenizer()?;
         let model = model_config(&spec.train, tok.vocab_size())?;
         write_json(&dir.join("run.json"), &spec)?;
         let d = ModelDir::at(dir);
         d.write_config(&model)?;
         d.write_tokenizer(&tok)?;
-        let t = Trainer::open(dir, spec, model, tok)?;
+        let t = Trainer::open(dir, spec, model, tok, lock)?;
         t.initialise()?;
         Ok(t)
     }
@@ -268,10 +300,11 @@ impl Trainer {
     /// Continues the run in `dir` from its last checkpoint (or from the start if it has none).
     pub fn resume(dir: &Path) -> Result<Trainer> {
         let spec: RunSpec = read_json(&dir.join("run.json"))?;
+        let lock = lock_run(dir)?;
         let d = ModelDir::open(dir)?;
         let model = d.config()?;
         let tok = d.tokenizer()?;
-        let mut t = Trainer::open(dir, spec, model, tok)?;
+        let mut t = Trainer::open(dir, spec, model, tok, lock)?;
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             t.state = read_json(&ck.join("state.json"))?;
@@ -334,7 +367,13 @@ impl Trainer {
         data::compute_features(&self.pg.vlm, trajs)
     }
 
-    fn open(dir: &Path, spec: RunSpec, model: ModelConfig, tok: Tokenizer) -> Result<Trainer> {
+    fn open(
+        dir: &Path,
+        spec: RunSpec,
+        model: ModelConfig,
+        tok: Tokenizer,
+        lock: std::fs::File,
+    ) -> Result<Trainer> {
         model.validate()?;
         let c = &spec.train;
         let max_pos = model.max_sequence(&model.prm) + model.max_instruction_tokens;
@@ -367,6 +406,7 @@ impl Trainer {
             experts: HashMap::new(),
             pool: Vec::new(),
             stop_after: None,
+            _lock: lock,
         })
     }
 
@@ -726,7 +766,7 @@ impl Trainer {
         if stages.iter().any(|s| !self.state.completed.contains(s)) {
             let n = self.train.episodes.len();
             obs.event(&Event::Info(format!(
-                "rolling out the expert on {n} training episodes"
+                "the expert's trajectories on {n} training episodes (read from the expert data, else rolled out)"
             )));
             let secs = self.cached_experts(obs)?;
             obs.event(&Event::Info(format!(

@@ -281,6 +281,13 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     killed.stop_after = Some(3);
     killed.run(&mut Quiet).unwrap();
     assert!(!dir.path().join("killed/model").exists());
+    // While the first process lives, a second cannot take the run over.
+    let err = Pretrainer::resume(&dir.path().join("killed"))
+        .err()
+        .expect("a run in use must be refused")
+        .to_string();
+    assert!(err.contains("in use") && err.contains("killed"), "{err}");
+    drop(killed);
     let mut resumed = Pretrainer::resume(&dir.path().join("killed")).unwrap();
     resumed.run(&mut Quiet).unwrap();
     for ((n, a), (_, b)) in full.base.vars().iter().zip(resumed.base.vars().iter()) {

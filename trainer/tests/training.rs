@@ -266,6 +266,13 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
         !b.path().join("model").exists(),
         "the interrupted run must not have finished"
     );
+    // While the first trainer lives, a second cannot write the run (neither resume it nor
+    // create one in its directory).
+    let err = Trainer::resume(b.path())
+        .err()
+        .expect("a run in use must be refused")
+        .to_string();
+    assert!(err.contains("in use"), "{err}");
     drop(t);
     let mut t = Trainer::resume(b.path()).unwrap();
     t.run(&mut Quiet).unwrap();
