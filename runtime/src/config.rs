@@ -85,7 +85,7 @@ impl VlmConfig {
         let v = &self.vision;
         let l = &self.llm;
         let layers = v.num_hidden_layers as i32;
-        let heads_divide = |hidden: usize, heads: usize| heads > 0 && hidden % heads == 0;
+        let heads_divide = |hidden: usize, heads: usize| heads > 0 && hidden.is_multiple_of(heads);
         // (holds, field, what is wrong): the first rule that fails is reported.
         let rules = [
             (
@@ -97,7 +97,7 @@ impl VlmConfig {
                 ),
             ),
             (
-                v.patch_size > 0 && v.image_size % v.patch_size == 0,
+                v.patch_size > 0 && v.image_size.is_multiple_of(v.patch_size),
                 "vision.image_size",
                 format!(
                     "{} is not a multiple of patch_size {}",
@@ -129,7 +129,7 @@ impl VlmConfig {
                 ),
             ),
             (
-                (l.hidden_size / l.num_attention_heads.max(1)) % 2 == 0,
+                (l.hidden_size / l.num_attention_heads.max(1)).is_multiple_of(2),
                 "llm.hidden_size",
                 "head dimension must be even for RoPE".to_string(),
             ),

@@ -45,8 +45,8 @@ const TILE_N: usize = 16;
 /// `None` where padding would not reach it (no tiled kernel on this CPU, already aligned, an
 /// output width it cannot tile, or a narrow layer, which keeps an f32 copy instead).
 pub fn tile_width(out: usize, inp: usize) -> Option<usize> {
-    let aligned = inp % TILE_K == 0;
-    if aligned || inp <= NARROW_WIDTH || out % TILE_N != 0 || !q8_tiles() {
+    let aligned = inp.is_multiple_of(TILE_K);
+    if aligned || inp <= NARROW_WIDTH || !out.is_multiple_of(TILE_N) || !q8_tiles() {
         return None;
     }
     Some(inp.next_multiple_of(TILE_K))

@@ -165,7 +165,7 @@ pub fn q8_to_f32(q: &QTensor) -> candle_core::Result<Tensor> {
 /// row (a zero scale and zero values): exact, the extra columns multiply zeros.
 pub fn q8_pad_cols(q: &QTensor, width: usize) -> Result<QTensor> {
     let (rows, cols) = q.shape().dims2()?;
-    debug_assert!(width >= cols && width % 32 == 0 && cols % 32 == 0);
+    debug_assert!(width >= cols && width.is_multiple_of(32) && cols % 32 == 0);
     let data = q.data()?;
     let row_bytes = cols / 32 * Q8_BLOCK_BYTES;
     let pad_bytes = (width - cols) / 32 * Q8_BLOCK_BYTES;

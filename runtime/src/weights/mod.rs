@@ -86,7 +86,7 @@ impl Spec {
     pub fn quantizable(&self) -> bool {
         matches!(self.kind, Kind::Matmul | Kind::Embedding)
             && self.shape.len() == 2
-            && self.shape[1] % 32 == 0
+            && self.shape[1].is_multiple_of(32)
     }
 }
 
