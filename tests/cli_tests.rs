@@ -376,6 +376,32 @@ fn pretrain_then_train_from_the_base_on_the_tiny_preset() {
         "--set",
         "dagger_episodes=1",
     ]);
+    // The report can be made on val_seen (where choices are made), not on train.
+    let rep = d.path().join("rep_seen");
+    let run_arg = format!("np={}", run.display());
+    pthink_ok(&[
+        "report",
+        "--run",
+        &run_arg,
+        "--split",
+        "val_seen",
+        "--episodes",
+        "2",
+        "--rxr-episodes",
+        "0",
+        "--alignment-episodes",
+        "0",
+        "--precision",
+        "f32",
+        "--out",
+        rep.to_str().unwrap(),
+    ]);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("np.json")).unwrap()).unwrap();
+    assert_eq!(v["val_seen"]["summary"]["episodes"], 2, "{v}");
+    assert!(v.get("val_unseen").is_none(), "{v}");
+    let err = pthink_err(&["report", "--run", &run_arg, "--split", "train"]);
+    assert!(err.contains("--split train"), "{err}");
     // A directory that holds no base is refused with its name.
     let err = pthink_err(&[
         "train",

@@ -125,13 +125,17 @@ pub struct ReportArgs {
     /// accuracy of its last checkpoint, on val_unseen houses and on train houses.
     #[arg(long)]
     base: Option<PathBuf>,
-    /// Episodes of val_unseen.
+    /// The split the closed-loop episodes, the alignment and the probe come from: val_unseen
+    /// (what results report) or val_seen (what choices are made on).
+    #[arg(long, default_value = "val_unseen")]
+    split: String,
+    /// Episodes of the split.
     #[arg(long, default_value_t = 200)]
     episodes: usize,
     /// Episodes of rxr_val_unseen (0: skip).
     #[arg(long, default_value_t = 100)]
     rxr_episodes: usize,
-    /// val_unseen episodes whose expert trajectories score progress alignment and the policy
+    /// Episodes of the split whose expert trajectories score progress alignment and the policy
     /// probe (the PG-VLA's NLL with real and with black frames; 0: skip both).
     #[arg(long, default_value_t = 30)]
     alignment_episodes: usize,
@@ -442,6 +446,13 @@ pub fn report(a: ReportArgs) -> Result<()> {
             return Ok(());
         }
     }
+    let split: Split = a.split.parse()?;
+    if !matches!(split, Split::ValUnseen | Split::ValSeen) {
+        anyhow::bail!(
+            "--split {}: reports are made on val_unseen or val_seen",
+            a.split
+        );
+    }
     let mut rows = Vec::new();
     let mut for_plot = Vec::new();
     for r in &a.runs {
@@ -481,7 +492,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
             "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
         );
         bar.set_prefix(name.clone());
-        let mut val = eval::evaluate(&agent, Split::ValUnseen, a.episodes, &mut |_| bar.inc(1))?;
+        let mut val = eval::evaluate(&agent, split, a.episodes, &mut |_| bar.inc(1))?;
         let rxr = if a.rxr_episodes > 0 {
             Some(eval::evaluate(
                 &agent,
@@ -494,7 +505,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         };
         bar.finish_and_clear();
         if agent.config.use_progress && a.alignment_episodes > 0 {
-            let al = eval::alignment(&agent, Split::ValUnseen, a.alignment_episodes)?;
+            let al = eval::alignment(&agent, split, a.alignment_episodes)?;
             if !al.examples.is_empty()
                 && agent.config.progress == pthink_runtime::ProgressKind::Text
             {
@@ -505,7 +516,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         if a.alignment_episodes > 0 {
             val.policy = Some(eval::policy_probe(
                 &agent,
-                Split::ValUnseen,
+                split,
                 a.alignment_episodes,
                 a.prior_episodes,
             )?);
@@ -514,7 +525,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         std::fs::write(
             &j,
             serde_json::to_string_pretty(
-                &serde_json::json!({"val_unseen": val, "rxr_val_unseen": rxr}),
+                &serde_json::json!({split.name(): val, "rxr_val_unseen": rxr}),
             )?,
         )
         .with_context(|| format!("writing {}", j.display()))?;
