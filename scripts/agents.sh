@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The two agents of issue 16 for one seed, from the committed base: `no-progress` and `full`
+# (whose PRM is models/sapp-base4, SAPP from base3), at the np2 recipe (7,700 stage-2 steps,
+# 8 DAgger rounds of 1,000 episodes, 40,000 train episodes in 2,000 houses), then the report of
+# both (int8, first 100 val_unseen and rxr_val_unseen episodes, alignment and probe on 30).
+#
+#   bash scripts/agents.sh SEED            # e.g. 1; runs/np_b3s1, runs/full_b3s1
+#
+# Each run is created, or continued with --resume when its directory holds one, or skipped
+# when it has finished, so the script can be stopped at any time and started again. The
+# second run reads the first's expert data (--experts-from) instead of rolling out again.
+# Alone on this 2-core machine: `no-progress` about 75 min, `full` about 2 h.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+seed="${1:?usage: scripts/agents.sh SEED}"
+pthink=target/release/pthink
+cargo build --release --bin pthink
+
+recipe=(--seed "$seed" --set pgpp.steps=7700 --set dagger_rounds=8 --set dagger_episodes=1000
+  --set eval_episodes=50 --set train_episodes=40000 --set train_houses=2000)
+
+# run DIR ARGS...: create the run, continue it, or leave it when it is done.
+run() {
+  local dir="$1"
+  shift
+  if [[ -d "$dir/model" ]]; then
+    echo "$dir: finished"
+  elif [[ -f "$dir/run.json" ]]; then
+    nice -n 5 "$pthink" train --resume --out "$dir"
+  else
+    nice -n 5 "$pthink" train --out "$dir" "$@"
+  fi
+}
+
+np="runs/np_b3s$seed"
+full="runs/full_b3s$seed"
+run "$np" --preset small --variant no-progress --base models/base3 "${recipe[@]}"
+from=()
+if [[ -f "$np/checkpoint/experts.bin" ]]; then from=(--experts-from "$np"); fi
+run "$full" --preset small --variant full --init models/sapp-base4 --stages 2,3 \
+  --prefix-progress --time-prior 8.0 "${from[@]}" "${recipe[@]}"
+nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \
+  --rxr-episodes 100 --alignment-episodes 30 --out "out/report_s$seed"
