@@ -208,6 +208,19 @@ pub fn caption_vocabulary() -> String {
     w.join(" ")
 }
 
+/// The keys of the category accuracy of near, mid and far landmarks in [`BaseEval::caption`].
+const CATEGORY_BANDS: [&str; 3] = ["category_near", "category_mid", "category_far"];
+
+/// The [`CATEGORY_BANDS`] key of a distance band word.
+fn band_key(band: &str) -> Option<&'static str> {
+    match band {
+        "near" => Some(CATEGORY_BANDS[0]),
+        "mid" => Some(CATEGORY_BANDS[1]),
+        "far" => Some(CATEGORY_BANDS[2]),
+        _ => None,
+    }
+}
+
 /// The caption's distance band of `d` metres (also the dense depth task's).
 fn distance_band(d: f32) -> &'static str {
     if d < 1.5 {
@@ -493,7 +506,8 @@ struct Built {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Task {
-    Caption,
+    /// A caption word; for a landmark's category, the distance band of that landmark.
+    Caption(Option<&'static str>),
     Depth,
     /// A token of the dense semantic task; `true` where its region shows a landmark.
     Semantic(bool),
@@ -608,20 +622,29 @@ fn build(
                 }
                 let mut words: Vec<u32> = Vec::new();
                 let mut attrs = Vec::new();
-                for (w, a) in &caption.words {
+                for (i, (w, a)) in caption.words.iter().enumerate() {
+                    // A category's landmark is banded by the next distance word.
+                    let band = (*a == Attribute::Category)
+                        .then(|| {
+                            caption.words[i..]
+                                .iter()
+                                .find(|(_, b)| *b == Attribute::Distance)
+                                .and_then(|(d, _)| band_key(d))
+                        })
+                        .flatten();
                     for id in tok.encode(w)? {
                         words.push(id);
-                        attrs.push(Some(*a));
+                        attrs.push((Some(*a), band));
                     }
                 }
                 let mut input = caption_marker.clone();
                 input.extend_from_slice(&words);
                 let first = q.tokens(&input) + caption_marker.len() - 1;
                 words.push(sp.eos);
-                attrs.push(Some(Attribute::End));
+                attrs.push((Some(Attribute::End), None));
                 q.targets(first, &words, 1.0 / words.len() as f32, 0);
                 b.kinds
-                    .extend(attrs.into_iter().map(|a| (Task::Caption, a)));
+                    .extend(attrs.into_iter().map(|(a, band)| (Task::Caption(band), a)));
             }
             Sample::Dynamics {
                 before,
@@ -664,7 +687,8 @@ fn build(
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct BaseEval {
     pub step: usize,
-    /// Caption accuracy per attribute (fraction of that attribute's words predicted right).
+    /// Caption accuracy per attribute (fraction of that attribute's words predicted right), and
+    /// of the category words of near, mid and far landmarks (`category_near`, `_mid`, `_far`).
     pub caption: std::collections::BTreeMap<String, f64>,
     pub caption_nll: f64,
     pub dynamics_accuracy: f64,
@@ -687,12 +711,15 @@ impl BaseEval {
     pub fn summary(&self) -> String {
         let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
         format!(
-            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% (near / mid / far landmarks {:.1} / {:.1} / {:.1}%) colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
             c("room"),
             c("category"),
+            c(CATEGORY_BANDS[0]),
+            c(CATEGORY_BANDS[1]),
+            c(CATEGORY_BANDS[2]),
             c("colour"),
             c("side"),
             c("distance"),
@@ -862,11 +889,16 @@ impl Pretrainer {
             let actions = scored.target_stats(&self.tok.special.action)?;
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
-                    Task::Caption => {
+                    Task::Caption(band) => {
                         cap_nll += nll;
                         cap_n += 1.0;
                         if let Some(a) = attr {
                             let e = hits.entry(a.name()).or_default();
+                            e.0 += *ok as u8 as f64;
+                            e.1 += 1.0;
+                        }
+                        if let Some(b) = band {
+                            let e = hits.entry(b).or_default();
                             e.0 += *ok as u8 as f64;
                             e.1 += 1.0;
                         }
@@ -895,9 +927,13 @@ impl Pretrainer {
             }
         }
         let mut caption = std::collections::BTreeMap::new();
-        for a in Attribute::ALL {
-            if let Some((h, n)) = hits.get(a.name()) {
-                caption.insert(a.name().to_string(), h / n.max(1.0));
+        for k in Attribute::ALL
+            .iter()
+            .map(|a| a.name())
+            .chain(CATEGORY_BANDS)
+        {
+            if let Some((h, n)) = hits.get(k) {
+                caption.insert(k.to_string(), h / n.max(1.0));
             }
         }
         Ok(BaseEval {

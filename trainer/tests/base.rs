@@ -305,6 +305,18 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())
             .unwrap();
     assert!(e.caption.contains_key("room") && e.caption.contains_key("category"));
+    // The category accuracy by the landmark's distance band: every category word has a band,
+    // so the overall accuracy is a weighted mean of the bands' and lies between them.
+    let bands: Vec<f64> = ["category_near", "category_mid", "category_far"]
+        .iter()
+        .filter_map(|k| e.caption.get(*k).copied())
+        .collect();
+    assert!(!bands.is_empty(), "{:?}", e.caption);
+    let (lo, hi) = bands
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+    let cat = e.caption["category"];
+    assert!(lo - 1e-9 <= cat && cat <= hi + 1e-9, "{:?}", e.caption);
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!((0.0..=1.0).contains(&e.semantic_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
