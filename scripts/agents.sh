@@ -8,7 +8,8 @@
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
-# second run reads the first's expert data (--experts-from) instead of rolling out again.
+# second run reads the first's expert data (--experts-from) instead of rolling out again, and
+# a second seed's `full` the first seed's stage-2 labels too (the same PRM).
 # Alone on this 2-core machine: `no-progress` about 75 min, `full` about 2 h.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,8 +36,15 @@ run() {
 np="runs/np_b3s$seed"
 full="runs/full_b3s$seed"
 run "$np" --preset small --variant no-progress --base models/base3 "${recipe[@]}"
+# Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from;
+# the trainer checks both fingerprints and makes its own where they differ.
 from=()
-if [[ -f "$np/checkpoint/experts.bin" ]]; then from=(--experts-from "$np"); fi
+for ck in runs/full_b3s*/checkpoint "$np/checkpoint"; do
+  if [[ "$ck" != "$full/checkpoint" && -f "$ck/experts.bin" ]]; then
+    from=(--experts-from "$ck/experts.bin")
+    break
+  fi
+done
 run "$full" --preset small --variant full --init models/sapp-base4 --stages 2,3 \
   --prefix-progress --time-prior 8.0 "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \

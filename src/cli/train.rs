@@ -50,7 +50,8 @@ pub struct TrainArgs {
     offline: Option<PathBuf>,
     /// Start from another run's expert data (its `checkpoint/experts.bin`, or the run
     /// directory): used when it was made from the same split, camera, chunk and frozen tower,
-    /// else the expert is rolled out as usual.
+    /// else the expert is rolled out as usual. Its stage-2 labels come too when its frozen PRM
+    /// is this run's.
     #[arg(long)]
     experts_from: Option<PathBuf>,
     /// Named SAPP remedy: the empty progress is the target at the first decision point.

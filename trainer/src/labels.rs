@@ -2,23 +2,30 @@
 //! that a resumed run does not pay the frozen PRM's labelling passes again.
 //!
 //! The frozen PRM does not change during stage 2, so a label once computed stays right for the
-//! whole stage. Format (little-endian): the magic `PTLABEL1`, a `u32` count of trajectories,
-//! then for each, in index order, a `u32` count of decision points and one entry per point: a
+//! whole stage. Format (little-endian): the magic `PTLABEL2`, a `u64` fingerprint of what made
+//! the labels (the expert data, the frozen PRM's weights, the progress settings: two runs on
+//! one split with one PRM can share them), a `u32` count of trajectories, then for each, in index order, a `u32` count of decision points and one entry per point: a
 //! `u16` code, `0xFFFF` for no label yet, `0xFFFE` for explicit tokens (a `u16` count, then the
 //! `u32` ids), else the length k of the label as a prefix of the instruction (prefix decoding's
-//! labels always are one, so most points cost two bytes).
+//! labels always are one, so most points cost two bytes). Files of the first format
+//! (`PTLABEL1`, the same without the fingerprint) are still read.
 
 use crate::data::Trajectory;
 use crate::error::{file_err, Result};
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"PTLABEL1";
+const MAGIC: &[u8; 8] = b"PTLABEL2";
+const MAGIC_V1: &[u8; 8] = b"PTLABEL1";
 const NONE: u16 = 0xFFFF;
 const TOKENS: u16 = 0xFFFE;
 
-/// The labels of `trajs` (in order) as bytes.
-pub fn encode<'a>(trajs: impl ExactSizeIterator<Item = &'a Trajectory>) -> Vec<u8> {
+/// The labels of `trajs` (in order), made as `fingerprint` says, as bytes.
+pub fn encode<'a>(
+    fingerprint: u64,
+    trajs: impl ExactSizeIterator<Item = &'a Trajectory>,
+) -> Vec<u8> {
     let mut out = MAGIC.to_vec();
+    out.extend_from_slice(&fingerprint.to_le_bytes());
     out.extend_from_slice(&(trajs.len() as u32).to_le_bytes());
     for t in trajs {
         out.extend_from_slice(&(t.progress.len() as u32).to_le_bytes());
@@ -41,13 +48,29 @@ pub fn encode<'a>(trajs: impl ExactSizeIterator<Item = &'a Trajectory>) -> Vec<u
     out
 }
 
+/// The fingerprint the labels in `bytes` (read from `path`) were written with; `None` for a
+/// file of the first format, which has none.
+pub fn fingerprint(path: &Path, bytes: &[u8]) -> Result<Option<u64>> {
+    let mut r = Reader { bytes, at: 0, path };
+    match r.take(8)? {
+        m if m == MAGIC => Ok(Some(u64::from_le_bytes(
+            r.take(8)?.try_into().expect("8 bytes"),
+        ))),
+        m if m == MAGIC_V1 => Ok(None),
+        _ => Err(file_err(path, "not a labels file (bad magic)")),
+    }
+}
+
 /// Applies the labels in `bytes` (read from `path`, named in errors) to `trajs`, which must be
 /// the same trajectories in the same order. Returns the number of labelled points.
 pub fn decode_into(path: &Path, bytes: &[u8], trajs: &mut [&mut Trajectory]) -> Result<usize> {
     let mut r = Reader { bytes, at: 0, path };
-    if r.take(8)? != MAGIC {
-        return Err(file_err(path, "not a labels file (bad magic)"));
-    }
+    let head = if fingerprint(path, bytes)?.is_some() {
+        16
+    } else {
+        8
+    };
+    r.take(head)?;
     let n = r.u32()? as usize;
     if n != trajs.len() {
         return Err(file_err(
@@ -168,14 +191,25 @@ mod tests {
             vec![Some(vec![]), Some(vec![5, 6]), None, Some(vec![9, 9])],
         );
         let b = traj(vec![1], vec![Some(vec![1])]);
-        let bytes = encode([&a, &b].into_iter());
+        let bytes = encode(42, [&a, &b].into_iter());
         // Prefix labels take two bytes; the one that is not a prefix is spelled out.
-        assert_eq!(bytes.len(), 8 + 4 + (4 + 2 * 4 + 2 + 8) + (4 + 2));
+        assert_eq!(bytes.len(), 16 + 4 + (4 + 2 * 4 + 2 + 8) + (4 + 2));
+        let path = Path::new("run/checkpoint/labels.bin");
+        assert_eq!(fingerprint(path, &bytes).unwrap(), Some(42));
+        // A file of the first format (no fingerprint) reads the same.
+        let mut v1 = MAGIC_V1.to_vec();
+        v1.extend_from_slice(&bytes[16..]);
+        assert_eq!(fingerprint(path, &v1).unwrap(), None);
+        let mut a1 = traj(a.instruction.clone(), vec![None; 4]);
+        let mut b1 = traj(b.instruction.clone(), vec![None]);
+        assert_eq!(decode_into(path, &v1, &mut [&mut a1, &mut b1]).unwrap(), 4);
+        assert_eq!(a1.progress, a.progress);
+        let e = fingerprint(path, b"PTLABELX12345678").unwrap_err();
+        assert!(e.to_string().contains("bad magic"), "{e}");
         let (mut a2, mut b2) = (
             traj(a.instruction.clone(), vec![None; 4]),
             traj(b.instruction.clone(), vec![None]),
         );
-        let path = Path::new("run/checkpoint/labels.bin");
         let n = decode_into(path, &bytes, &mut [&mut a2, &mut b2]).unwrap();
         assert_eq!(n, 4);
         assert_eq!(a2.progress, a.progress);

@@ -19,7 +19,7 @@ use crate::module::{self, write_atomic, TrainModule};
 use crate::optim::AdamW;
 use crate::stages::{self, merge, Ctx, Metrics};
 use candle_core::backprop::GradStore;
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use pthink_runtime::decode::Sampler;
 use pthink_runtime::model_dir::safetensors_name;
 use pthink_runtime::{
@@ -120,6 +120,8 @@ pub struct Trainer {
     pool: Vec<Trajectory>,
     /// Stop after this many optimiser steps in this process (tests: simulate a kill).
     pub stop_after: Option<usize>,
+    /// The fingerprint of the expert data (`experts::fingerprint`), once it is ready.
+    experts_fp: Option<u64>,
     /// The run directory's lock ([`lock_run`]), held while this trainer lives.
     _lock: std::fs::File,
 }
@@ -406,6 +408,7 @@ impl Trainer {
             experts: HashMap::new(),
             pool: Vec::new(),
             stop_after: None,
+            experts_fp: None,
             _lock: lock,
         })
     }
@@ -510,10 +513,38 @@ impl Trainer {
         if self.state.stage != Some(Stage::Pgpp) || !self.model.use_progress {
             return Ok(());
         }
+        let fp = self.labels_fingerprint()?;
         if let Some(trajs) = self.base_trajectories() {
-            write_atomic(&self.labels_path(), &labels::encode(trajs.into_iter()))?;
+            write_atomic(&self.labels_path(), &labels::encode(fp, trajs.into_iter()))?;
         }
         Ok(())
+    }
+
+    /// What stage 2's labels depend on: the expert data, the frozen PRM (the PRM as stage 2
+    /// starts; it does not change in the stage) and the progress settings.
+    fn labels_fingerprint(&self) -> Result<u64> {
+        let mut h = experts::Fnv::default();
+        h.u64(self.experts_fp.unwrap_or(0))
+            .u64(self.base_len() as u64)
+            .bytes(
+                format!(
+                    "{:?} {:?} {}",
+                    self.model.progress, self.model.progress_decode, self.model.max_progress_tokens
+                )
+                .as_bytes(),
+            );
+        for (name, v) in self.prm.vars() {
+            h.bytes(name.as_bytes()).u64(0);
+            for x in v
+                .as_tensor()
+                .flatten_all()?
+                .to_dtype(DType::F32)?
+                .to_vec1::<f32>()?
+            {
+                h.bytes(&x.to_bits().to_le_bytes());
+            }
+        }
+        Ok(h.finish())
     }
 
     /// Reads the labels a killed stage 2 saved; returns the points labelled (0 without a file).
@@ -524,6 +555,12 @@ impl Trainer {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
             Err(e) => return Err(file_err(&path, e)),
         };
+        if let Some(f) = labels::fingerprint(&path, &bytes)? {
+            if f != self.labels_fingerprint()? {
+                // Made from other data or another PRM: labelled again (and the file replaced).
+                return Ok(0);
+            }
+        }
         let mut trajs: Vec<&mut Trajectory> = match &mut self.offline {
             Some(o) => o.iter_mut().collect(),
             None => {
@@ -533,6 +570,45 @@ impl Trainer {
             }
         };
         labels::decode_into(&path, &bytes, &mut trajs)
+    }
+
+    /// The labels of the run whose expert data this run started from (`experts_from`), when
+    /// they were made from the same expert data, PRM and progress settings: copied into this
+    /// run and read. Returns the points labelled (0 when there are none to share).
+    fn shared_labels(&mut self, obs: &mut dyn Observer) -> Result<usize> {
+        let Some(src) = self
+            .spec
+            .experts_from
+            .as_ref()
+            .map(|p| p.with_file_name("labels.bin"))
+        else {
+            return Ok(0);
+        };
+        let Ok(bytes) = std::fs::read(&src) else {
+            return Ok(0);
+        };
+        if labels::fingerprint(&src, &bytes)? != Some(self.labels_fingerprint()?) {
+            obs.event(&Event::Info(format!(
+                "{} holds labels of another PRM or other data (or has no fingerprint): labelling here",
+                src.display()
+            )));
+            return Ok(0);
+        }
+        write_atomic(&self.labels_path(), &bytes)?;
+        obs.event(&Event::Info(format!(
+            "labels from {} (the same expert data and PRM)",
+            src.display()
+        )));
+        self.load_labels()
+    }
+
+    /// Whether this run's labels file is of the first format (no fingerprint).
+    fn labels_upgradable(&self) -> Result<bool> {
+        let path = self.labels_path();
+        match std::fs::read(&path) {
+            Ok(b) => Ok(labels::fingerprint(&path, &b)?.is_none()),
+            Err(_) => Ok(false),
+        }
     }
 
     /// Labels every expert (or offline) decision point with the frozen PRM before stage 2's
@@ -554,9 +630,13 @@ impl Trainer {
                 Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
                     return Err(file_err(&self.labels_path(), e))
                 }
-                _ => 0,
+                _ => self.shared_labels(obs)?,
             }
         };
+        if loaded > 0 && self.labels_upgradable()? {
+            // A file of the first format: written again with its fingerprint.
+            self.save_labels()?;
+        }
         let n = self.base_len();
         let todo = self.unlabelled(0..n)?;
         obs.event(&Event::Info(format!(
@@ -646,6 +726,7 @@ impl Trainer {
             EXPERT_DECISIONS,
             tower.as_deref(),
         )?;
+        self.experts_fp = Some(fp);
         let t0 = Instant::now();
         let n = self.train.episodes.len();
         if let Some(src) = self.spec.experts_from.clone() {

@@ -757,3 +757,48 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
     let err = t.run(&mut Quiet).unwrap_err().to_string();
     assert!(err.contains("missing.bin"), "{err}");
 }
+
+#[test]
+fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() {
+    let label_events = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["event"] == "labels")
+            .collect()
+    };
+    // 6 SAPP steps, then stage 2 labels the expert data and takes one step.
+    let a = tempfile::tempdir().unwrap();
+    let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
+    t.stop_after = Some(7);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    let l = label_events(a.path());
+    assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
+    let src = a.path().join("checkpoint").join("experts.bin");
+
+    // The same recipe: the same PRM at stage 2, so the labels are read, not made again.
+    let b = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(|_| {});
+    spec.experts_from = Some(src.clone());
+    let mut t = Trainer::create(b.path(), spec).unwrap();
+    t.stop_after = Some(7);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    let l = label_events(b.path());
+    assert_eq!(l[0]["trajectories"], 0, "{l:?}");
+    assert!(l[0]["loaded_points"].as_u64().unwrap() > 0, "{l:?}");
+
+    // A PRM trained for one step less: the same expert data, labelled again.
+    let c = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(|c| c.sapp.steps -= 1);
+    spec.experts_from = Some(src);
+    let mut t = Trainer::create(c.path(), spec).unwrap();
+    t.stop_after = Some(6);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    let l = label_events(c.path());
+    assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
+    assert_eq!(l[0]["loaded_points"], 0, "{l:?}");
+}
