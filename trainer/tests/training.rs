@@ -778,6 +778,26 @@ fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() 
     assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
     let src = a.path().join("checkpoint").join("experts.bin");
 
+    // A labels file of the first format (no fingerprint) is read on resume and written again
+    // with its fingerprint.
+    let lpath = a.path().join("checkpoint").join("labels.bin");
+    let v2 = std::fs::read(&lpath).unwrap();
+    assert_eq!(&v2[..8], b"PTLABEL2");
+    let mut v1 = b"PTLABEL1".to_vec();
+    v1.extend_from_slice(&v2[16..]);
+    std::fs::write(&lpath, &v1).unwrap();
+    let mut t = Trainer::resume(a.path()).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    let l = label_events(a.path());
+    assert_eq!(l.last().unwrap()["trajectories"], 0, "{l:?}");
+    assert!(
+        l.last().unwrap()["loaded_points"].as_u64().unwrap() > 0,
+        "{l:?}"
+    );
+    assert_eq!(std::fs::read(&lpath).unwrap(), v2);
+
     // The same recipe: the same PRM at stage 2, so the labels are read, not made again.
     let b = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|_| {});
