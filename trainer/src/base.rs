@@ -772,19 +772,9 @@ pub fn base_model_dir(dir: &Path) -> Result<ModelDir> {
 impl Pretrainer {
     pub fn create(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
         cfg.validate()?;
-        if dir.join("run.json").exists() {
-            return Err(TrainError::Invalid(format!(
-                "{} already holds a run: pass --resume to continue it, or choose another --out",
-                dir.display()
-            )));
-        }
+        crate::run::refuse_existing_run(dir)?;
         let lock = crate::run::lock_run(dir)?;
-        if dir.join("run.json").exists() {
-            return Err(TrainError::Invalid(format!(
-                "{} already holds a run: pass --resume to continue it, or choose another --out",
-                dir.display()
-            )));
-        }
+        crate::run::refuse_existing_run(dir)?;
         write_json(&dir.join("run.json"), &cfg)?;
         Pretrainer::open(dir, cfg, lock)
     }

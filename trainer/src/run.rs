@@ -126,6 +126,17 @@ pub struct Trainer {
     _lock: std::fs::File,
 }
 
+/// Refuses to make a new run in `dir` when it already holds one.
+pub(crate) fn refuse_existing_run(dir: &Path) -> Result<()> {
+    if dir.join("run.json").exists() {
+        return Err(TrainError::Invalid(format!(
+            "{} already holds a run: pass --resume to continue it, or choose another --out",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Takes the run directory's lock (`DIR/.lock`, an advisory file lock that the OS releases
 /// when the process ends, however it ends), so that two trainers never write one run: a
 /// second `pthink train` or `pretrain` on the same `--out` is refused while the first lives.
@@ -259,12 +270,7 @@ impl Trainer {
     /// A new run in `dir` (which must not hold a run already).
     pub fn create(dir: &Path, spec: RunSpec) -> Result<Trainer> {
         spec.train.validate()?;
-        if dir.join("run.json").exists() {
-            return Err(TrainError::Invalid(format!(
-                "{} already holds a run: pass --resume to continue it, or choose another --out",
-                dir.display()
-            )));
-        }
+        refuse_existing_run(dir)?;
         for s in &spec.stages {
             if !spec.train.variant.stages().contains(s) {
                 return Err(TrainError::Config(format!(
@@ -282,12 +288,7 @@ impl Trainer {
         }
         let lock = lock_run(dir)?;
         // Another process may have made the run between the check above and the lock.
-        if dir.join("run.json").exists() {
-            return Err(TrainError::Invalid(format!(
-                "{} already holds a run: pass --resume to continue it, or choose another --out",
-                dir.display()
-            )));
-        }
+        refuse_existing_run(dir)?;
         let tok = sim_tokenizer()?;
         let model = model_config(&spec.train, tok.vocab_size())?;
         write_json(&dir.join("run.json"), &spec)?;
@@ -548,6 +549,7 @@ impl Trainer {
     }
 
     /// Reads the labels a killed stage 2 saved; returns the points labelled (0 without a file).
+    /// A file of the first format (no fingerprint) is written again with its fingerprint.
     fn load_labels(&mut self) -> Result<usize> {
         let path = self.labels_path();
         let bytes = match std::fs::read(&path) {
@@ -555,12 +557,23 @@ impl Trainer {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
             Err(e) => return Err(file_err(&path, e)),
         };
-        if let Some(f) = labels::fingerprint(&path, &bytes)? {
+        let stored = labels::fingerprint(&path, &bytes)?;
+        if let Some(f) = stored {
             if f != self.labels_fingerprint()? {
                 // Made from other data or another PRM: labelled again (and the file replaced).
                 return Ok(0);
             }
         }
+        let loaded = self.apply_labels(&path, &bytes)?;
+        if stored.is_none() && loaded > 0 {
+            self.save_labels()?;
+        }
+        Ok(loaded)
+    }
+
+    /// Applies the labels in `bytes` (read from `path`) to the expert (or offline)
+    /// trajectories; returns the points labelled.
+    fn apply_labels(&mut self, path: &Path, bytes: &[u8]) -> Result<usize> {
         let mut trajs: Vec<&mut Trajectory> = match &mut self.offline {
             Some(o) => o.iter_mut().collect(),
             None => {
@@ -569,7 +582,7 @@ impl Trainer {
                 all.into_iter().map(|(_, t)| t).collect()
             }
         };
-        labels::decode_into(&path, &bytes, &mut trajs)
+        labels::decode_into(path, bytes, &mut trajs)
     }
 
     /// The labels of the run whose expert data this run started from (`experts_from`), when
@@ -599,16 +612,7 @@ impl Trainer {
             "labels from {} (the same expert data and PRM)",
             src.display()
         )));
-        self.load_labels()
-    }
-
-    /// Whether this run's labels file is of the first format (no fingerprint).
-    fn labels_upgradable(&self) -> Result<bool> {
-        let path = self.labels_path();
-        match std::fs::read(&path) {
-            Ok(b) => Ok(labels::fingerprint(&path, &b)?.is_none()),
-            Err(_) => Ok(false),
-        }
+        self.apply_labels(&src, &bytes)
     }
 
     /// Labels every expert (or offline) decision point with the frozen PRM before stage 2's
@@ -633,10 +637,6 @@ impl Trainer {
                 _ => self.shared_labels(obs)?,
             }
         };
-        if loaded > 0 && self.labels_upgradable()? {
-            // A file of the first format: written again with its fingerprint.
-            self.save_labels()?;
-        }
         let n = self.base_len();
         let todo = self.unlabelled(0..n)?;
         obs.event(&Event::Info(format!(

@@ -251,6 +251,16 @@ fn tiny_spec(dir_cfg: impl FnOnce(&mut TrainConfig)) -> RunSpec {
     }
 }
 
+/// The events named `name` in a run's `log.jsonl`, in order.
+fn log_events(dir: &std::path::Path, name: &str) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["event"] == name)
+        .collect()
+}
+
 #[test]
 fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     let a = tempfile::tempdir().unwrap();
@@ -278,22 +288,13 @@ fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     t.run(&mut Quiet).unwrap();
     // The resumed stage 2 read the expert data's progress labels instead of recomputing them
     // (checkpoint/labels.bin); the parameters below show that they were the same.
-    let log = std::fs::read_to_string(b.path().join("log.jsonl")).unwrap();
-    let labels: Vec<serde_json::Value> = log
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v["event"] == "labels")
-        .collect();
+    let labels = log_events(b.path(), "labels");
     assert_eq!(labels.len(), 2, "{labels:?}");
     assert_eq!(labels[0]["loaded_points"], 0);
     assert!(labels[1]["loaded_points"].as_u64().unwrap() > 0);
     assert_eq!(labels[1]["trajectories"], 0);
     // And its expert trajectories from checkpoint/experts.bin, written by the first attempt.
-    let experts: Vec<serde_json::Value> = log
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v["event"] == "experts")
-        .collect();
+    let experts = log_events(b.path(), "experts");
     assert_eq!(experts.len(), 2, "{experts:?}");
     assert!(experts[0]["read"].is_null(), "{experts:?}");
     assert!(
@@ -707,14 +708,7 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
 
 #[test]
 fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_same_data() {
-    let events = |dir: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(dir.join("log.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-            .filter(|v| v["event"] == "experts")
-            .collect()
-    };
+    let events = |dir: &std::path::Path| log_events(dir, "experts");
     let a = tempfile::tempdir().unwrap();
     let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
     t.stop_after = Some(1);
@@ -760,14 +754,7 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
 
 #[test]
 fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() {
-    let label_events = |dir: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(dir.join("log.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-            .filter(|v| v["event"] == "labels")
-            .collect()
-    };
+    let label_events = |dir: &std::path::Path| log_events(dir, "labels");
     // 6 SAPP steps, then stage 2 labels the expert data and takes one step.
     let a = tempfile::tempdir().unwrap();
     let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
