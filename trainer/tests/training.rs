@@ -706,13 +706,19 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
     }
 }
 
+/// A new run in `dir` from `spec`, stopped after `steps` optimiser steps (its trainer dropped,
+/// so that its directory is free again).
+fn run_for(dir: &std::path::Path, spec: RunSpec, steps: usize) {
+    let mut t = Trainer::create(dir, spec).unwrap();
+    t.stop_after = Some(steps);
+    t.run(&mut Quiet).unwrap();
+}
+
 #[test]
 fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_same_data() {
     let events = |dir: &std::path::Path| log_events(dir, "experts");
     let a = tempfile::tempdir().unwrap();
-    let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
-    t.stop_after = Some(1);
-    t.run(&mut Quiet).unwrap();
+    run_for(a.path(), tiny_spec(|_| {}), 1);
     let src = a.path().join("checkpoint").join("experts.bin");
     let before = std::fs::read(&src).unwrap();
     assert!(events(a.path())[0]["read"].is_null());
@@ -721,9 +727,7 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
     let b = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|_| {});
     spec.experts_from = Some(src.clone());
-    let mut t = Trainer::create(b.path(), spec).unwrap();
-    t.stop_after = Some(1);
-    t.run(&mut Quiet).unwrap();
+    run_for(b.path(), spec, 1);
     let e = events(b.path());
     assert_eq!(e.len(), 1, "{e:?}");
     assert!(e[0]["read"].as_str().is_some(), "{e:?}");
@@ -736,9 +740,7 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
     let c = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|c| c.train_episodes += 1);
     spec.experts_from = Some(src.clone());
-    let mut t = Trainer::create(c.path(), spec).unwrap();
-    t.stop_after = Some(1);
-    t.run(&mut Quiet).unwrap();
+    run_for(c.path(), spec, 1);
     let e = events(c.path());
     assert!(e[0]["read"].is_null(), "{e:?}");
     assert_eq!(std::fs::read(&src).unwrap(), before);
@@ -757,10 +759,7 @@ fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() 
     let label_events = |dir: &std::path::Path| log_events(dir, "labels");
     // 6 SAPP steps, then stage 2 labels the expert data and takes one step.
     let a = tempfile::tempdir().unwrap();
-    let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
-    t.stop_after = Some(7);
-    t.run(&mut Quiet).unwrap();
-    drop(t);
+    run_for(a.path(), tiny_spec(|_| {}), 7);
     let l = label_events(a.path());
     assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
     let src = a.path().join("checkpoint").join("experts.bin");
@@ -789,10 +788,7 @@ fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() 
     let b = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|_| {});
     spec.experts_from = Some(src.clone());
-    let mut t = Trainer::create(b.path(), spec).unwrap();
-    t.stop_after = Some(7);
-    t.run(&mut Quiet).unwrap();
-    drop(t);
+    run_for(b.path(), spec, 7);
     let l = label_events(b.path());
     assert_eq!(l[0]["trajectories"], 0, "{l:?}");
     assert!(l[0]["loaded_points"].as_u64().unwrap() > 0, "{l:?}");
@@ -801,10 +797,7 @@ fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() 
     let c = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|c| c.sapp.steps -= 1);
     spec.experts_from = Some(src);
-    let mut t = Trainer::create(c.path(), spec).unwrap();
-    t.stop_after = Some(6);
-    t.run(&mut Quiet).unwrap();
-    drop(t);
+    run_for(c.path(), spec, 6);
     let l = label_events(c.path());
     assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
     assert_eq!(l[0]["loaded_points"], 0, "{l:?}");
