@@ -280,11 +280,12 @@ pub fn phases(
     }
     // A decoder phase: `tokens` through it in `passes` passes over a context of about the
     // window's frames, one row of logits a pass.
-    let decoder = |v: &pthink_runtime::VlmConfig, tokens: f64, passes: f64| {
+    let decoder = |m: pthink_runtime::Module, tokens: f64, passes: f64| {
+        let v = cfg.vlm(m);
         let c = weights::ParamCounts::of(v);
         let vocab = (v.llm.vocab_size * v.llm.hidden_size) as f64;
         let l = &v.llm;
-        let context = (40 + cfg.window * (v.tokens_per_frame() + 1)) as f64;
+        let context = (40 + cfg.window_of(m) * (v.tokens_per_frame() + 1)) as f64;
         let attn = 4.0 * (l.num_hidden_layers * l.hidden_size) as f64 * tokens * context;
         let flops = 2.0 * (c.llm as f64 - vocab) * tokens + attn + 2.0 * vocab * passes;
         floor(flops, passes * per(c.llm as f64))
@@ -312,18 +313,18 @@ pub fn phases(
     // rejected draft costs more passes, which this floor does not count); the PG-VLA feeds its
     // suffix in one pass, then each action but the last (K passes).
     type Field = fn(&pthink_runtime::Timings) -> f64;
-    let mut decoders: Vec<(&str, &pthink_runtime::VlmConfig, Field, Field, f64)> = Vec::new();
+    let mut decoders: Vec<(&str, pthink_runtime::Module, Field, Field, f64)> = Vec::new();
     if cfg.use_progress {
         decoders.push((
             "PRM prefill",
-            &cfg.prm,
+            pthink_runtime::Module::Prm,
             |t| t.prm_prefill_ms,
             |t| t.prm_prefill_tokens as f64,
             1.0,
         ));
         decoders.push((
             "PRM decode",
-            &cfg.prm,
+            pthink_runtime::Module::Prm,
             |t| t.prm_decode_ms,
             |t| t.prm_decode_tokens as f64,
             1.0,
@@ -331,14 +332,14 @@ pub fn phases(
     }
     decoders.push((
         "PG-VLA prefill",
-        &cfg.pgvla,
+        pthink_runtime::Module::PgVla,
         |t| t.pgvla_prefill_ms,
         |t| t.pgvla_prefill_tokens as f64,
         1.0,
     ));
     decoders.push((
         "PG-VLA decode",
-        &cfg.pgvla,
+        pthink_runtime::Module::PgVla,
         |t| t.pgvla_decode_ms,
         |t| t.pgvla_decode_tokens as f64,
         cfg.chunk as f64,
@@ -644,10 +645,11 @@ pub fn run(
     let tpf = cfg.prm.tokens_per_frame();
     let patches = (cfg.prm.vision.image_size / cfg.prm.vision.patch_size).pow(2);
     let ctx = 40 + cfg.window * (tpf + 1);
+    let ctx_prm = 40 + cfg.window_of(pthink_runtime::Module::Prm) * (tpf + 1);
     let instr = 30;
     let ours_passes = vec![
-        pass_cost(&cfg.prm, precision, tpf + 1, ctx, patches),
-        pass_cost(&cfg.prm, precision, instr + 1, ctx, 0),
+        pass_cost(&cfg.prm, precision, tpf + 1, ctx_prm, patches),
+        pass_cost(&cfg.prm, precision, instr + 1, ctx_prm, 0),
         pass_cost(&cfg.pgvla, precision, tpf + 1, ctx, patches),
         pass_cost(&cfg.pgvla, precision, instr / 2 + 2, ctx, 0),
         pass_cost(&cfg.pgvla, precision, 1, ctx, 0),

@@ -189,12 +189,12 @@ impl Agent {
         let prm = Vlm::load(
             &cfg.prm,
             &Loader::on(prm, device),
-            cfg.max_sequence(&cfg.prm),
+            cfg.max_sequence(Module::Prm),
         )?;
         let pgvla = Vlm::load(
             &cfg.pgvla,
             &Loader::on(pgvla, device),
-            cfg.max_sequence(&cfg.pgvla),
+            cfg.max_sequence(Module::PgVla),
         )?;
         Agent::new(cfg, tok, prm, pgvla, precision)
     }
@@ -258,15 +258,11 @@ impl Agent {
         let prefix = prompt::prefix(&self.tokenizer.special, &ids);
         Ok(Episode {
             agent: self.clone(),
-            prm: ModuleState::new(
-                &self.prm,
-                &prefix,
-                self.config.max_sequence(&self.config.prm),
-            )?,
+            prm: ModuleState::new(&self.prm, &prefix, self.config.max_sequence(Module::Prm))?,
             pgvla: ModuleState::new(
                 &self.pgvla,
                 &prefix,
-                self.config.max_sequence(&self.config.pgvla),
+                self.config.max_sequence(Module::PgVla),
             )?,
             instruction: ids,
             pixels: Vec::new(),
@@ -432,7 +428,9 @@ impl Episode {
         let size = agent.image_size();
         let pixels = preprocess(rgb, width, height, size)?;
         let n = self.steps + 1;
-        let history = history_frames(cfg.history, n, cfg.window);
+        // Each module's frames: the PRM's window may be longer than the policy's.
+        let history = history_frames(cfg.history, n, cfg.window_of(Module::PgVla));
+        let history_prm = history_frames(cfg.history, n, cfg.window_of(Module::Prm));
         // Vision: each frame through each ViT once, unless caching is off or the mode
         // recomputes everything (NaVILA-style sampling).
         let reuse = opts.cache && cfg.history == HistoryMode::Streaming;
@@ -456,7 +454,7 @@ impl Episode {
             self.prm.frames = FrameCache::default();
             self.pgvla.frames = FrameCache::default();
             let mut needed = vec![false; n];
-            for i in history.iter().flatten() {
+            for i in history.iter().chain(&history_prm).flatten() {
                 needed[*i] = true;
             }
             for (i, px) in self.pixels.iter().enumerate() {
@@ -478,7 +476,7 @@ impl Episode {
             }
             // Black padding frames exist only in the sampled mode's first calls; encoding one
             // otherwise would add two ViT passes to every call.
-            if history.iter().any(|f| f.is_none()) {
+            if history.iter().chain(&history_prm).any(|f| f.is_none()) {
                 let black = Tensor::full(-1f32, (1, 3, size, size), &Device::Cpu)?;
                 black_prm = if prm_on {
                     encode(&agent.prm, &black, &mut projector)?
@@ -499,7 +497,7 @@ impl Episode {
         let progress = if cfg.use_progress {
             let (ck, fed) = self
                 .prm
-                .sync(&agent.prm, &history, sp.image, &black_prm, reuse)?;
+                .sync(&agent.prm, &history_prm, sp.image, &black_prm, reuse)?;
             agent.prm.device().synchronize()?;
             prm_prefill = t0.elapsed();
             prm_fed = fed;

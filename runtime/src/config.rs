@@ -2,6 +2,7 @@
 //! `config.json`; the vision part an HF SigLIP vision `config.json`.
 
 use crate::error::{Result, RuntimeError};
+use crate::model_dir::Module;
 use serde::{Deserialize, Serialize};
 
 /// SigLIP-style vision transformer.
@@ -178,9 +179,14 @@ pub struct ModelConfig {
     /// Actions predicted per call (K).
     #[serde(default = "default_k")]
     pub chunk: usize,
-    /// History window in frames (W).
+    /// History window in frames (W): the PG-VLA's, and the PRM's unless `prm_window` is set.
     #[serde(default = "default_window")]
     pub window: usize,
+    /// The PRM's own history window, frames. The paper's PRM reads the whole history
+    /// O_t = {o_0..o_t-1} while the policy reads a sampled one; a PRM window longer than the
+    /// policy's lets the progress carry what the policy's frames no longer show. `None`: `window`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prm_window: Option<usize>,
     #[serde(default = "default_mode")]
     pub history: HistoryMode,
     /// Longest progress text the PRM may generate, tokens.
@@ -266,6 +272,12 @@ impl ModelConfig {
                 message: format!("window {} must be at least 2 frames", self.window),
             });
         }
+        if let Some(w) = self.prm_window.filter(|&w| w < 2) {
+            return Err(RuntimeError::Config {
+                field: "prm_window".into(),
+                message: format!("window {w} must be at least 2 frames"),
+            });
+        }
         if self.progress == ProgressKind::Numeric && !self.prm.progress_head {
             return Err(RuntimeError::Config {
                 field: "prm.progress_head".into(),
@@ -281,10 +293,26 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// The longest sequence a step can build, tokens.
-    pub fn max_sequence(&self, m: &VlmConfig) -> usize {
+    /// The history window of `module`, frames.
+    pub fn window_of(&self, module: Module) -> usize {
+        match module {
+            Module::Prm => self.prm_window.unwrap_or(self.window),
+            Module::PgVla => self.window,
+        }
+    }
+
+    /// The architecture of `module`.
+    pub fn vlm(&self, module: Module) -> &VlmConfig {
+        match module {
+            Module::Prm => &self.prm,
+            Module::PgVla => &self.pgvla,
+        }
+    }
+
+    /// The longest sequence a step of `module` can build, tokens.
+    pub fn max_sequence(&self, module: Module) -> usize {
         8 + self.max_instruction_tokens
-            + self.window * (m.tokens_per_frame() + 1)
+            + self.window_of(module) * (self.vlm(module).tokens_per_frame() + 1)
             + self.max_progress_tokens
             + self.chunk
             + 4
@@ -385,6 +413,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         pgvla: vlm,
         chunk: 3,
         window: 8,
+        prm_window: None,
         history: HistoryMode::Streaming,
         max_progress_tokens: 96,
         max_instruction_tokens: 192,
@@ -392,4 +421,34 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         progress: ProgressKind::Text,
         progress_decode: ProgressDecode::Greedy,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_module_has_its_window_and_longest_sequence() {
+        let mut c = preset("tiny", 100).unwrap();
+        assert_eq!(c.window_of(Module::Prm), 8);
+        assert_eq!(c.max_sequence(Module::Prm), c.max_sequence(Module::PgVla));
+        c.prm_window = Some(20);
+        assert_eq!(c.window_of(Module::Prm), 20);
+        assert_eq!(c.window_of(Module::PgVla), 8);
+        let per = c.prm.tokens_per_frame() + 1;
+        assert_eq!(
+            c.max_sequence(Module::Prm) - c.max_sequence(Module::PgVla),
+            12 * per
+        );
+        c.validate().unwrap();
+        c.prm_window = Some(1);
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("prm_window"), "{e}");
+        // Absent from a config.json written before it existed, and not written when unset.
+        c.prm_window = None;
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(!json.contains("prm_window"));
+        let back: ModelConfig = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, c);
+    }
 }

@@ -172,10 +172,27 @@ fn cached_logits_match_uncached_over_steps_and_truncations() {
 fn agent_with_caches_acts_like_agent_without() {
     // Cross-step reuse (frame cache, KV reuse, window shifts at W = 8) against recomputing
     // every call: identical progress and chunks over 20 steps.
-    let a = common::agent(pthink_runtime::Precision::F32, 7);
+    agents_with_and_without_caches_agree(|_| {});
+}
+
+#[test]
+fn a_prm_window_longer_than_the_policys_is_cached_exactly() {
+    // The PRM keeps 12 frames (shifting at 13), the policy 4 (shifting at 5, 7, 9, ...).
+    agents_with_and_without_caches_agree(|c| {
+        c.window = 4;
+        c.prm_window = Some(12);
+    });
+}
+
+fn agents_with_and_without_caches_agree(edit: impl Fn(&mut pthink_runtime::ModelConfig)) {
+    let a = common::agent_with(pthink_runtime::Precision::F32, 7, &edit);
     let b = {
-        let mut b =
-            std::sync::Arc::try_unwrap(common::agent(pthink_runtime::Precision::F32, 7)).unwrap();
+        let mut b = std::sync::Arc::try_unwrap(common::agent_with(
+            pthink_runtime::Precision::F32,
+            7,
+            &edit,
+        ))
+        .unwrap();
         b.options.cache = false;
         std::sync::Arc::new(b)
     };
@@ -201,4 +218,44 @@ fn agent_with_caches_acts_like_agent_without() {
             );
         }
     }
+}
+
+#[test]
+fn each_module_prefills_the_frames_of_its_own_window() {
+    // PRM window 12, policy window 4: at every step each module feeds the frames its own
+    // streaming history adds (one new frame, or the kept half after a shift), so the PRM goes
+    // on reading frames the policy has dropped.
+    use pthink_runtime::history::history_frames;
+    use pthink_runtime::HistoryMode;
+    let a = common::agent_with(pthink_runtime::Precision::F32, 7, |c| {
+        c.window = 4;
+        c.prm_window = Some(12);
+    });
+    let size = a.image_size();
+    let per = a.config.prm.tokens_per_frame() + 1;
+    let prefix = a.instruction_tokens(common::TEXTS[0]).unwrap().len() + 1;
+    let expected = |n: usize, w: usize| {
+        let now = history_frames(HistoryMode::Streaming, n, w);
+        let before = history_frames(HistoryMode::Streaming, n - 1, w);
+        let new = if now.starts_with(&before) {
+            now.len() - before.len()
+        } else {
+            now.len()
+        };
+        new * per + if n == 1 { prefix } else { 0 }
+    };
+    let mut ep = a.start(common::TEXTS[0]).unwrap();
+    let mut shifts = (0, 0);
+    for n in 1..=20 {
+        let out = ep.step(&common::frame(size, n as u64), size, size).unwrap();
+        let t = &out.timings;
+        assert_eq!(t.prm_prefill_tokens, expected(n, 12), "PRM at step {n}");
+        assert_eq!(t.pgvla_prefill_tokens, expected(n, 4), "PG-VLA at step {n}");
+        if n > 1 {
+            shifts.0 += (t.prm_prefill_tokens > per) as usize;
+            shifts.1 += (t.pgvla_prefill_tokens > per) as usize;
+        }
+    }
+    // The policy's window shifted more often than the PRM's.
+    assert!(shifts.1 > shifts.0 && shifts.0 > 0, "{shifts:?}");
 }

@@ -100,8 +100,13 @@ pub(crate) fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
         (None, None) => bail!("pass --model DIR or --preset NAME"),
     };
     println!(
-        "chunk K = {}, history {:?}, window W = {} frames, progress <= {} tokens, progress in PG-VLA prompt: {}",
-        cfg.chunk, cfg.history, cfg.window, cfg.max_progress_tokens, cfg.use_progress
+        "chunk K = {}, history {:?}, window W = {} frames (PRM {}), progress <= {} tokens, progress in PG-VLA prompt: {}",
+        cfg.chunk,
+        cfg.history,
+        cfg.window,
+        cfg.window_of(Module::Prm),
+        cfg.max_progress_tokens,
+        cfg.use_progress
     );
     // Both modules' int8 files, their tensors once loaded, and their KV caches.
     let (mut file, mut resident, mut kv) = (0, 0, 0);
@@ -144,10 +149,10 @@ pub(crate) fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
             .map(|&p| format!("{} {}", p, bytes_h(weights::module_size(v, p))))
             .collect();
         println!("  bytes: {}", sizes.join(", "));
-        let module_kv = KvCache::bytes_for(&v.llm, cfg.max_sequence(v));
+        let module_kv = KvCache::bytes_for(&v.llm, cfg.max_sequence(module));
         println!(
             "  KV cache of one episode (f32, {} positions): {}",
-            cfg.max_sequence(v),
+            cfg.max_sequence(module),
             bytes_h(module_kv)
         );
         file += weights::module_size(v, Precision::Int8);
@@ -163,7 +168,7 @@ pub(crate) fn info(model: Option<&Path>, preset: Option<&str>) -> Result<()> {
                 let checked = d.read_weights(module, p).and_then(|bytes| {
                     let store =
                         wio::deserialize(&f.display().to_string(), &bytes, p == Precision::Int8)?;
-                    Vlm::load(v, &weights::Loader::new(&store), cfg.max_sequence(v))?;
+                    Vlm::load(v, &weights::Loader::new(&store), cfg.max_sequence(module))?;
                     Ok(weights::specs(v).len())
                 });
                 match checked {

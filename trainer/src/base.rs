@@ -794,7 +794,7 @@ impl Pretrainer {
     fn open(dir: &Path, cfg: BaseConfig, lock: std::fs::File) -> Result<Pretrainer> {
         let tok = sim_tokenizer()?;
         let model = preset(&cfg.preset, tok.vocab_size())?;
-        let max_pos = model.max_sequence(&model.pgvla) + model.max_instruction_tokens;
+        let max_pos = model.max_sequence(Module::PgVla) + model.max_instruction_tokens;
         let base = TrainModule::new(
             &model.pgvla,
             cfg.seed.wrapping_mul(2).wrapping_add(7),

@@ -190,6 +190,11 @@ pub struct TrainConfig {
     /// likely instruction prefix (docs/METHOD.md, "Decoding the progress").
     #[serde(default)]
     pub progress_decode: pthink_runtime::ProgressDecode,
+    /// The PRM's history window, frames (`None`: the policy's, W = 8). The paper's PRM reads
+    /// the whole history; a longer window lets the progress carry what the policy's window has
+    /// dropped (docs/METHOD.md, "History").
+    #[serde(default)]
+    pub prm_window: Option<usize>,
     /// DAgger: rounds of rollouts during PGPP (0: expert data only).
     pub dagger_rounds: usize,
     /// Episodes rolled out per round.
@@ -292,6 +297,7 @@ impl TrainConfig {
             time_prior: 0.0,
             time_prior_sigma: 0.15,
             progress_decode: pthink_runtime::ProgressDecode::Greedy,
+            prm_window: None,
             dagger_rounds: 6,
             dagger_episodes: 150,
             dagger_beta: 0.5,

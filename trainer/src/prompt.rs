@@ -9,15 +9,15 @@ use candle_core::{Device, Tensor};
 use pthink_runtime::agent::preprocess;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::history::history_frames;
-use pthink_runtime::{Mode, ModelConfig, Piece, Vlm};
+use pthink_runtime::{Mode, ModelConfig, Module, Piece, Vlm};
 use std::collections::BTreeMap;
 
 pub use pthink_runtime::prompt::{frame_pieces, policy_suffix, prefix, prm_suffix};
 
-/// The frames seen at decision point `t` (0-based): the history of the call after t + 1
-/// frames. `None` is a black frame.
-pub fn history(cfg: &ModelConfig, t: usize) -> Vec<Option<usize>> {
-    history_frames(cfg.history, t + 1, cfg.window)
+/// The frames `module` sees at decision point `t` (0-based): the history of the call after
+/// t + 1 frames, in that module's window. `None` is a black frame.
+pub fn history(cfg: &ModelConfig, module: Module, t: usize) -> Vec<Option<usize>> {
+    history_frames(cfg.history, t + 1, cfg.window_of(module))
 }
 
 /// Image tokens of the frames a batch of one trajectory needs, from one ViT pass.
@@ -174,8 +174,8 @@ impl<'a> Prompt<'a> {
 
 /// Whether decision point `t`'s history is frames `0..=t` (no frame dropped yet), so that its
 /// prompt is a prefix of every later such prompt and can be packed with them.
-pub fn packable(cfg: &ModelConfig, t: usize) -> bool {
-    history(cfg, t)
+pub fn packable(cfg: &ModelConfig, module: Module, t: usize) -> bool {
+    history(cfg, module, t)
         .iter()
         .enumerate()
         .all(|(j, f)| *f == Some(j))

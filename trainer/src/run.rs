@@ -198,6 +198,7 @@ pub fn model_config(train: &TrainConfig, vocab: usize) -> Result<ModelConfig> {
     let mut m = preset(&train.preset, vocab)?;
     m.use_progress = variant.uses_progress();
     m.progress_decode = train.progress_decode;
+    m.prm_window = train.prm_window;
     if variant == Variant::NumericProgress {
         m.progress = ProgressKind::Numeric;
         m.prm.progress_head = true;
@@ -342,6 +343,17 @@ impl Trainer {
         }
         if let Some(init) = &self.spec.init {
             let init = ModelDir::at(init);
+            // A PRM kept as it was trained must be run on the history it was trained on.
+            let theirs = init.config()?.window_of(Module::Prm);
+            let ours = self.model.window_of(Module::Prm);
+            if theirs != ours && self.model.use_progress && !self.spec.stages.contains(&Stage::Sapp)
+            {
+                return Err(TrainError::Invalid(format!(
+                    "{}: its PRM reads a history of {theirs} frames, this run's {ours} (prm_window) \
+                     and stage 1 is not run to retrain it; start from a PRM of {ours} frames or run stage 1",
+                    init.config_path().display()
+                )));
+            }
             self.prm
                 .load(&init.weights_path(Module::Prm, Precision::F32))?;
             self.pg
@@ -379,7 +391,12 @@ impl Trainer {
     ) -> Result<Trainer> {
         model.validate()?;
         let c = &spec.train;
-        let max_pos = model.max_sequence(&model.prm) + model.max_instruction_tokens;
+        let max_pos = Module::ALL
+            .iter()
+            .map(|&m| model.max_sequence(m))
+            .max()
+            .unwrap_or(0)
+            + model.max_instruction_tokens;
         let prm = TrainModule::new(&model.prm, c.seed.wrapping_mul(2).wrapping_add(1), max_pos)?;
         let pg = TrainModule::new(
             &model.pgvla,
@@ -534,6 +551,12 @@ impl Trainer {
                 )
                 .as_bytes(),
             );
+        // The frames the PRM reads; added only where they are not the defaults, so that the
+        // labels of runs made before the PRM had its own window keep their fingerprint.
+        let window = self.model.window_of(Module::Prm);
+        if window != 8 || self.model.history != pthink_runtime::HistoryMode::Streaming {
+            h.bytes(format!("{:?} {window}", self.model.history).as_bytes());
+        }
         for (name, v) in self.prm.vars() {
             h.bytes(name.as_bytes()).u64(0);
             for x in v

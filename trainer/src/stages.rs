@@ -14,7 +14,8 @@ use pthink_runtime::decode::{
     sample_progress, ProgressQuery, Sampler,
 };
 use pthink_runtime::{
-    numeric_progress_text, Mode, ModelConfig, Piece, ProgressDecode, ProgressKind, Tokenizer, Vlm,
+    numeric_progress_text, Mode, ModelConfig, Module, Piece, ProgressDecode, ProgressKind,
+    Tokenizer, Vlm,
 };
 use std::collections::BTreeMap;
 
@@ -27,10 +28,10 @@ pub struct Ctx<'a> {
     pub cfg: &'a TrainConfig,
 }
 
-fn needed(ctx: &Ctx, steps: &[usize]) -> Vec<Option<usize>> {
+fn needed(ctx: &Ctx, module: Module, steps: &[usize]) -> Vec<Option<usize>> {
     steps
         .iter()
-        .flat_map(|&t| prompt::history(ctx.model, t))
+        .flat_map(|&t| prompt::history(ctx.model, module, t))
         .collect()
 }
 
@@ -57,14 +58,14 @@ pub fn sapp(
     mono: bool,
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
-    let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
+    let bank = FrameBank::encode(prm, traj, needed(ctx, Module::Prm, steps), Mode::Train)?;
     let pre = prompt::prefix(sp, &traj.instruction);
     let l = traj.instruction.len();
     let suffix = sapp_suffix(ctx, traj);
     let mut points = Vec::new();
     let mut m = Metrics::new();
     for &t in steps {
-        let hist = prompt::history(ctx.model, t);
+        let hist = prompt::history(ctx.model, Module::Prm, t);
         let h =
             prompt::Prompt::new(&bank, &pre, sp.image).forward(prm, &hist, &suffix, Mode::Train)?;
         let rows = prompt::last_rows_logsoftmax(prm, &h, l + 1)?;
@@ -154,7 +155,7 @@ pub fn sapp_batch(
         .iter()
         .map(|(traj, steps)| vec![sapp_suffix(ctx, traj); steps.len()])
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, prm, items, &suffixes);
+    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes);
     for (g, p) in placed.iter().enumerate() {
         let instr = &items[p.item].0.instruction;
         let mut toks = instr.clone();
@@ -196,12 +197,12 @@ pub fn numeric(
     ctx: &Ctx,
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
-    let bank = FrameBank::encode(prm, traj, needed(ctx, steps), Mode::Train)?;
+    let bank = FrameBank::encode(prm, traj, needed(ctx, Module::Prm, steps), Mode::Train)?;
     let pre = prompt::prefix(sp, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
     for &t in steps {
-        let hist = prompt::history(ctx.model, t);
+        let hist = prompt::history(ctx.model, Module::Prm, t);
         let h = prompt::Prompt::new(&bank, &pre, sp.image).forward(
             prm,
             &hist,
@@ -241,11 +242,11 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
         }
         return Ok(());
     }
-    let bank = FrameBank::encode(prm, traj, needed(ctx, &todo), Mode::Infer)?;
+    let bank = FrameBank::encode(prm, traj, needed(ctx, Module::Prm, &todo), Mode::Infer)?;
     let pre = prompt::prefix(sp, &traj.instruction);
-    let mut cache = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
+    let mut cache = KvCache::new(&prm.config().llm, ctx.model.max_sequence(Module::Prm))?;
     for t in todo {
-        let hist = prompt::history(ctx.model, t);
+        let hist = prompt::history(ctx.model, Module::Prm, t);
         prompt::Prompt::new(&bank, &pre, sp.image).prefill(prm, &hist, &mut cache)?;
         let p = match ctx.model.progress {
             ProgressKind::Text => decode_progress(
@@ -376,7 +377,7 @@ pub fn prefix_scores(
             vec![sfx; steps.len()]
         })
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, prm, items, &suffixes);
+    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes);
     for (g, p) in placed.iter().enumerate() {
         let mut toks = drafts[p.item].to_vec();
         toks.push(sp.eos);
@@ -442,7 +443,7 @@ fn pgpp_with(
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
-    let bank = FrameBank::encode(pg, traj, needed(ctx, steps), Mode::Train)?;
+    let bank = FrameBank::encode(pg, traj, needed(ctx, Module::PgVla, steps), Mode::Train)?;
     let pre = prompt::prefix(sp, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
@@ -476,7 +477,7 @@ fn pgpp_with(
     let (mut packed, mut single): (Vec<usize>, Vec<usize>) = if pack {
         sorted
             .iter()
-            .partition(|&&t| prompt::packable(ctx.model, t))
+            .partition(|&&t| prompt::packable(ctx.model, Module::PgVla, t))
     } else {
         (Vec::new(), sorted)
     };
@@ -513,7 +514,7 @@ fn pgpp_with(
     }
     for t in single {
         let (suffix, targets) = suffix_of(t);
-        let hist = prompt::history(ctx.model, t);
+        let hist = prompt::history(ctx.model, Module::PgVla, t);
         let h =
             prompt::Prompt::new(&bank, &pre, sp.image).forward(pg, &hist, &suffix, Mode::Train)?;
         let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
@@ -583,13 +584,14 @@ pub fn ppcf_sample(
 ) -> Result<Group> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
-    let hist = prompt::history(ctx.model, t);
+    let hist_p = prompt::history(ctx.model, Module::Prm, t);
+    let hist = prompt::history(ctx.model, Module::PgVla, t);
     let pre = prompt::prefix(sp, &traj.instruction);
-    let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Infer)?;
+    let bank_p = FrameBank::encode(prm, traj, hist_p.clone(), Mode::Infer)?;
     let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Infer)?;
-    let mut cp = KvCache::new(&prm.config().llm, ctx.model.max_sequence(prm.config()))?;
-    let mut cg = KvCache::new(&pg.config().llm, ctx.model.max_sequence(pg.config()))?;
-    let ckp = prompt::Prompt::new(&bank_p, &pre, sp.image).prefill(prm, &hist, &mut cp)?;
+    let mut cp = KvCache::new(&prm.config().llm, ctx.model.max_sequence(Module::Prm))?;
+    let mut cg = KvCache::new(&pg.config().llm, ctx.model.max_sequence(Module::PgVla))?;
+    let ckp = prompt::Prompt::new(&bank_p, &pre, sp.image).prefill(prm, &hist_p, &mut cp)?;
     let ckg = prompt::Prompt::new(&bank_g, &pre, sp.image).prefill(pg, &hist, &mut cg)?;
     let expert: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
     let mut g = Group {
@@ -647,9 +649,10 @@ pub fn ppcf_logprobs(
 ) -> Result<Tensor> {
     let sp = &ctx.tok.special;
     let k = ctx.model.chunk;
-    let hist = prompt::history(ctx.model, g.t);
+    let hist_p = prompt::history(ctx.model, Module::Prm, g.t);
+    let hist = prompt::history(ctx.model, Module::PgVla, g.t);
     let pre = prompt::prefix(sp, &traj.instruction);
-    let bank_p = FrameBank::encode(prm, traj, hist.clone(), Mode::Train)?;
+    let bank_p = FrameBank::encode(prm, traj, hist_p.clone(), Mode::Train)?;
     let bank_g = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
     let mut out = Vec::with_capacity(g.hypotheses.len());
     for ((hyp, ended), chunk) in g.hypotheses.iter().zip(&g.chunks) {
@@ -657,7 +660,7 @@ pub fn ppcf_logprobs(
         suffix.extend_from_slice(hyp);
         let h = prompt::Prompt::new(&bank_p, &pre, sp.image).forward(
             prm,
-            &hist,
+            &hist_p,
             &suffix,
             Mode::Train,
         )?;
@@ -728,6 +731,7 @@ type Layout = (
 /// no particular order.
 fn layout(
     ctx: &Ctx,
+    module: Module,
     vlm: &Vlm,
     items: &[(&Trajectory, Vec<usize>)],
     suffixes: &[Vec<Vec<u32>>],
@@ -755,7 +759,7 @@ fn layout(
         let mut groups: std::collections::BTreeMap<usize, Vec<(usize, usize)>> = Default::default();
         let mut single = Vec::new();
         for &(t, j) in &sorted {
-            let h = prompt::history(ctx.model, t);
+            let h = prompt::history(ctx.model, module, t);
             match h.first().copied().flatten() {
                 Some(s0) if h.iter().enumerate().all(|(i, f)| *f == Some(s0 + i)) => {
                     groups.entry(s0).or_default().push((t, j))
@@ -780,7 +784,7 @@ fn layout(
         for (t, j) in single {
             let mut q = Seq::new();
             q.tokens(&pre);
-            for f in prompt::history(ctx.model, t) {
+            for f in prompt::history(ctx.model, module, t) {
                 q.image(&marker, frame(&mut keys, ti, f), per_frame);
             }
             let sfx = &suffixes[ti][j];
@@ -831,7 +835,7 @@ pub fn pgpp_batch(
                 .collect()
         })
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, pg, items, &suffixes);
+    let (mut seqs, keys, placed) = layout(ctx, Module::PgVla, pg, items, &suffixes);
     for (group, p) in placed.iter().enumerate() {
         let traj = items[p.item].0;
         let targets: Vec<u32> = traj.labels[p.t].iter().map(|&i| sp.action[i]).collect();

@@ -57,7 +57,7 @@ impl Setup {
 }
 
 fn modules(s: &Setup) -> (TrainModule, TrainModule) {
-    let max = s.model.max_sequence(&s.model.prm) + 64;
+    let max = s.model.max_sequence(pthink_runtime::Module::Prm) + 64;
     (
         TrainModule::new(&s.model.prm, 1, max).unwrap(),
         TrainModule::new(&s.model.pgvla, 2, max).unwrap(),
@@ -179,7 +179,27 @@ fn each_stage_lowers_its_loss_on_a_fixed_batch() {
 
 #[test]
 fn training_prompts_equal_the_runtime_agents() {
-    let s = setup();
+    prompts_equal_the_runtime_agents(setup());
+}
+
+#[test]
+fn training_prompts_equal_the_runtime_agents_with_a_longer_prm_window() {
+    // The PRM reads 6 frames, the policy 3: each module's history shifts at its own steps,
+    // in the trainer as in the agent (greedy and prefix-decoded progress).
+    for decode in [
+        pthink_runtime::ProgressDecode::Greedy,
+        pthink_runtime::ProgressDecode::Prefix,
+    ] {
+        let mut s = setup();
+        s.model.window = 3;
+        s.model.prm_window = Some(6);
+        s.model.progress_decode = decode;
+        assert!(s.trajs[2].len() > 7, "{}", s.trajs[2].len());
+        prompts_equal_the_runtime_agents(s);
+    }
+}
+
+fn prompts_equal_the_runtime_agents(s: Setup) {
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
     let agent = module::agent(&s.model, &s.tok, &prm, &pg).unwrap();
@@ -199,7 +219,7 @@ fn training_prompts_equal_the_runtime_agents() {
         let bank = pthink_trainer::prompt::FrameBank::encode(
             &pg.vlm,
             &t,
-            pthink_trainer::prompt::history(&s.model, i),
+            pthink_trainer::prompt::history(&s.model, pthink_runtime::Module::PgVla, i),
             pthink_runtime::Mode::Train,
         )
         .unwrap();
@@ -208,7 +228,7 @@ fn training_prompts_equal_the_runtime_agents() {
         let h = pthink_trainer::prompt::Prompt::new(&bank, &pre, sp.image)
             .forward(
                 &pg.vlm,
-                &pthink_trainer::prompt::history(&s.model, i),
+                &pthink_trainer::prompt::history(&s.model, pthink_runtime::Module::PgVla, i),
                 &suffix,
                 pthink_runtime::Mode::Train,
             )
@@ -374,7 +394,7 @@ fn offline_layout_round_trips_and_names_bad_fields() {
 fn policy_probe_scores_every_expert_decision_point() {
     let tok = pthink_trainer::run::sim_tokenizer().unwrap();
     let model = preset("tiny", tok.vocab_size()).unwrap();
-    let max = model.max_sequence(&model.prm) + 64;
+    let max = model.max_sequence(pthink_runtime::Module::Prm) + 64;
     let prm = TrainModule::new(&model.prm, 1, max).unwrap();
     let pg = TrainModule::new(&model.pgvla, 2, max).unwrap();
     let agent = module::agent(&model, &tok, &prm, &pg).unwrap();
@@ -410,7 +430,18 @@ fn policy_probe_scores_every_expert_decision_point() {
 
 #[test]
 fn batched_sapp_equals_one_pass_per_decision_point() {
-    let s = setup();
+    batched_sapp_case(setup());
+}
+
+#[test]
+fn batched_sapp_reads_the_prms_own_window() {
+    let mut s = setup();
+    s.model.window = 3;
+    s.model.prm_window = Some(6);
+    batched_sapp_case(s);
+}
+
+fn batched_sapp_case(s: Setup) {
     let (prm, _) = modules(&s);
     let mut cfg = s.cfg.clone();
     cfg.start_anchor = true;
@@ -487,7 +518,9 @@ fn packed_pgpp_equals_one_pass_per_decision_point() {
         stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
         packed_points += steps
             .iter()
-            .filter(|&&i| pthink_trainer::prompt::packable(&s.model, i))
+            .filter(|&&i| {
+                pthink_trainer::prompt::packable(&s.model, pthink_runtime::Module::PgVla, i)
+            })
             .count();
         let (a, ma) = stages::pgpp(&pg.vlm, &t, &steps, &ctx).unwrap();
         let (b, mb) = stages::pgpp_unpacked(&pg.vlm, &t, &steps, &ctx).unwrap();
@@ -644,7 +677,19 @@ fn sharded_pgpp_equals_one_pass_in_loss_and_gradients_on_any_thread_count() {
 
 #[test]
 fn batched_prefix_labels_equal_the_runtime_agents() {
+    batched_prefix_labels_case(setup());
+}
+
+#[test]
+fn batched_prefix_labels_read_the_prms_own_window() {
     let mut s = setup();
+    s.model.window = 3;
+    s.model.prm_window = Some(6);
+    assert!(s.trajs.iter().any(|t| t.len() > 6));
+    batched_prefix_labels_case(s);
+}
+
+fn batched_prefix_labels_case(mut s: Setup) {
     s.model.progress_decode = pthink_runtime::ProgressDecode::Prefix;
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
@@ -661,7 +706,7 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
     assert_eq!(scores.len(), s.trajs.iter().map(|t| t.len()).sum::<usize>());
     for (i, t, ll) in &scores {
         let traj = &s.trajs[*i];
-        let hist = pthink_trainer::prompt::history(&s.model, *t);
+        let hist = pthink_trainer::prompt::history(&s.model, pthink_runtime::Module::Prm, *t);
         let bank =
             pthink_trainer::prompt::FrameBank::encode(&frozen, traj, hist.clone(), Mode::Infer)
                 .unwrap();

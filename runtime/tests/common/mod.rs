@@ -22,7 +22,12 @@ pub fn vars(cfg: &ModelConfig, seed: u64) -> Store {
 }
 
 pub fn vlm(cfg: &ModelConfig, store: &Store) -> Vlm {
-    Vlm::load(&cfg.prm, &Loader::new(store), cfg.max_sequence(&cfg.prm)).unwrap()
+    let positions = pthink_runtime::Module::ALL
+        .iter()
+        .map(|&m| cfg.max_sequence(m))
+        .max()
+        .unwrap_or(0);
+    Vlm::load(&cfg.prm, &Loader::new(store), positions).unwrap()
 }
 
 /// The module re-read from a file written at `precision`.
@@ -33,8 +38,18 @@ pub fn at_precision(cfg: &ModelConfig, store: &Store, precision: Precision) -> S
 
 /// An agent whose PRM and PG-VLA come from the seeds, at `precision`.
 pub fn agent(precision: Precision, seed: u64) -> std::sync::Arc<Agent> {
+    agent_with(precision, seed, |_| {})
+}
+
+/// [`agent`] with its config changed by `edit` first (windows, history mode).
+pub fn agent_with(
+    precision: Precision,
+    seed: u64,
+    edit: impl FnOnce(&mut ModelConfig),
+) -> std::sync::Arc<Agent> {
     let tok = tokenizer();
-    let cfg = config(&tok);
+    let mut cfg = config(&tok);
+    edit(&mut cfg);
     let prm = at_precision(&cfg, &vars(&cfg, seed), precision);
     let pg = at_precision(&cfg, &vars(&cfg, seed + 1), precision);
     let prm = vlm(&cfg, &prm);
