@@ -539,7 +539,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
     if a.episodes > 0 {
         plots::granularity(&for_plot, &a.out)?;
     }
-    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside % | policy NLL: frames / black / prior / step prior | NLL with true / empty progress | s/episode |");
+    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside %: all (t < W / t >= W) | policy NLL: frames / black / prior / step prior | NLL with true / empty progress | s/episode |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (n, v, r) in &rows {
         let s = &v.summary;
@@ -552,7 +552,10 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let (ae, ins) = v.alignment.as_ref().map_or(("-".into(), "-".into()), |al| {
             (
                 format!("{:.1}", al.mean_abs_error_tokens),
-                format!("{:.1}", al.inside_share),
+                format!(
+                    "{:.1} ({:.1} / {:.1})",
+                    al.inside_share, al.inside_share_early, al.inside_share_late
+                ),
             )
         });
         let probe = v.policy.as_ref().map_or("-".into(), |p| {

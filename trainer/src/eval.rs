@@ -40,6 +40,15 @@ pub struct Alignment {
     /// Share of decision points whose predicted prefix ends inside the sub-instruction being
     /// carried out (its token span, ends included), percent.
     pub inside_share: f64,
+    /// `inside_share` at the decision points before the policy's window first drops a frame
+    /// (t < W) and at those after (t >= W), with their counts: where a PRM whose window is
+    /// longer than the policy's sees what the policy no longer does.
+    #[serde(default)]
+    pub inside_share_early: f64,
+    #[serde(default)]
+    pub inside_share_late: f64,
+    #[serde(default)]
+    pub samples_late: usize,
     /// Share of progress texts that are exact prefixes of the instruction, percent.
     pub prefix_share: f64,
     /// Mean k_hat / L and mean elapsed fraction t / (T - 1): equal means at every step
@@ -218,6 +227,8 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
     let mut a = Alignment::default();
     let (mut err, mut inside, mut prefix, mut kh, mut kt) = (0.0, 0usize, 0usize, 0.0, 0.0);
+    let w = agent.config.window;
+    let mut inside_late = 0usize;
     let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
@@ -240,7 +251,12 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
                 continue;
             };
             err += (agree as f64 - k_true).abs();
-            inside += (agree >= sub.tokens.0 && agree <= sub.tokens.1) as usize;
+            let hit = (agree >= sub.tokens.0 && agree <= sub.tokens.1) as usize;
+            inside += hit;
+            if t >= w {
+                inside_late += hit;
+                a.samples_late += 1;
+            }
             kh += agree as f64 / l as f64;
             kt += k_true / l as f64;
             pairs.push((agree as f64 / l as f64, k_true / l as f64));
@@ -255,6 +271,9 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let n = a.samples.max(1) as f64;
     a.mean_abs_error_tokens = err / n;
     a.inside_share = 100.0 * inside as f64 / n;
+    let early = a.samples - a.samples_late;
+    a.inside_share_early = 100.0 * (inside - inside_late) as f64 / early.max(1) as f64;
+    a.inside_share_late = 100.0 * inside_late as f64 / a.samples_late.max(1) as f64;
     a.prefix_share = 100.0 * prefix as f64 / n;
     a.mean_khat_frac = kh / n;
     a.mean_ktrue_frac = kt / n;
