@@ -542,6 +542,10 @@ impl Episode {
         agent.pgvla.device().synchronize()?;
         let pg_prefill = t0.elapsed();
         let suffix = prompt::policy_suffix(sp, cfg.use_progress, &progress);
+        // The fixed progress slot's gap (rolled back with the suffix).
+        self.pgvla
+            .cache
+            .skip_positions(cfg.policy_gap(progress.len()));
         let chunk = decode_actions(
             &agent.pgvla,
             &mut self.pgvla.cache,

@@ -14,6 +14,9 @@ pub struct KvCache {
     cap: usize,
     kv_heads: usize,
     head_dim: usize,
+    /// Position gaps (`(entries before it, positions skipped)`, in order): the tokens
+    /// appended after a gap take RoPE positions that many places further on.
+    gaps: Vec<(usize, usize)>,
 }
 
 impl KvCache {
@@ -42,6 +45,7 @@ impl KvCache {
             cap,
             kv_heads,
             head_dim,
+            gaps: Vec::new(),
         })
     }
 
@@ -59,9 +63,25 @@ impl KvCache {
         self.len
     }
 
-    /// Forgets everything after `len` tokens.
+    /// Forgets everything after `len` tokens (and the position gaps opened after them).
     pub fn truncate(&mut self, len: usize) {
         self.len = self.len.min(len);
+        let len = self.len;
+        self.gaps.retain(|&(at, _)| at < len);
+    }
+
+    /// Skips `n` RoPE positions: the next tokens appended take positions `n` places after
+    /// where they would have been (no entries are added). Undone by truncating to a length
+    /// at or before this point.
+    pub fn skip_positions(&mut self, n: usize) {
+        if n > 0 {
+            self.gaps.push((self.len, n));
+        }
+    }
+
+    /// The RoPE position the next appended token takes: the entries cached plus every gap.
+    pub fn next_position(&self) -> usize {
+        self.len + self.gaps.iter().map(|&(_, n)| n).sum::<usize>()
     }
 
     /// Bytes held by the buffers.

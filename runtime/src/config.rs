@@ -206,6 +206,11 @@ pub struct ModelConfig {
     /// How text progress is decoded (docs/METHOD.md, "Decoding the progress").
     #[serde(default)]
     pub progress_decode: ProgressDecode,
+    /// The fixed progress slot: the PG-VLA's suffix skips `max_progress_tokens - m` RoPE
+    /// positions before a progress of m tokens, so that `<actions>` and the actions sit at the
+    /// same distance from the last frame whatever the progress's length (no tokens are added).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub progress_slot: bool,
 }
 
 /// How the PRM's text progress is read out.
@@ -306,6 +311,16 @@ impl ModelConfig {
         match module {
             Module::Prm => &self.prm,
             Module::PgVla => &self.pgvla,
+        }
+    }
+
+    /// The RoPE positions the PG-VLA's suffix skips before a progress of `progress` tokens:
+    /// with the fixed slot, what the progress leaves of `max_progress_tokens`; else 0.
+    pub fn policy_gap(&self, progress: usize) -> usize {
+        if self.progress_slot && self.use_progress {
+            self.max_progress_tokens.saturating_sub(progress)
+        } else {
+            0
         }
     }
 
@@ -420,6 +435,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         use_progress: true,
         progress: ProgressKind::Text,
         progress_decode: ProgressDecode::Greedy,
+        progress_slot: false,
     })
 }
 

@@ -259,3 +259,45 @@ fn each_module_prefills_the_frames_of_its_own_window() {
     // The policy's window shifted more often than the PRM's.
     assert!(shifts.1 > shifts.0 && shifts.0 > 0, "{shifts:?}");
 }
+
+#[test]
+fn a_position_gap_is_the_same_through_the_cache_and_in_one_pass() {
+    // prefix, gap of 7, suffix: one causal pass at explicit positions against the prefix
+    // cached, the gap skipped in the cache, the suffix fed after it; and the gap matters.
+    use pthink_runtime::cache::KvCache;
+    use pthink_runtime::{Mode, Piece};
+    let tok = common::tokenizer();
+    let cfg = common::config(&tok);
+    let vlm = common::vlm(&cfg, &common::vars(&cfg, 3));
+    let prefix: Vec<u32> = (2..12).collect();
+    let suffix: Vec<u32> = (20..25).collect();
+    let pieces = [
+        Piece::Tokens(&prefix),
+        Piece::Gap(7),
+        Piece::Tokens(&suffix),
+    ];
+    let one = vlm.forward(&pieces, None, Mode::Infer).unwrap();
+    let mut cache = KvCache::new(&cfg.prm.llm, 64).unwrap();
+    vlm.forward(&[Piece::Tokens(&prefix)], Some(&mut cache), Mode::Infer)
+        .unwrap();
+    let ck = cache.checkpoint();
+    cache.skip_positions(7);
+    assert_eq!(cache.next_position(), prefix.len() + 7);
+    let cached = vlm
+        .forward(&[Piece::Tokens(&suffix)], Some(&mut cache), Mode::Infer)
+        .unwrap();
+    let tail = one.narrow(1, prefix.len(), suffix.len()).unwrap();
+    assert!(common::rel_err(&cached, &tail) < 1e-5);
+    // The same pieces through the cache in one call.
+    cache.truncate(0);
+    assert_eq!(cache.next_position(), 0);
+    let whole = vlm.forward(&pieces, Some(&mut cache), Mode::Infer).unwrap();
+    assert!(common::rel_err(&whole, &one) < 1e-5);
+    // Rolling back to before the gap closes it.
+    cache.truncate(ck);
+    assert_eq!(cache.next_position(), ck);
+    let no_gap = vlm
+        .forward(&[Piece::Tokens(&suffix)], Some(&mut cache), Mode::Infer)
+        .unwrap();
+    assert!(common::rel_err(&no_gap, &tail) > 1e-3);
+}

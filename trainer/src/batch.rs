@@ -101,14 +101,24 @@ impl Seq {
     /// each other; later shared pieces continue from where the shared part stood. Returns the
     /// row of the branch's first token.
     pub fn branch(&mut self, ids: &[u32]) -> usize {
+        self.branch_after(0, ids)
+    }
+
+    /// [`Seq::branch`] with `gap` RoPE positions skipped before the branch's first token.
+    pub fn branch_after(&mut self, gap: usize, ids: &[u32]) -> usize {
         self.branches += 1;
         let at = self.src.len();
         for (i, &id) in ids.iter().enumerate() {
             self.src.push(Src::Tok(id));
-            self.pos.push(self.next_pos + i as u32);
+            self.pos.push(self.next_pos + (gap + i) as u32);
             self.owner.push(self.branches);
         }
         at
+    }
+
+    /// Skips `n` RoPE positions: the next shared tokens take positions `n` places further on.
+    pub fn skip(&mut self, n: usize) {
+        self.next_pos += n as u32;
     }
 
     /// Scores the rows `first_row..first_row + tokens.len()` against `tokens` (each row

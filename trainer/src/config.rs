@@ -195,6 +195,10 @@ pub struct TrainConfig {
     /// dropped (docs/METHOD.md, "History").
     #[serde(default)]
     pub prm_window: Option<usize>,
+    /// The PG-VLA's fixed progress slot (`ModelConfig::progress_slot`): its actions sit at
+    /// one distance from the frames whatever the progress's length. Off by default.
+    #[serde(default)]
+    pub progress_slot: bool,
     /// DAgger: rounds of rollouts during PGPP (0: expert data only).
     pub dagger_rounds: usize,
     /// Episodes rolled out per round.
@@ -298,6 +302,7 @@ impl TrainConfig {
             time_prior_sigma: 0.15,
             progress_decode: pthink_runtime::ProgressDecode::Greedy,
             prm_window: None,
+            progress_slot: false,
             dagger_rounds: 6,
             dagger_episodes: 150,
             dagger_beta: 0.5,

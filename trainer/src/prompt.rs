@@ -134,7 +134,20 @@ impl<'a> Prompt<'a> {
         suffix: &[u32],
         mode: Mode,
     ) -> Result<Tensor> {
-        self.run(vlm, history, suffix, None, mode)
+        self.run(vlm, history, 0, suffix, None, mode)
+    }
+
+    /// [`Prompt::forward`] with `gap` RoPE positions skipped before `suffix` (the PG-VLA's
+    /// fixed progress slot, `ModelConfig::policy_gap`).
+    pub fn forward_after_gap(
+        &self,
+        vlm: &Vlm,
+        history: &[Option<usize>],
+        gap: usize,
+        suffix: &[u32],
+        mode: Mode,
+    ) -> Result<Tensor> {
+        self.run(vlm, history, gap, suffix, None, mode)
     }
 
     /// Prefills `cache` with prefix + `history` frames (inference), for sampling and greedy
@@ -146,7 +159,7 @@ impl<'a> Prompt<'a> {
         cache: &mut KvCache,
     ) -> Result<usize> {
         cache.truncate(0);
-        self.run(vlm, history, &[], Some(&mut *cache), Mode::Infer)?;
+        self.run(vlm, history, 0, &[], Some(&mut *cache), Mode::Infer)?;
         Ok(cache.len())
     }
 
@@ -156,6 +169,7 @@ impl<'a> Prompt<'a> {
         &self,
         vlm: &Vlm,
         history: &[Option<usize>],
+        gap: usize,
         suffix: &[u32],
         cache: Option<&mut KvCache>,
         mode: Mode,
@@ -167,6 +181,7 @@ impl<'a> Prompt<'a> {
         let marker = [self.image];
         let mut pieces = vec![Piece::Tokens(self.prefix)];
         pieces.extend(frame_pieces(&marker, &frames));
+        pieces.push(Piece::Gap(gap));
         pieces.push(Piece::Tokens(suffix));
         Ok(vlm.forward(&pieces, cache, mode)?)
     }
@@ -184,17 +199,18 @@ pub fn packable(cfg: &ModelConfig, module: Module, t: usize) -> bool {
 /// Hidden states of several decision points' prompts in one pass: prefix, then each frame
 /// `[image] tokens` in order, each suffix right after the frame of its decision point. Every
 /// suffix attends only to the prefix, the frames up to its own and itself, at the positions
-/// it has alone, so its hidden states are those of [`Prompt::forward`] on its own prompt. `suffixes`:
-/// (decision point, suffix), points packable and strictly increasing. Returns the hidden
-/// states `[1, n, hidden]` and, per suffix, the index of its last token.
+/// it has alone, so its hidden states are those of [`Prompt::forward_after_gap`] on its own
+/// prompt. `suffixes`: (decision point, gap, suffix), points packable and strictly
+/// increasing. Returns the hidden states `[1, n, hidden]` and, per suffix, the index of its
+/// last token.
 pub fn forward_packed(
     vlm: &Vlm,
     prompt: &Prompt,
-    suffixes: &[(usize, Vec<u32>)],
+    suffixes: &[(usize, usize, Vec<u32>)],
     mode: Mode,
 ) -> Result<(Tensor, Vec<usize>)> {
     let (bank, prefix, image) = (prompt.bank, prompt.prefix, prompt.image);
-    let Some(&(last, _)) = suffixes.last() else {
+    let Some(&(last, _, _)) = suffixes.last() else {
         return Err(crate::TrainError::Invalid(
             "no decision point to pack".into(),
         ));
@@ -221,10 +237,10 @@ pub fn forward_packed(
         let at = (p + j * (tpf + 1)) as u32;
         positions.extend(at..at + (tpf + 1) as u32);
         owner.extend(std::iter::repeat_n(None, tpf + 1));
-        while let Some((i, (t, sfx))) = next.next_if(|(_, (t, _))| *t == j) {
+        while let Some((i, (t, gap, sfx))) = next.next_if(|(_, (t, _, _))| *t == j) {
             debug_assert_eq!(*t, j);
             pieces.push(Piece::Tokens(sfx));
-            let at = (p + (j + 1) * (tpf + 1)) as u32;
+            let at = (p + (j + 1) * (tpf + 1) + gap) as u32;
             positions.extend(at..at + sfx.len() as u32);
             owner.extend(std::iter::repeat_n(Some(i), sfx.len()));
             ends.push(owner.len() - 1);

@@ -199,6 +199,7 @@ pub fn model_config(train: &TrainConfig, vocab: usize) -> Result<ModelConfig> {
     m.use_progress = variant.uses_progress();
     m.progress_decode = train.progress_decode;
     m.prm_window = train.prm_window;
+    m.progress_slot = train.progress_slot;
     if variant == Variant::NumericProgress {
         m.progress = ProgressKind::Numeric;
         m.prm.progress_head = true;

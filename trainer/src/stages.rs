@@ -155,7 +155,7 @@ pub fn sapp_batch(
         .iter()
         .map(|(traj, steps)| vec![sapp_suffix(ctx, traj); steps.len()])
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes);
+    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes, &|_, _| 0);
     for (g, p) in placed.iter().enumerate() {
         let instr = &items[p.item].0.instruction;
         let mut toks = instr.clone();
@@ -377,7 +377,7 @@ pub fn prefix_scores(
             vec![sfx; steps.len()]
         })
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes);
+    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes, &|_, _| 0);
     for (g, p) in placed.iter().enumerate() {
         let mut toks = drafts[p.item].to_vec();
         toks.push(sp.eos);
@@ -447,12 +447,13 @@ fn pgpp_with(
     let pre = prompt::prefix(sp, &traj.instruction);
     let mut total = Vec::new();
     let mut m = Metrics::new();
-    let suffix_of = |t: usize| -> (Vec<u32>, Vec<u32>) {
+    // (gap, suffix, targets) of point t.
+    let suffix_of = |t: usize| -> (usize, Vec<u32>, Vec<u32>) {
         let progress = traj.progress[t].clone().unwrap_or_default();
         let targets: Vec<u32> = traj.labels[t].iter().map(|&i| sp.action[i]).collect();
         let mut suffix = policy_suffix(ctx, &progress);
         suffix.extend_from_slice(&targets[..k - 1]);
-        (suffix, targets)
+        (ctx.model.policy_gap(progress.len()), suffix, targets)
     };
     let mut score = |t: usize, rows: Tensor, targets: &[u32]| -> Result<()> {
         let lp = losses::sequence_logprob(&rows, targets)?;
@@ -489,8 +490,8 @@ fn pgpp_with(
         let mut suffixes = Vec::with_capacity(packed.len());
         let mut targets = Vec::with_capacity(packed.len());
         for &t in &packed {
-            let (s, a) = suffix_of(t);
-            suffixes.push((t, s));
+            let (g, s, a) = suffix_of(t);
+            suffixes.push((t, g, s));
             targets.push(a);
         }
         let (h, ends) = prompt::forward_packed(
@@ -508,15 +509,20 @@ fn pgpp_with(
             .squeeze(0)?
             .index_select(&Tensor::new(idx.as_slice(), h.device())?, 0)?;
         let lsm = losses::log_softmax(&pg.logits(&rows)?)?;
-        for (i, ((t, _), a)) in suffixes.iter().zip(&targets).enumerate() {
+        for (i, ((t, _, _), a)) in suffixes.iter().zip(&targets).enumerate() {
             score(*t, lsm.narrow(0, i * k, k)?, a)?;
         }
     }
     for t in single {
-        let (suffix, targets) = suffix_of(t);
+        let (gap, suffix, targets) = suffix_of(t);
         let hist = prompt::history(ctx.model, Module::PgVla, t);
-        let h =
-            prompt::Prompt::new(&bank, &pre, sp.image).forward(pg, &hist, &suffix, Mode::Train)?;
+        let h = prompt::Prompt::new(&bank, &pre, sp.image).forward_after_gap(
+            pg,
+            &hist,
+            gap,
+            &suffix,
+            Mode::Train,
+        )?;
         let rows = prompt::last_rows_logsoftmax(pg, &h, k)?;
         score(t, rows, &targets)?;
     }
@@ -613,6 +619,7 @@ pub fn ppcf_sample(
         cp.truncate(ckp);
         // Unconstrained chunk: K tokens from the whole vocabulary (r_fmt scores the format).
         let suffix = policy_suffix(ctx, &hyp);
+        cg.skip_positions(ctx.model.policy_gap(hyp.len()));
         let h = pg.forward(&[Piece::Tokens(&suffix)], Some(&mut cg), Mode::Infer)?;
         let mut logits = last_logits(pg, &h)?;
         let mut chunk = Vec::with_capacity(k);
@@ -680,9 +687,10 @@ pub fn ppcf_logprobs(
         };
         let mut suffix = policy_suffix(ctx, hyp);
         suffix.extend_from_slice(&chunk[..k - 1]);
-        let h = prompt::Prompt::new(&bank_g, &pre, sp.image).forward(
+        let h = prompt::Prompt::new(&bank_g, &pre, sp.image).forward_after_gap(
             pg,
             &hist,
+            ctx.model.policy_gap(hyp.len()),
             &suffix,
             Mode::Train,
         )?;
@@ -735,6 +743,7 @@ fn layout(
     vlm: &Vlm,
     items: &[(&Trajectory, Vec<usize>)],
     suffixes: &[Vec<Vec<u32>>],
+    gap: &dyn Fn(usize, usize) -> usize,
 ) -> Layout {
     use crate::batch::Seq;
     let sp = &ctx.tok.special;
@@ -776,7 +785,8 @@ fn layout(
                 q.image(&marker, frame(&mut keys, ti, Some(f)), per_frame);
                 while let Some(&(t, j)) = next.next_if(|p| p.0 == f) {
                     let sfx = &suffixes[ti][j];
-                    placed.push(Placed::at(ti, t, seqs.len(), q.branch(sfx), sfx.len()));
+                    let row = q.branch_after(gap(ti, j), sfx);
+                    placed.push(Placed::at(ti, t, seqs.len(), row, sfx.len()));
                 }
             }
             seqs.push(q);
@@ -788,6 +798,7 @@ fn layout(
                 q.image(&marker, frame(&mut keys, ti, f), per_frame);
             }
             let sfx = &suffixes[ti][j];
+            q.skip(gap(ti, j));
             placed.push(Placed::at(ti, t, seqs.len(), q.tokens(sfx), sfx.len()));
             seqs.push(q);
         }
@@ -835,7 +846,13 @@ pub fn pgpp_batch(
                 .collect()
         })
         .collect();
-    let (mut seqs, keys, placed) = layout(ctx, Module::PgVla, pg, items, &suffixes);
+    // The fixed progress slot's gap of item i's j-th point.
+    let gap = |i: usize, j: usize| {
+        let (traj, steps) = &items[i];
+        let m = traj.progress[steps[j]].as_ref().map_or(0, Vec::len);
+        ctx.model.policy_gap(m)
+    };
+    let (mut seqs, keys, placed) = layout(ctx, Module::PgVla, pg, items, &suffixes, &gap);
     for (group, p) in placed.iter().enumerate() {
         let traj = items[p.item].0;
         let targets: Vec<u32> = traj.labels[p.t].iter().map(|&i| sp.action[i]).collect();

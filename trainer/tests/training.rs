@@ -199,6 +199,20 @@ fn training_prompts_equal_the_runtime_agents_with_a_longer_prm_window() {
     }
 }
 
+#[test]
+fn training_prompts_equal_the_runtime_agents_with_the_fixed_progress_slot() {
+    prompts_equal_the_runtime_agents(slot_setup());
+}
+
+/// A setup whose policy prompts use the fixed progress slot, with prefix-decoded progress
+/// (non-empty, of many lengths, so that the gaps differ from point to point).
+fn slot_setup() -> Setup {
+    let mut s = setup();
+    s.model.progress_slot = true;
+    s.model.progress_decode = pthink_runtime::ProgressDecode::Prefix;
+    s
+}
+
 fn prompts_equal_the_runtime_agents(s: Setup) {
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
@@ -226,9 +240,10 @@ fn prompts_equal_the_runtime_agents(s: Setup) {
         let pre = pthink_trainer::prompt::prefix(sp, &t.instruction);
         let suffix = stages::policy_suffix(&ctx, &out.progress.ids);
         let h = pthink_trainer::prompt::Prompt::new(&bank, &pre, sp.image)
-            .forward(
+            .forward_after_gap(
                 &pg.vlm,
                 &pthink_trainer::prompt::history(&s.model, pthink_runtime::Module::PgVla, i),
+                s.model.policy_gap(out.progress.ids.len()),
                 &suffix,
                 pthink_runtime::Mode::Train,
             )
@@ -507,7 +522,15 @@ fn batched_sapp_case(s: Setup) {
 
 #[test]
 fn packed_pgpp_equals_one_pass_per_decision_point() {
-    let s = setup();
+    packed_pgpp_case(setup());
+}
+
+#[test]
+fn packed_pgpp_equals_one_pass_per_decision_point_with_the_fixed_progress_slot() {
+    packed_pgpp_case(slot_setup());
+}
+
+fn packed_pgpp_case(s: Setup) {
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
     let frozen = prm.snapshot().unwrap();
@@ -537,7 +560,15 @@ fn packed_pgpp_equals_one_pass_per_decision_point() {
 
 #[test]
 fn batched_pgpp_equals_one_pass_per_decision_point() {
-    let s = setup();
+    batched_pgpp_case(setup());
+}
+
+#[test]
+fn batched_pgpp_equals_one_pass_per_decision_point_with_the_fixed_progress_slot() {
+    batched_pgpp_case(slot_setup());
+}
+
+fn batched_pgpp_case(s: Setup) {
     let (prm, pg) = modules(&s);
     let ctx = s.ctx();
     let frozen = prm.snapshot().unwrap();

@@ -116,15 +116,17 @@ impl Decoder {
     pub fn forward(&self, x: &Tensor, cache: Option<&mut KvCache>, mode: Mode) -> Result<Tensor> {
         let (_, t, _) = x.dims3()?;
         let start = cache.as_ref().map(|c| c.len()).unwrap_or(0);
-        if start + t > self.cos.dim(0)? {
+        // The first new token's RoPE position: after the cached entries and any gaps.
+        let first = cache.as_ref().map(|c| c.next_position()).unwrap_or(0);
+        if first + t > self.cos.dim(0)? {
             candle_core::bail!(
                 "sequence of {} tokens exceeds the {} positions of this model",
-                start + t,
+                first + t,
                 self.cos.dim(0)?
             );
         }
-        let cos = self.cos.narrow(0, start, t)?;
-        let sin = self.sin.narrow(0, start, t)?;
+        let cos = self.cos.narrow(0, first, t)?;
+        let sin = self.sin.narrow(0, first, t)?;
         let mask = if t > 1 {
             Some(causal_mask(t, start, x.device())?)
         } else {

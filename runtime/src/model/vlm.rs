@@ -15,6 +15,9 @@ use candle_core::{Device, Result, Tensor};
 pub enum Piece<'a> {
     Tokens(&'a [u32]),
     Frame(&'a Tensor),
+    /// No tokens: the pieces after it take RoPE positions this many places further on (the
+    /// fixed progress slot, docs/METHOD.md "Prompts").
+    Gap(usize),
 }
 
 #[derive(Clone, Debug)]
@@ -97,9 +100,19 @@ impl Vlm {
                 Piece::Tokens([]) => {}
                 Piece::Tokens(ids) => parts.push(self.llm.embed(ids)?),
                 Piece::Frame(f) => parts.push((*f).clone()),
+                Piece::Gap(_) => {}
             }
         }
         Tensor::cat(&parts, 0)?.unsqueeze(0)
+    }
+
+    /// Tokens `pieces` hold (gaps hold none).
+    fn piece_len(&self, p: &Piece) -> Result<usize> {
+        Ok(match p {
+            Piece::Tokens(ids) => ids.len(),
+            Piece::Frame(f) => f.dim(0)?,
+            Piece::Gap(_) => 0,
+        })
     }
 
     /// Decoder pass over a prompt; returns hidden states `[1, t, hidden]`.
@@ -109,8 +122,50 @@ impl Vlm {
         cache: Option<&mut KvCache>,
         mode: Mode,
     ) -> Result<Tensor> {
-        let x = self.embed(pieces)?;
-        self.llm.forward(&x, cache, mode)
+        if !pieces.iter().any(|p| matches!(p, Piece::Gap(n) if *n > 0)) {
+            let x = self.embed(pieces)?;
+            return self.llm.forward(&x, cache, mode);
+        }
+        match cache {
+            // Each stretch between gaps through the cache, the gap opened between them.
+            Some(cache) => {
+                let mut out = Vec::new();
+                let mut stretch: Vec<Piece> = Vec::new();
+                for p in pieces.iter().chain([&Piece::Gap(0)]) {
+                    if let Piece::Gap(n) = p {
+                        if stretch.iter().any(|q| !matches!(q, Piece::Tokens([]))) {
+                            let x = self.embed(&stretch)?;
+                            out.push(self.llm.forward(&x, Some(&mut *cache), mode)?);
+                        }
+                        stretch.clear();
+                        cache.skip_positions(*n);
+                    } else {
+                        stretch.push(p.clone());
+                    }
+                }
+                Tensor::cat(&out, 1)
+            }
+            // One causal pass at explicit positions.
+            None => {
+                let mut positions = Vec::new();
+                let mut at = 0u32;
+                for p in pieces {
+                    if let Piece::Gap(n) = p {
+                        at += *n as u32;
+                    }
+                    for _ in 0..self.piece_len(p)? {
+                        positions.push(at);
+                        at += 1;
+                    }
+                }
+                let t = positions.len();
+                let mask: Vec<f32> = (0..t)
+                    .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
+                    .collect();
+                let mask = Tensor::from_vec(mask, (t, t), &self.device)?;
+                self.forward_packed(pieces, &positions, &mask, mode)
+            }
+        }
     }
 
     /// Decoder pass over several prompts packed into one sequence (no cache): explicit RoPE
