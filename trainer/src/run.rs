@@ -249,6 +249,28 @@ pub(crate) fn append_log(dir: &Path, v: serde_json::Value) -> Result<()> {
     writeln!(f, "{v}").map_err(|e| file_err(&p, e))
 }
 
+/// A PRM kept as `--init` trained it (no stage 1) must read the history it was trained on:
+/// refused, before anything is written, when the run's PRM window differs from the init's.
+fn check_init_window(spec: &RunSpec, model: &ModelConfig) -> Result<()> {
+    let Some(init) = &spec.init else {
+        return Ok(());
+    };
+    if !model.use_progress || spec.stages.contains(&Stage::Sapp) {
+        return Ok(());
+    }
+    let init = ModelDir::at(init);
+    let theirs = init.config()?.window_of(Module::Prm);
+    let ours = model.window_of(Module::Prm);
+    if theirs != ours {
+        return Err(TrainError::Config(format!(
+            "{}: its PRM reads a history of {theirs} frames, this run's {ours} (prm_window), and \
+             stage 1 is not run to retrain it; set prm_window={theirs}, or run stage 1",
+            init.config_path().display()
+        )));
+    }
+    Ok(())
+}
+
 /// Writes a runtime model directory (config, tokenizer, both modules at `precisions`).
 pub fn write_model_dir(
     dir: &Path,
@@ -293,6 +315,7 @@ impl Trainer {
         refuse_existing_run(dir)?;
         let tok = sim_tokenizer()?;
         let model = model_config(&spec.train, tok.vocab_size())?;
+        check_init_window(&spec, &model)?;
         write_json(&dir.join("run.json"), &spec)?;
         let d = ModelDir::at(dir);
         d.write_config(&model)?;
@@ -344,17 +367,6 @@ impl Trainer {
         }
         if let Some(init) = &self.spec.init {
             let init = ModelDir::at(init);
-            // A PRM kept as it was trained must be run on the history it was trained on.
-            let theirs = init.config()?.window_of(Module::Prm);
-            let ours = self.model.window_of(Module::Prm);
-            if theirs != ours && self.model.use_progress && !self.spec.stages.contains(&Stage::Sapp)
-            {
-                return Err(TrainError::Invalid(format!(
-                    "{}: its PRM reads a history of {theirs} frames, this run's {ours} (prm_window) \
-                     and stage 1 is not run to retrain it; start from a PRM of {ours} frames or run stage 1",
-                    init.config_path().display()
-                )));
-            }
             self.prm
                 .load(&init.weights_path(Module::Prm, Precision::F32))?;
             self.pg

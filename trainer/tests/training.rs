@@ -878,3 +878,46 @@ fn stage_two_labels_are_shared_only_by_runs_with_the_same_expert_data_and_prm() 
     assert!(l[0]["trajectories"].as_u64().unwrap() > 0, "{l:?}");
     assert_eq!(l[0]["loaded_points"], 0, "{l:?}");
 }
+
+#[test]
+fn a_prm_of_another_window_is_refused_without_stage_one_and_nothing_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A model directory whose PRM reads the default window (8 frames).
+    let init = tmp.path().join("init");
+    let tok = pthink_trainer::run::sim_tokenizer().unwrap();
+    let model = preset("tiny", tok.vocab_size()).unwrap();
+    let (prm_t, pg_t) = (
+        TrainModule::new(&model.prm, 1, 512).unwrap(),
+        TrainModule::new(&model.pgvla, 2, 512).unwrap(),
+    );
+    pthink_trainer::run::write_model_dir(
+        &init,
+        &model,
+        &tok,
+        &prm_t,
+        &pg_t,
+        &[pthink_runtime::Precision::F32],
+    )
+    .unwrap();
+    let spec = |window: Option<usize>, stages: Vec<Stage>| {
+        let mut spec = tiny_spec(|c| c.prm_window = window);
+        spec.init = Some(init.clone());
+        spec.stages = stages;
+        spec
+    };
+    let dir = tmp.path().join("run");
+    let e = Trainer::create(&dir, spec(Some(16), vec![Stage::Pgpp]))
+        .err()
+        .expect("a 16-frame run from an 8-frame PRM without stage 1")
+        .to_string();
+    assert!(e.contains("16") && e.contains("prm_window"), "{e}");
+    assert!(!dir.join("run.json").exists(), "nothing written");
+    // Stage 1 retrains the PRM on its new window; the same window needs nothing.
+    for (window, stages) in [
+        (Some(16), vec![Stage::Sapp, Stage::Pgpp]),
+        (Some(8), vec![Stage::Pgpp]),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        Trainer::create(&dir.path().join("run"), spec(window, stages)).unwrap();
+    }
+}
