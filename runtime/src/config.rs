@@ -248,8 +248,11 @@ pub fn numeric_progress_text(fraction: f32) -> String {
 fn default_k() -> usize {
     3
 }
+/// The history window W of every preset, frames.
+pub const DEFAULT_WINDOW: usize = 8;
+
 fn default_window() -> usize {
-    8
+    DEFAULT_WINDOW
 }
 fn default_mode() -> HistoryMode {
     HistoryMode::Streaming
@@ -427,7 +430,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         prm: vlm.clone(),
         pgvla: vlm,
         chunk: 3,
-        window: 8,
+        window: DEFAULT_WINDOW,
         prm_window: None,
         history: HistoryMode::Streaming,
         max_progress_tokens: 96,

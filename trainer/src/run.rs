@@ -567,7 +567,9 @@ impl Trainer {
         // The frames the PRM reads; added only where they are not the defaults, so that the
         // labels of runs made before the PRM had its own window keep their fingerprint.
         let window = self.model.window_of(Module::Prm);
-        if window != 8 || self.model.history != pthink_runtime::HistoryMode::Streaming {
+        if window != pthink_runtime::config::DEFAULT_WINDOW
+            || self.model.history != pthink_runtime::HistoryMode::Streaming
+        {
             h.bytes(format!("{:?} {window}", self.model.history).as_bytes());
         }
         for (name, v) in self.prm.vars() {

@@ -190,9 +190,7 @@ fn training_prompts_equal_the_runtime_agents_with_a_longer_prm_window() {
         pthink_runtime::ProgressDecode::Greedy,
         pthink_runtime::ProgressDecode::Prefix,
     ] {
-        let mut s = setup();
-        s.model.window = 3;
-        s.model.prm_window = Some(6);
+        let mut s = windows_apart_setup();
         s.model.progress_decode = decode;
         assert!(s.trajs[2].len() > 7, "{}", s.trajs[2].len());
         prompts_equal_the_runtime_agents(s);
@@ -202,6 +200,15 @@ fn training_prompts_equal_the_runtime_agents_with_a_longer_prm_window() {
 #[test]
 fn training_prompts_equal_the_runtime_agents_with_the_fixed_progress_slot() {
     prompts_equal_the_runtime_agents(slot_setup());
+}
+
+/// A setup whose PRM reads 6 frames and whose policy reads 3, so that each module's history
+/// shifts at its own steps.
+fn windows_apart_setup() -> Setup {
+    let mut s = setup();
+    s.model.window = 3;
+    s.model.prm_window = Some(6);
+    s
 }
 
 /// A setup whose policy prompts use the fixed progress slot, with prefix-decoded progress
@@ -450,10 +457,7 @@ fn batched_sapp_equals_one_pass_per_decision_point() {
 
 #[test]
 fn batched_sapp_reads_the_prms_own_window() {
-    let mut s = setup();
-    s.model.window = 3;
-    s.model.prm_window = Some(6);
-    batched_sapp_case(s);
+    batched_sapp_case(windows_apart_setup());
 }
 
 fn batched_sapp_case(s: Setup) {
@@ -713,9 +717,7 @@ fn batched_prefix_labels_equal_the_runtime_agents() {
 
 #[test]
 fn batched_prefix_labels_read_the_prms_own_window() {
-    let mut s = setup();
-    s.model.window = 3;
-    s.model.prm_window = Some(6);
+    let s = windows_apart_setup();
     assert!(s.trajs.iter().any(|t| t.len() > 6));
     batched_prefix_labels_case(s);
 }

@@ -363,7 +363,7 @@ fn rope_batched(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 }
 
 /// Additive causal mask `[t, start + t]` for `t` new queries after `start` cached keys.
-fn causal_mask(t: usize, start: usize, dev: &Device) -> Result<Tensor> {
+pub(crate) fn causal_mask(t: usize, start: usize, dev: &Device) -> Result<Tensor> {
     let total = start + t;
     let data: Vec<f32> = (0..t)
         .flat_map(|i| {

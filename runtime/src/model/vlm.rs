@@ -1,7 +1,7 @@
 //! One NVILA-style module: frames -> ViT -> projector -> image tokens, interleaved with text
 //! token embeddings, through the decoder.
 
-use super::decoder::Decoder;
+use super::decoder::{causal_mask, Decoder};
 use super::layers::{Linear, Mode};
 use super::projector::Projector;
 use super::vit::Vit;
@@ -158,11 +158,7 @@ impl Vlm {
                         at += 1;
                     }
                 }
-                let t = positions.len();
-                let mask: Vec<f32> = (0..t)
-                    .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
-                    .collect();
-                let mask = Tensor::from_vec(mask, (t, t), &self.device)?;
+                let mask = causal_mask(positions.len(), 0, &self.device)?;
                 self.forward_packed(pieces, &positions, &mask, mode)
             }
         }
