@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
 # The two agents of issue 16 for one seed, from the committed base: `no-progress` and `full`
 # (whose PRM is models/sapp-w32, SAPP from base3 with a 32-frame PRM window; the policy keeps
-# 8 frames), at the np2 recipe (7,700 stage-2 steps,
-# 8 DAgger rounds of 1,000 episodes, 40,000 train episodes in 2,000 houses), then the report of
-# both (int8, first 100 val_unseen and rxr_val_unseen episodes, alignment and probe on 30).
+# 8 frames and reads the progress in a fixed slot, `progress_slot`), at the np2 recipe (7,700
+# stage-2 steps, 8 DAgger rounds of 1,000 episodes, 40,000 train episodes in 2,000 houses),
+# then the report of both (int8, first 100 val_unseen and rxr_val_unseen episodes, alignment
+# and probe on 30).
 #
-#   bash scripts/agents.sh SEED            # e.g. 1; runs/np_b3s1, runs/full_w32s1
+#   bash scripts/agents.sh SEED            # e.g. 1; runs/np_b3s1, runs/slot_w32s1
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
 # second run reads the first's expert data (--experts-from) instead of rolling out again, and
 # a second seed's `full` the first seed's stage-2 labels too (the same PRM).
-# Alone on this 2-core machine: `no-progress` about 75 min, `full` about 2 h.
+# Alone on a 2-core machine: `no-progress` about 75-100 min, `full` about 2.5 h. runs/ is
+# scratch: keep a run that a session cut off with scripts/keep.sh; this script restores a kept
+# run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seed="${1:?usage: scripts/agents.sh SEED}"
@@ -25,6 +28,9 @@ recipe=(--seed "$seed" --set pgpp.steps=7700 --set dagger_rounds=8 --set dagger_
 run() {
   local dir="$1"
   shift
+  if [[ ! -e "$dir" && -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
+    bash scripts/keep.sh --restore "$(basename "$dir")"
+  fi
   if [[ -d "$dir/model" ]]; then
     echo "$dir: finished"
   elif [[ -f "$dir/run.json" ]]; then
@@ -35,18 +41,19 @@ run() {
 }
 
 np="runs/np_b3s$seed"
-full="runs/full_w32s$seed"
+full="runs/slot_w32s$seed"
 run "$np" --preset small --variant no-progress --base models/base3 "${recipe[@]}"
 # Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from;
 # the trainer checks both fingerprints and makes its own where they differ.
 from=()
-for ck in runs/full_w32s*/checkpoint "$np/checkpoint"; do
+for ck in runs/slot_w32s*/checkpoint "$np/checkpoint"; do
   if [[ "$ck" != "$full/checkpoint" && -f "$ck/experts.bin" ]]; then
     from=(--experts-from "$ck/experts.bin")
     break
   fi
 done
 run "$full" --preset small --variant full --init models/sapp-w32 --stages 2,3 \
-  --prefix-progress --time-prior 8.0 --set prm_window=32 "${from[@]}" "${recipe[@]}"
+  --prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true "${from[@]}" \
+  "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \
   --rxr-episodes 100 --alignment-episodes 30 --out "out/report_s$seed"
