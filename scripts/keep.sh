@@ -35,7 +35,7 @@ dest="models/ckpt/$(basename "$run")"
 # back to the length its checkpoint recorded).
 files() { find "$run" -type f ! -name experts.bin ! -name .lock ! -name log.jsonl \
   ! -path "$run/model/*" -printf '%P\0'; }
-stamp() { files | xargs -0 -I{} stat -c '%n %Y.%y %s' "$run/{}"; }
+stamp() { files | xargs -0 -I{} stat -c '%n %y %s' "$run/{}"; }
 for try in 1 2 3 4 5; do
   before="$(stamp)"
   rm -rf "$dest"
@@ -45,9 +45,9 @@ for try in 1 2 3 4 5; do
     [[ ! -f "$run/log.jsonl" ]] || cp "$run/log.jsonl" "$dest/"
     break
   fi
+  [[ $try -lt 5 ]] || { echo "could not copy a consistent checkpoint of $run" >&2; exit 1; }
   echo "the run wrote its checkpoint during the copy; again ($try)" >&2
   sleep 2
-  [[ $try -lt 5 ]] || { echo "could not copy a consistent checkpoint" >&2; exit 1; }
 done
 if [[ -d "$run/model" ]]; then
   echo "note: $run has finished; its model/ is not copied (export it under models/ instead)" >&2
