@@ -314,6 +314,15 @@ struct EvalArgs {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     json: bool,
+    /// Diagnostic for model agents whose policy reads progress: the policy reads the
+    /// ground-truth progress of where the agent stands instead of the PRM's (the instruction's
+    /// first k_true tokens at the nearest expert step). What a perfect PRM would buy.
+    #[arg(long)]
+    oracle_progress: bool,
+    /// Also write one JSON line per episode (id, scene, metrics, executed actions, model
+    /// calls) to this file, for failure analysis.
+    #[arg(long)]
+    records: Option<std::path::PathBuf>,
     /// Seed of the random agent.
     #[arg(long, default_value_t = 0)]
     agent_seed: u64,

@@ -610,3 +610,54 @@ fn info_loads_every_weights_file_and_names_a_truncated_one() {
         "{err}"
     );
 }
+
+#[test]
+fn eval_records_one_line_per_episode_and_the_oracle_progress_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let records = dir.path().join("expert.jsonl");
+    let v = json(&pthink(&[
+        "eval",
+        "--agent",
+        "expert",
+        "--episodes",
+        "6",
+        "--json",
+        "--records",
+        records.to_str().unwrap(),
+    ]));
+    let text = std::fs::read_to_string(&records).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 6);
+    let wins = lines.iter().filter(|r| r["success"] == true).count();
+    assert_eq!(100.0 * wins as f64 / 6.0, v["SR"].as_f64().unwrap());
+    for r in &lines {
+        assert!(r["episode_id"].is_u64() && r["actions"].is_array(), "{r}");
+        assert_eq!(r["steps"], r["actions"].as_array().unwrap().len());
+    }
+    // The oracle needs a model, and one whose policy reads progress.
+    let err = pthink_err(&["eval", "--agent", "expert", "--oracle-progress"]);
+    assert!(
+        err.contains("--oracle-progress needs --agent model:DIR"),
+        "{err}"
+    );
+    let m = dir.path().join("tiny");
+    init_tiny_int8(m.to_str().unwrap());
+    let agent = format!("model:{}", m.display());
+    let oracle = dir.path().join("oracle.jsonl");
+    let o = json(&pthink(&[
+        "eval",
+        "--agent",
+        &agent,
+        "--episodes",
+        "2",
+        "--json",
+        "--oracle-progress",
+        "--records",
+        oracle.to_str().unwrap(),
+    ]));
+    assert!(o["agent"].as_str().unwrap().ends_with("+oracle"), "{o}");
+    assert_eq!(std::fs::read_to_string(&oracle).unwrap().lines().count(), 2);
+}

@@ -10,7 +10,9 @@
 //! and checks the name, and this crate's tests hold the two tables equal, geometry included.
 
 use pthink_runtime::{Agent, ChosenAction, Episode as AgentEpisode, StepOutput};
-use pthink_sim::{Action, BoxError, Env, Episode, Observation, Policy};
+use pthink_sim::instruction::true_progress;
+use pthink_sim::{Action, BoxError, Env, Episode, GroundTruth, Observation, Policy};
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 #[derive(Debug, thiserror::Error)]
@@ -69,8 +71,18 @@ pub fn execute(env: &mut Env, out: &StepOutput) -> Result<Executed> {
 pub struct AgentPolicy {
     agent: Arc<Agent>,
     episode: Option<AgentEpisode>,
+    oracle: Option<Oracle>,
     /// Progress text at each call of the current episode.
     pub progress: Vec<String>,
+}
+
+/// Ground-truth progress for the policy instead of the PRM's ([`AgentPolicy::with_oracle`]).
+struct Oracle {
+    truth: Arc<BTreeMap<u64, GroundTruth>>,
+    /// The current episode's ground truth and instruction token ids.
+    current: Option<(u64, Vec<u32>)>,
+    /// The furthest expert step reached so far in the current episode.
+    furthest: usize,
 }
 
 impl AgentPolicy {
@@ -78,7 +90,24 @@ impl AgentPolicy {
         AgentPolicy {
             agent,
             episode: None,
+            oracle: None,
             progress: Vec::new(),
+        }
+    }
+
+    /// The agent with an oracle PRM, a diagnostic: at each decision the policy reads the
+    /// ground-truth progress of the agent's position (the instruction's first round(k_true)
+    /// tokens at the expert step nearest to where the agent stands, never moving back) in
+    /// place of the PRM's. What a perfect PRM would buy in closed loop. `truth` holds the
+    /// ground truth of every episode to be played.
+    pub fn with_oracle(agent: Arc<Agent>, truth: Arc<BTreeMap<u64, GroundTruth>>) -> AgentPolicy {
+        AgentPolicy {
+            oracle: Some(Oracle {
+                truth,
+                current: None,
+                furthest: 0,
+            }),
+            ..AgentPolicy::new(agent)
         }
     }
 }
@@ -87,13 +116,49 @@ impl Policy for AgentPolicy {
     fn reset(&mut self, episode: &Episode) -> std::result::Result<(), BoxError> {
         self.episode = Some(self.agent.start(&episode.instruction_text)?);
         self.progress.clear();
+        if let Some(o) = &mut self.oracle {
+            if !o.truth.contains_key(&episode.episode_id) {
+                return Err(format!(
+                    "the oracle has no ground truth for episode {}",
+                    episode.episode_id
+                )
+                .into());
+            }
+            let ids = self.agent.tokenizer.encode(&episode.instruction_text)?;
+            if ids.len() != episode.instruction_tokens.len() {
+                return Err(format!(
+                    "episode {}: the tokenizer makes {} tokens of the instruction and the \
+                     simulator {}, so the ground-truth spans do not apply",
+                    episode.episode_id,
+                    ids.len(),
+                    episode.instruction_tokens.len()
+                )
+                .into());
+            }
+            o.current = Some((episode.episode_id, ids));
+            o.furthest = 0;
+        }
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> std::result::Result<Vec<Action>, BoxError> {
         let ep = self.episode.as_mut().ok_or("act before reset")?;
         let f = obs.frame();
-        let out = ep.step(&f.data, f.width as usize, f.height as usize)?;
+        let (w, h) = (f.width as usize, f.height as usize);
+        let out = match &mut self.oracle {
+            None => ep.step(&f.data, w, h)?,
+            Some(o) => {
+                let (id, ids) = o.current.as_ref().ok_or("act before reset")?;
+                let gt = &o.truth[id];
+                let pose = obs.pose();
+                o.furthest = o.furthest.max(gt.nearest_step((pose.x, pose.y)));
+                let k = true_progress(&gt.sub_instructions, o.furthest)
+                    .map(|(_, k)| k.round() as usize)
+                    .unwrap_or(0)
+                    .min(ids.len());
+                ep.step_with_progress(&f.data, w, h, &ids[..k])?
+            }
+        };
         self.progress.push(out.progress.text.clone());
         Ok(actions(&out)?)
     }

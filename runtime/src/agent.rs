@@ -419,6 +419,51 @@ impl Episode {
 
     /// One decision: the next actions for this frame (RGB, `height x width x 3`).
     pub fn step(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<StepOutput> {
+        self.decide(rgb, width, height, None)
+    }
+
+    /// [`Episode::step`] with the progress given by the caller (token ids, a prefix of the
+    /// instruction or any text the tokenizer makes) instead of the PRM's: an oracle, or a
+    /// progress module that runs elsewhere. The PRM still runs and sees the frame, so that
+    /// later steps may go back to it; its own text is not used. Errors when this model's
+    /// policy reads no progress, or on ids outside the vocabulary or longer than
+    /// `max_progress_tokens`.
+    pub fn step_with_progress(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        progress: &[u32],
+    ) -> Result<StepOutput> {
+        let cfg = &self.agent.config;
+        if !cfg.use_progress {
+            return Err(RuntimeError::Invalid(
+                "this model's policy reads no progress, so none can be given".into(),
+            ));
+        }
+        if progress.len() > cfg.max_progress_tokens {
+            return Err(RuntimeError::Invalid(format!(
+                "a given progress of {} tokens is longer than the {} this model accepts",
+                progress.len(),
+                cfg.max_progress_tokens
+            )));
+        }
+        let vocab = cfg.pgvla.llm.vocab_size;
+        if let Some(bad) = progress.iter().find(|&&id| id as usize >= vocab) {
+            return Err(RuntimeError::Invalid(format!(
+                "given progress token id {bad} is outside the vocabulary of {vocab}"
+            )));
+        }
+        self.decide(rgb, width, height, Some(progress))
+    }
+
+    fn decide(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        given: Option<&[u32]>,
+    ) -> Result<StepOutput> {
         let agent = self.agent.clone();
         let cfg = &agent.config;
         let opts = &agent.options;
@@ -528,7 +573,10 @@ impl Episode {
             };
             prm_decoded = self.prm.cache.len() - ck;
             self.prm.cache.truncate(ck);
-            p
+            match given {
+                Some(g) => g.to_vec(),
+                None => p,
+            }
         } else {
             Vec::new()
         };

@@ -63,6 +63,65 @@ fn executed_actions_per_call_follow_e() {
 }
 
 #[test]
+fn a_given_progress_replaces_the_prms() {
+    let agent = common::agent(Precision::F32, 6);
+    let size = agent.image_size();
+    let (mut a, mut b) = (
+        agent.start(common::TEXTS[0]).unwrap(),
+        agent.start(common::TEXTS[0]).unwrap(),
+    );
+    let ids = agent.instruction_tokens(common::TEXTS[0]).unwrap();
+    let mut differed = false;
+    for s in 0..4 {
+        let f = common::frame(size, s);
+        let own = a.step(&f, size, size).unwrap();
+        // The PRM's own progress, given back, is the same decision.
+        let same = b
+            .step_with_progress(&f, size, size, &own.progress.ids)
+            .unwrap();
+        assert_eq!(same.chunk, own.chunk, "step {s}");
+        assert_eq!(same.progress.ids, own.progress.ids);
+        // Another progress is what the policy reads (and what the output reports).
+        let other: Vec<u32> = ids[..ids.len().min(s as usize * 3)].to_vec();
+        let mut c = agent.start(common::TEXTS[0]).unwrap();
+        for t in 0..s {
+            c.step(&common::frame(size, t), size, size).unwrap();
+        }
+        let given = c.step_with_progress(&f, size, size, &other).unwrap();
+        assert_eq!(given.progress.ids, other);
+        differed |= given
+            .chunk
+            .iter()
+            .zip(&own.chunk)
+            .any(|(x, y)| x.prob != y.prob);
+    }
+    assert!(
+        differed,
+        "the given progress never changed the policy's probabilities"
+    );
+    let mut ep = agent.start(common::TEXTS[0]).unwrap();
+    let f = common::frame(size, 0);
+    let vocab = agent.config.pgvla.llm.vocab_size as u32;
+    let err = ep
+        .step_with_progress(&f, size, size, &[vocab])
+        .err()
+        .unwrap();
+    assert!(
+        matches!(err, RuntimeError::Invalid(ref m) if m.contains(&vocab.to_string())),
+        "{err}"
+    );
+    let long = vec![ids[0]; agent.config.max_progress_tokens + 1];
+    let err = ep.step_with_progress(&f, size, size, &long).err().unwrap();
+    assert!(
+        matches!(err, RuntimeError::Invalid(ref m) if m.contains("longer")),
+        "{err}"
+    );
+    // Rejected inputs leave the episode as it was.
+    assert_eq!(ep.steps(), 0);
+    ep.step(&f, size, size).unwrap();
+}
+
+#[test]
 fn bad_inputs_are_typed_errors() {
     let agent = common::agent(Precision::F32, 5);
     let size = agent.image_size();

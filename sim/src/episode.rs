@@ -45,6 +45,22 @@ pub struct GroundTruth {
     pub sub_instructions: Vec<instruction::SubInstruction>,
 }
 
+impl GroundTruth {
+    /// The expert step whose position is nearest to `p` (the latest of equally near ones,
+    /// so that a spot where the expert turned in place counts as turned). 0 without
+    /// locations.
+    pub fn nearest_step(&self, p: (f32, f32)) -> usize {
+        let mut best = (f32::INFINITY, 0);
+        for (i, l) in self.locations.iter().enumerate() {
+            let d = (l.0 - p.0).powi(2) + (l.1 - p.1).powi(2);
+            if d <= best.0 {
+                best = (d, i);
+            }
+        }
+        best.1
+    }
+}
+
 /// The four splits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

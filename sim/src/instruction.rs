@@ -29,6 +29,22 @@ pub struct SubInstruction {
     pub steps: (usize, usize),
 }
 
+/// The ground truth at simulator step `step` of an expert path: the sub-instruction being
+/// carried out (the last one past the end) and k_true, the tokens done, interpolated linearly
+/// within it. `None` without sub-instructions.
+pub fn true_progress(subs: &[SubInstruction], step: usize) -> Option<(&SubInstruction, f64)> {
+    let sub = subs
+        .iter()
+        .find(|x| step >= x.steps.0 && step < x.steps.1)
+        .or(subs.last())?;
+    let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
+    let within = ((step.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
+    Some((
+        sub,
+        sub.tokens.0 as f64 + within * (sub.tokens.1 - sub.tokens.0) as f64,
+    ))
+}
+
 /// A generated instruction with its ground-truth alignment.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Instruction {

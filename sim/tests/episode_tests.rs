@@ -242,3 +242,30 @@ fn an_unknown_episode_id_is_refused_with_the_ids_the_split_holds() {
         )
     );
 }
+
+#[test]
+fn the_nearest_expert_step_walks_the_expert_path_and_reaches_full_progress() {
+    use pthink_sim::instruction::true_progress;
+    let ds = Dataset::generate(Split::ValSeen, &cfg(6)).unwrap();
+    for ep in &ds.episodes {
+        let gt = &ds.ground_truth[&ep.episode_id];
+        let last = gt.locations.len() - 1;
+        // On the expert's own positions the nearest step is one at the same spot, the latest
+        // of them (turns in place share a position): never behind the true step.
+        for (i, &p) in gt.locations.iter().enumerate() {
+            let j = gt.nearest_step(p);
+            assert!(
+                gt.locations[j] == p && j >= i,
+                "episode {} step {i}: {j}",
+                ep.episode_id
+            );
+        }
+        assert_eq!(gt.nearest_step(gt.locations[last]), last);
+        // At the goal the ground-truth progress is the whole of the last sub-instruction.
+        let (sub, k) = true_progress(&gt.sub_instructions, last).unwrap();
+        assert_eq!(sub, gt.sub_instructions.last().unwrap());
+        assert_eq!(k, sub.tokens.1 as f64);
+        // Far away from everything, the nearest step is still a step of the path.
+        assert!(gt.nearest_step((1e4, 1e4)) <= last);
+    }
+}

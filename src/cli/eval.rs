@@ -45,6 +45,9 @@ pub(crate) fn policy(kind: AgentKind, seed: u64) -> Box<dyn Policy> {
 }
 
 pub(crate) fn eval(args: EvalArgs) -> Result<()> {
+    if args.oracle_progress && !matches!(args.agent, Some(AgentSpec::Model(_))) {
+        bail!("--oracle-progress needs --agent model:DIR");
+    }
     let ds = dataset(args.split, &args.data, args.episodes)?;
     let spec = match (&args.agent, &args.remote) {
         (_, Some(url)) => None.ok_or(url.clone()),
@@ -78,11 +81,23 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
             agent.options.executed = args.executed;
             let size = agent.image_size() as u32;
-            (
-                Box::new(AgentPolicy::new(Arc::new(agent))),
-                format!("model:{}", dir.display()),
-                Camera::square(size),
-            )
+            let agent = Arc::new(agent);
+            let (policy, name) = if args.oracle_progress {
+                if !agent.config.use_progress {
+                    bail!(
+                        "--oracle-progress: the model in {} reads no progress",
+                        dir.display()
+                    );
+                }
+                let truth = Arc::new(ds.ground_truth.clone());
+                (
+                    AgentPolicy::with_oracle(agent, truth),
+                    format!("model:{}+oracle", dir.display()),
+                )
+            } else {
+                (AgentPolicy::new(agent), format!("model:{}", dir.display()))
+            };
+            (Box::new(policy), name, Camera::square(size))
         }
     };
     let t0 = std::time::Instant::now();
@@ -94,6 +109,9 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
         camera,
     )?;
     let secs = t0.elapsed().as_secs_f64();
+    if let Some(path) = &args.records {
+        write_records(path, &ev)?;
+    }
     if args.json {
         let mut v = serde_json::to_value(&ev.summary)?;
         v["agent"] = name.clone().into();
@@ -103,6 +121,21 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
     } else {
         print_table(&[(name, &ev.summary)], args.split);
     }
+    Ok(())
+}
+
+/// One JSON line per episode record, written to a temporary file first so that a failed write
+/// never leaves a truncated file behind.
+fn write_records(path: &std::path::Path, ev: &Evaluation) -> Result<()> {
+    let mut text = String::new();
+    for r in &ev.records {
+        text.push_str(&serde_json::to_string(r)?);
+        text.push('\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 

@@ -205,6 +205,11 @@ pub struct TrainConfig {
     pub dagger_episodes: usize,
     /// Probability of executing the expert's chunk in round r is `dagger_beta ^ r`.
     pub dagger_beta: f64,
+    /// Share of stage 2's trajectories drawn from the DAgger pool once it holds any (0: every
+    /// trajectory, expert or pool, equally likely, so the pool's share grows with its size).
+    /// VLN-CE's DAgger trains mostly on its aggregated on-policy data.
+    #[serde(default)]
+    pub dagger_share: f64,
     /// Weight of the instruction-reasoning auxiliary loss.
     pub aux_weight: f64,
     /// GRPO group size N.
@@ -306,6 +311,7 @@ impl TrainConfig {
             dagger_rounds: 6,
             dagger_episodes: 150,
             dagger_beta: 0.5,
+            dagger_share: 0.0,
             aux_weight: 1.0,
             group: 4,
             ppcf_states: 2,
@@ -389,6 +395,43 @@ impl TrainConfig {
         if self.train_episodes == 0 {
             return bad("train_episodes must be positive".into());
         }
+        if !(0.0..=1.0).contains(&self.dagger_share) {
+            return bad(format!(
+                "dagger_share {} is outside [0, 1]",
+                self.dagger_share
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.dagger_beta) {
+            return bad(format!(
+                "dagger_beta {} is outside [0, 1]",
+                self.dagger_beta
+            ));
+        }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dagger_shares_and_betas_outside_the_unit_interval_are_named() {
+        let ok = TrainConfig::new("small", Variant::Full, 0).unwrap();
+        assert!(ok.validate().is_ok());
+        for (share, beta, field) in [
+            (1.5, 0.5, "dagger_share 1.5"),
+            (-0.1, 0.5, "dagger_share -0.1"),
+            (0.5, 2.0, "dagger_beta 2"),
+        ] {
+            let mut c = ok.clone();
+            c.dagger_share = share;
+            c.dagger_beta = beta;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
+        let mut c = ok.clone();
+        c.dagger_share = 1.0;
+        assert!(c.validate().is_ok());
     }
 }

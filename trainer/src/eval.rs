@@ -199,29 +199,12 @@ fn expert_with_progress(
     )
 }
 
-/// The PRM's alignment on the expert trajectories of `n` episodes of `split`.
-/// The ground truth at simulator step `step` of an expert path: the sub-instruction being
-/// carried out (the last one past the end) and k_true, the tokens done, interpolated linearly
-/// within it. `None` without sub-instructions.
-pub fn true_progress(
-    subs: &[pthink_sim::instruction::SubInstruction],
-    step: usize,
-) -> Option<(&pthink_sim::instruction::SubInstruction, f64)> {
-    let sub = subs
-        .iter()
-        .find(|x| step >= x.steps.0 && step < x.steps.1)
-        .or(subs.last())?;
-    let span = (sub.steps.1 - sub.steps.0).max(1) as f64;
-    let within = ((step.saturating_sub(sub.steps.0)) as f64 / span).min(1.0);
-    Some((
-        sub,
-        sub.tokens.0 as f64 + within * (sub.tokens.1 - sub.tokens.0) as f64,
-    ))
-}
+pub use pthink_sim::instruction::true_progress;
 
 /// Episodes whose progress curves an [`Alignment`] keeps for its plot.
 pub const PLOTTED_EPISODES: usize = 3;
 
+/// The PRM's alignment on the expert trajectories of `n` episodes of `split`.
 pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment> {
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));

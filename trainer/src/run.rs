@@ -1155,7 +1155,7 @@ impl Trainer {
         let mut losses = Vec::new();
         let mut metrics = Metrics::new();
         for _ in 0..self.spec.train.episodes_per_step {
-            let i = rng.random_range(0..self.base_len() + self.pool.len());
+            let i = self.draw_trajectory(rng);
             let len = self.stage2_trajectory(i)?.len();
             let steps = self.pick_steps(rng, len);
             let traj = self.labelled(i, &steps, frozen)?;
@@ -1229,7 +1229,7 @@ impl Trainer {
     ) -> Result<(GradStore, f64, Metrics)> {
         let mut picked = Vec::new();
         let idx: Vec<usize> = (0..self.spec.train.batch_trajectories)
-            .map(|_| rng.random_range(0..self.base_len() + self.pool.len()))
+            .map(|_| self.draw_trajectory(rng))
             .collect();
         self.label_many(&idx, frozen)?;
         for i in idx {
@@ -1248,6 +1248,22 @@ impl Trainer {
             self.spec.train.shards,
         )?;
         Ok((grads, loss, per_sample(m)))
+    }
+
+    /// A stage-2 trajectory index ([`Self::stage2_trajectory`]): uniform over the expert data
+    /// and the pool, or from the pool with probability `dagger_share` once it holds any.
+    fn draw_trajectory(&self, rng: &mut ChaCha8Rng) -> usize {
+        let (n, p) = (self.base_len(), self.pool.len());
+        let share = self.spec.train.dagger_share;
+        if share > 0.0 && p > 0 && n > 0 {
+            if rng.random_bool(share.min(1.0)) {
+                n + rng.random_range(0..p)
+            } else {
+                rng.random_range(0..n)
+            }
+        } else {
+            rng.random_range(0..n + p)
+        }
     }
 
     /// Stage 2's trajectory `i`: the expert (or offline) data first, then the DAgger pool.
