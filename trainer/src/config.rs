@@ -199,6 +199,11 @@ pub struct TrainConfig {
     /// one distance from the frames whatever the progress's length. Off by default.
     #[serde(default)]
     pub progress_slot: bool,
+    /// The PG-VLA's decoder layers (`None`: the preset's). Layers beyond those of the weights
+    /// it starts from (`--base`, `--init`) start as the identity (docs/METHOD.md, "A deeper
+    /// policy").
+    #[serde(default)]
+    pub policy_layers: Option<usize>,
     /// DAgger: rounds of rollouts during PGPP (0: expert data only).
     pub dagger_rounds: usize,
     /// Episodes rolled out per round.
@@ -308,6 +313,7 @@ impl TrainConfig {
             progress_decode: pthink_runtime::ProgressDecode::Greedy,
             prm_window: None,
             progress_slot: false,
+            policy_layers: None,
             dagger_rounds: 6,
             dagger_episodes: 150,
             dagger_beta: 0.5,
@@ -394,6 +400,9 @@ impl TrainConfig {
         }
         if self.train_episodes == 0 {
             return bad("train_episodes must be positive".into());
+        }
+        if self.policy_layers == Some(0) {
+            return bad("policy_layers must be at least 1".into());
         }
         if !(0.0..=1.0).contains(&self.dagger_share) {
             return bad(format!(

@@ -78,6 +78,48 @@ impl TrainModule {
         Ok(())
     }
 
+    /// [`Self::load_matching`] into a decoder that may be deeper than the file's: the file's
+    /// `n` decoder layers fill layers `0..n`, and each layer after them starts as the identity
+    /// (its attention output and MLP down projections zero, so the residual stream passes
+    /// through it unchanged; the rest keeps its seeded init). Returns how many layers grew.
+    /// A file with more layers than this decoder is an error naming both counts.
+    pub fn load_grown(&self, path: &Path, optional: &[&str]) -> Result<usize> {
+        const LAYER: &str = "llm.model.layers.";
+        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+        let name = path.display().to_string();
+        let store = io::deserialize(&name, &bytes, true)?;
+        let theirs = io::dense_tensors(&store)?
+            .keys()
+            .filter_map(|n| {
+                n.strip_prefix(LAYER)?
+                    .split('.')
+                    .next()?
+                    .parse::<usize>()
+                    .ok()
+            })
+            .map(|i| i + 1)
+            .max()
+            .unwrap_or(0);
+        let ours = self.cfg.llm.num_hidden_layers;
+        if theirs > ours {
+            return Err(file_err(
+                path,
+                format!("its decoder has {theirs} layers, this model's {ours}"),
+            ));
+        }
+        let grown: Vec<String> = (theirs..ours).map(|i| format!("{LAYER}{i}.")).collect();
+        let mut skip: Vec<&str> = optional.to_vec();
+        skip.extend(grown.iter().map(|g| g.as_str()));
+        self.load_matching(path, &skip)?;
+        for (n, var) in self.vars() {
+            let out = n.ends_with("self_attn.o_proj.weight") || n.ends_with("mlp.down_proj.weight");
+            if out && grown.iter().any(|g| n.starts_with(g)) {
+                var.set(&var.as_tensor().zeros_like()?)?;
+            }
+        }
+        Ok(ours - theirs)
+    }
+
     /// Sets this module's vision tower to `other`'s (the frozen tower both modules share).
     pub fn copy_vision_from(&self, other: &TrainModule) -> Result<()> {
         let theirs: BTreeMap<String, Var> = other.vars().into_iter().collect();

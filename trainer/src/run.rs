@@ -200,6 +200,9 @@ pub fn model_config(train: &TrainConfig, vocab: usize) -> Result<ModelConfig> {
     m.progress_decode = train.progress_decode;
     m.prm_window = train.prm_window;
     m.progress_slot = train.progress_slot;
+    if let Some(n) = train.policy_layers {
+        m.pgvla.llm.num_hidden_layers = n;
+    }
     if variant == Variant::NumericProgress {
         m.progress = ProgressKind::Numeric;
         m.prm.progress_head = true;
@@ -363,14 +366,14 @@ impl Trainer {
             // The base has no numeric-progress head: that one starts from its random init.
             let f = dir.weights_path(Module::PgVla, Precision::F32);
             self.prm.load_matching(&f, &["progress_head"])?;
-            self.pg.load_matching(&f, &["progress_head"])?;
+            self.pg.load_grown(&f, &["progress_head"])?;
         }
         if let Some(init) = &self.spec.init {
             let init = ModelDir::at(init);
             self.prm
                 .load(&init.weights_path(Module::Prm, Precision::F32))?;
             self.pg
-                .load(&init.weights_path(Module::PgVla, Precision::F32))?;
+                .load_grown(&init.weights_path(Module::PgVla, Precision::F32), &[])?;
         }
         if !self.spec.train.train_vision {
             self.prm.copy_vision_from(&self.pg)?;

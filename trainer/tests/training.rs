@@ -923,3 +923,48 @@ fn a_prm_of_another_window_is_refused_without_stage_one_and_nothing_is_written()
         Trainer::create(&dir.path().join("run"), spec(window, stages)).unwrap();
     }
 }
+
+#[test]
+fn a_grown_policy_starts_as_the_one_it_grew_from() {
+    use pthink_runtime::Piece;
+    let s = setup();
+    let (_, pg) = modules(&s);
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("pg.safetensors");
+    pg.save(&f).unwrap();
+    let max = s.model.max_sequence(pthink_runtime::Module::Prm) + 64;
+    let layers = s.model.pgvla.llm.num_hidden_layers;
+    let mut deeper = s.model.pgvla.clone();
+    deeper.llm.num_hidden_layers = layers + 2;
+    let grown = TrainModule::new(&deeper, 9, max).unwrap();
+    assert_eq!(grown.load_grown(&f, &[]).unwrap(), 2);
+    let ids = s.tok.encode("walk past the sofa and stop").unwrap();
+    let logits = |m: &TrainModule| {
+        let h = m
+            .vlm
+            .forward(&[Piece::Tokens(&ids)], None, Mode::Infer)
+            .unwrap();
+        m.vlm.logits(&h).unwrap()
+    };
+    let (a, b) = (logits(&pg), logits(&grown));
+    let diff = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-5, "grown layers changed the logits by {diff}");
+    // The same file into the decoder it came from grows nothing; into a shallower one is an
+    // error naming both depths.
+    let same = TrainModule::new(&s.model.pgvla, 3, max).unwrap();
+    assert_eq!(same.load_grown(&f, &[]).unwrap(), 0);
+    let g = dir.path().join("grown.safetensors");
+    grown.save(&g).unwrap();
+    let e = same.load_grown(&g, &[]).unwrap_err().to_string();
+    assert!(
+        e.contains(&format!("{} layers", layers + 2)) && e.contains(&layers.to_string()),
+        "{e}"
+    );
+}
