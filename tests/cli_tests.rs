@@ -636,6 +636,9 @@ fn eval_records_one_line_per_episode_and_the_oracle_progress_runs() {
     for r in &lines {
         assert!(r["episode_id"].is_u64() && r["actions"].is_array(), "{r}");
         assert_eq!(r["steps"], r["actions"].as_array().unwrap().len());
+        // The expert walks its own path to the end.
+        let far = &r["furthest_expert_step"];
+        assert!(far[1].as_u64().unwrap() > 0 && far[0] == far[1], "{r}");
     }
     // The oracle needs a model, and one whose policy reads progress.
     let err = pthink_err(&["eval", "--agent", "expert", "--oracle-progress"]);

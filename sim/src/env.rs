@@ -258,6 +258,11 @@ pub struct EpisodeRecord {
     pub actions: Vec<Action>,
     /// Model calls made (decision points).
     pub calls: usize,
+    /// How far along the expert's path the agent got: the furthest expert step nearest to one
+    /// of its positions ([`crate::GroundTruth::nearest_step`]; 0 is the start), and the
+    /// expert's step count (its end). `None` without ground truth.
+    #[serde(default)]
+    pub furthest_expert_step: Option<(usize, usize)>,
 }
 
 /// Runs agents over a data set's episodes.
@@ -320,12 +325,26 @@ impl<'d> Runner<'d> {
                 }
             }
         }
+        let furthest_expert_step = self
+            .dataset
+            .ground_truth
+            .get(&episode.episode_id)
+            .map(|gt| {
+                let far = env
+                    .positions()
+                    .iter()
+                    .map(|&p| gt.nearest_step(p))
+                    .max()
+                    .unwrap_or(0);
+                (far, gt.actions.len())
+            });
         Ok(EpisodeRecord {
             episode_id: episode.episode_id,
             scene_id: episode.scene_id.clone(),
             metrics: env.metrics(),
             actions: env.actions().to_vec(),
             calls,
+            furthest_expert_step,
         })
     }
 
