@@ -124,19 +124,15 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// One JSON line per episode record, written to a temporary file first so that a failed write
-/// never leaves a truncated file behind.
+/// One JSON line per episode record, written atomically (never a truncated file).
 fn write_records(path: &std::path::Path, ev: &Evaluation) -> Result<()> {
     let mut text = String::new();
     for r in &ev.records {
         text.push_str(&serde_json::to_string(r)?);
         text.push('\n');
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    pthink_runtime::model_dir::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("writing the episode records to {}", path.display()))
 }
 
 pub(crate) fn print_table(rows: &[(String, &Summary)], split: Split) {

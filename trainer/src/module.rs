@@ -52,10 +52,16 @@ impl TrainModule {
     /// ones whose names start with one of `optional` where the file lacks them (a base has no
     /// numeric-progress head). Any other missing or mis-shaped tensor is an error.
     pub fn load_matching(&self, path: &Path, optional: &[&str]) -> Result<()> {
-        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
-        let name = path.display().to_string();
-        let store = io::deserialize(&name, &bytes, true)?;
-        let tensors = io::dense_tensors(&store)?;
+        self.set_from(path, &read_tensors(path)?, optional)
+    }
+
+    /// [`Self::load_matching`] from `tensors`, already read from `path` (named in errors).
+    fn set_from(
+        &self,
+        path: &Path,
+        tensors: &BTreeMap<String, candle_core::Tensor>,
+        optional: &[&str],
+    ) -> Result<()> {
         for (n, var) in self.vars() {
             let Some(t) = tensors.get(&n) else {
                 if optional.iter().any(|o| n.starts_with(o)) {
@@ -85,10 +91,8 @@ impl TrainModule {
     /// A file with more layers than this decoder is an error naming both counts.
     pub fn load_grown(&self, path: &Path, optional: &[&str]) -> Result<usize> {
         const LAYER: &str = "llm.model.layers.";
-        let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
-        let name = path.display().to_string();
-        let store = io::deserialize(&name, &bytes, true)?;
-        let theirs = io::dense_tensors(&store)?
+        let tensors = read_tensors(path)?;
+        let theirs = tensors
             .keys()
             .filter_map(|n| {
                 n.strip_prefix(LAYER)?
@@ -110,7 +114,7 @@ impl TrainModule {
         let grown: Vec<String> = (theirs..ours).map(|i| format!("{LAYER}{i}.")).collect();
         let mut skip: Vec<&str> = optional.to_vec();
         skip.extend(grown.iter().map(|g| g.as_str()));
-        self.load_matching(path, &skip)?;
+        self.set_from(path, &tensors, &skip)?;
         for (n, var) in self.vars() {
             let out = n.ends_with("self_attn.o_proj.weight") || n.ends_with("mlp.down_proj.weight");
             if out && grown.iter().any(|g| n.starts_with(g)) {
@@ -174,6 +178,13 @@ pub fn agent_of(cfg: &ModelConfig, tok: &Tokenizer, prm: Vlm, pgvla: Vlm) -> Res
 }
 
 /// The runtime's atomic write, creating the parent directory first.
+/// A saved module's tensors by name, each dense (the file may be f32, f16 or int8).
+fn read_tensors(path: &Path) -> Result<BTreeMap<String, candle_core::Tensor>> {
+    let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
+    let store = io::deserialize(&path.display().to_string(), &bytes, true)?;
+    Ok(io::dense_tensors(&store)?)
+}
+
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).map_err(|e| file_err(d, e))?;

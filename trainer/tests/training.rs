@@ -946,15 +946,7 @@ fn a_grown_policy_starts_as_the_one_it_grew_from() {
             .unwrap();
         m.vlm.logits(&h).unwrap()
     };
-    let (a, b) = (logits(&pg), logits(&grown));
-    let diff = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs(&(logits(&pg) - logits(&grown)).unwrap());
     assert!(diff < 1e-5, "grown layers changed the logits by {diff}");
     // The same file into the decoder it came from grows nothing; into a shallower one is an
     // error naming both depths.
