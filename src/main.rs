@@ -58,7 +58,7 @@ enum Command {
     Demo(DemoArgs),
     /// Writes a model directory with seeded random weights (for tests and benchmarks).
     Init {
-        /// tiny, small or nvila-2b.
+        /// tiny, small, small128 or nvila-2b.
         #[arg(long)]
         preset: String,
         #[arg(long, default_value = "int8")]
@@ -91,7 +91,7 @@ enum Command {
     Info {
         #[arg(long, required_unless_present = "preset", conflicts_with = "preset")]
         model: Option<PathBuf>,
-        /// A preset instead of a directory: tiny, small, nvila-2b (sim vocabulary).
+        /// A preset instead of a directory: tiny, small, small128, nvila-2b (sim vocabulary).
         #[arg(long)]
         preset: Option<String>,
     },

@@ -369,8 +369,10 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         },
         // Our trainable default, sized from the measured 2-core training throughput
         // (d=128/4 layers: ~3,000 tokens/s forward+backward): 64x64 frames, 16 tokens a frame,
-        // ~200-token samples.
-        "small" => VlmConfig {
+        // ~200-token samples. `small128`: the same model on 128x128 frames with 16-pixel
+        // patches, the same 8x8 patch grid and 16 tokens a frame, so only the patch embedding
+        // grows (docs/METHOD.md, "Frame resolution").
+        "small" | "small128" => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
                 intermediate_size: 384,
@@ -425,6 +427,11 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         },
         other => return Err(RuntimeError::UnknownPreset(other.to_string())),
     };
+    let mut vlm = vlm;
+    if name == "small128" {
+        vlm.vision.patch_size = 16;
+        vlm.vision.image_size = 128;
+    }
     Ok(ModelConfig {
         preset: name.to_string(),
         prm: vlm.clone(),

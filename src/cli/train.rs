@@ -14,7 +14,8 @@ use std::sync::Arc;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// tiny (tests, seconds) or small (this machine's default, under 90 minutes).
+    /// tiny (tests, seconds), small (this machine's default, 64-pixel frames) or small128
+    /// (the same model on 128-pixel frames).
     #[arg(long, default_value = "small")]
     preset: String,
     /// no-progress, numeric-progress, instruction-reasoning, sapp-prefix, sapp-prefix-mono,
@@ -79,7 +80,7 @@ pub struct TrainArgs {
 
 #[derive(Args)]
 pub struct PretrainArgs {
-    /// tiny (tests, seconds) or small.
+    /// tiny (tests, seconds), small or small128 (128-pixel frames, 16-pixel patches).
     #[arg(long, default_value = "small")]
     preset: String,
     /// Run directory (created; with --resume, continued).

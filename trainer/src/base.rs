@@ -83,7 +83,7 @@ impl BaseConfig {
             clip: 1.0,
         };
         match preset_name {
-            "small" => Ok(BaseConfig {
+            "small" | "small128" => Ok(BaseConfig {
                 preset: preset_name.into(),
                 seed,
                 train_houses: 240,
@@ -116,7 +116,7 @@ impl BaseConfig {
                 checkpoint_every: 2,
             }),
             other => Err(TrainError::Config(format!(
-                "preset `{other}` has no base-model defaults (pretrain tiny or small)"
+                "preset `{other}` has no base-model defaults (pretrain tiny, small or small128)"
             ))),
         }
     }

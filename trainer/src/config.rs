@@ -337,7 +337,7 @@ impl TrainConfig {
             expert_cache: true,
         };
         match preset {
-            "small" => {}
+            "small" | "small128" => {}
             "tiny" => {
                 c.train_episodes = 40;
                 c.sapp = sched(6, 3e-3, 2);
@@ -354,7 +354,7 @@ impl TrainConfig {
             }
             other => {
                 return Err(TrainError::Config(format!(
-                    "preset `{other}` has no training defaults (train tiny or small; \
+                    "preset `{other}` has no training defaults (train tiny, small or small128; \
                      nvila-2b needs a GPU and pretrained weights)"
                 )))
             }

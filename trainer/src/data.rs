@@ -28,7 +28,8 @@ pub struct Trajectory {
     pub instruction_text: String,
     /// The instruction's token ids (without bos).
     pub instruction: Vec<u32>,
-    /// RGB frames (`size x size x 3`), one per decision point.
+    /// RGB frames (`size x size x 3`), one per decision point; empty once a frozen tower's
+    /// `features` hold them ([`Trajectory::drop_frames`]).
     pub frames: Vec<Vec<u8>>,
     pub frame_size: (usize, usize),
     /// The expert's next K action indices from each decision point (stop-padded).
@@ -46,12 +47,23 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
+    /// Decision points.
     pub fn len(&self) -> usize {
-        self.frames.len()
+        self.decisions.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.frames.is_empty()
+        self.decisions.is_empty()
+    }
+
+    /// Frees the frames once the frozen tower's features stand for them: every later pass
+    /// reads the features, and at 128-pixel frames the frames are four times their size
+    /// (40,000 expert episodes: about 15 GB of frames against 4 GB of features). A no-op
+    /// without features.
+    pub fn drop_frames(&mut self) {
+        if self.features.is_some() {
+            self.frames = Vec::new();
+        }
     }
 
     /// Whether decision point `t` is an inflection: the expert's next action differs from the
@@ -408,7 +420,7 @@ pub fn compute_features(vlm: &pthink_runtime::Vlm, trajs: &mut [&mut Trajectory]
     use rayon::prelude::*;
     let size = vlm.config().vision.image_size;
     let todo: Vec<usize> = (0..trajs.len())
-        .filter(|&i| trajs[i].features.is_none() && !trajs[i].is_empty())
+        .filter(|&i| trajs[i].features.is_none() && !trajs[i].frames.is_empty())
         .collect();
     const CHUNK: usize = 256;
     // Every frame to encode, as (trajectory, frame), in order, in batches of CHUNK.

@@ -5,11 +5,13 @@
 //! Format (little-endian): the magic `PTEXPRT1`, a `u64` fingerprint of what made the data
 //! ([`fingerprint`]: the training split, the camera, the chunk and, with frozen vision, the
 //! tower's weights), a `u32` count, then per trajectory: `u32` episode index, `u32` decision
-//! points T, `u32` actions executed A, `u32` chunk K, `u32` frame width and height; T `u32`
-//! decision indices; T x K `u8` label actions; A `u8` actions (indices in `Action::ALL`); T
-//! frames of width x height x 3 bytes; a `u8` 1 when the frozen tower's features follow
-//! (`u32` patches, `u32` width, then T x patches x width f16), else 0. The instruction and the
-//! episode's names come from the training split. Progress labels live in `labels.bin`.
+//! points T, `u32` actions executed A, `u32` chunk K, `u32` frame width and height (0 x 0 when
+//! the frames were freed once the frozen tower's features stood for them); T `u32` decision
+//! indices; T x K `u8` label actions; A `u8` actions (indices in `Action::ALL`); T frames of
+//! width x height x 3 bytes; a `u8` 1 when the frozen tower's features follow (`u32` patches,
+//! `u32` width, then T x patches x width f16), else 0 (then the frames must be there). The
+//! instruction and the episode's names come from the training split. Progress labels live in
+//! `labels.bin`.
 
 use crate::data::Trajectory;
 use crate::error::{file_err, Result};
@@ -125,8 +127,13 @@ pub fn write(path: &Path, fingerprint: u64, trajs: &[(usize, &Trajectory)]) -> R
         u32le(&mut w, t.len())?;
         u32le(&mut w, t.actions.len())?;
         u32le(&mut w, k)?;
-        u32le(&mut w, t.frame_size.0)?;
-        u32le(&mut w, t.frame_size.1)?;
+        let stored = if t.frames.is_empty() && t.features.is_some() {
+            (0, 0)
+        } else {
+            t.frame_size
+        };
+        u32le(&mut w, stored.0)?;
+        u32le(&mut w, stored.1)?;
         for &d in &t.decisions {
             u32le(&mut w, d)?;
         }
@@ -139,7 +146,17 @@ pub fn write(path: &Path, fingerprint: u64, trajs: &[(usize, &Trajectory)]) -> R
         }
         let b: Vec<u8> = t.actions.iter().map(|a| a.index() as u8).collect();
         w.write_all(&b).map_err(io)?;
-        let frame_bytes = t.frame_size.0 * t.frame_size.1 * 3;
+        let frame_bytes = stored.0 * stored.1 * 3;
+        if frame_bytes > 0 && t.frames.len() != t.len() {
+            return Err(file_err(
+                &tmp,
+                format!(
+                    "episode {i}: {} frames for {} decision points",
+                    t.frames.len(),
+                    t.len()
+                ),
+            ));
+        }
         for f in &t.frames {
             if f.len() != frame_bytes {
                 return Err(file_err(
@@ -263,9 +280,13 @@ pub fn read(
                     .ok_or_else(|| file_err(path, format!("episode {i}: action index {x}")))
             })
             .collect::<Result<Vec<_>>>()?;
-        let frames = (0..t)
-            .map(|_| r.take(w * h * 3))
-            .collect::<Result<Vec<_>>>()?;
+        let frames = if w * h == 0 {
+            Vec::new()
+        } else {
+            (0..t)
+                .map(|_| r.take(w * h * 3))
+                .collect::<Result<Vec<_>>>()?
+        };
         let features = match r.take(1)?[0] {
             0 => None,
             1 => {
@@ -279,6 +300,12 @@ pub fn read(
             }
             x => return Err(file_err(path, format!("episode {i}: features flag {x}"))),
         };
+        if t > 0 && frames.is_empty() && features.is_none() {
+            return Err(file_err(
+                path,
+                format!("episode {i}: neither frames nor features"),
+            ));
+        }
         out.push((
             i,
             Trajectory {
@@ -354,6 +381,15 @@ mod tests {
                     .unwrap(),
             );
         }
+        // The first one's frames freed, as a frozen-tower run does once features stand for them.
+        trajs[0].drop_frames();
+        assert!(trajs[0].frames.is_empty() && !trajs[0].is_empty());
+        trajs[2].drop_frames();
+        assert_eq!(
+            trajs[2].frames.len(),
+            trajs[2].len(),
+            "no features: frames kept"
+        );
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("checkpoint").join("experts.bin");
         let tower = vec![(
@@ -371,7 +407,9 @@ mod tests {
             assert_eq!(t.episode_id, want.episode_id);
             assert_eq!(t.instruction, want.instruction);
             assert_eq!(t.frames, want.frames);
-            assert_eq!(t.frame_size, want.frame_size);
+            // Freed frames are stored as 0 x 0.
+            let size_back = if i == 0 { (0, 0) } else { want.frame_size };
+            assert_eq!(t.frame_size, size_back);
             assert_eq!(t.labels, want.labels);
             assert_eq!(t.decisions, want.decisions);
             assert_eq!(t.actions, want.actions);
@@ -388,6 +426,13 @@ mod tests {
             };
             assert_eq!(f32s(&t.features), f32s(&want.features), "episode {i}");
         }
+        // Frames gone without features to stand for them: refused, naming the episode.
+        let mut bare = trajs[2].clone();
+        bare.frames.clear();
+        let e = write(&dir.path().join("bare.bin"), fp, &[(2, &bare)])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("episode 2") && e.contains("0 frames"), "{e}");
         // Other data: another tower, no tower, another probe, fewer decisions.
         let other = vec![(
             "vision_tower.w".to_string(),

@@ -177,7 +177,7 @@ mod tests {
             frames: vec![Vec::new(); progress.len()],
             frame_size: (1, 1),
             labels: Vec::new(),
-            decisions: Vec::new(),
+            decisions: (0..progress.len()).collect(),
             actions: Vec::new(),
             progress,
             features: None,

@@ -69,6 +69,14 @@ impl TrainModule {
                 }
                 return Err(file_err(path, format!("tensor `{n}` is missing")));
             };
+            let upscaled;
+            let t = match upscale_patch_kernel(&n, t, var.as_tensor().dims())? {
+                Some(u) => {
+                    upscaled = u;
+                    &upscaled
+                }
+                None => t,
+            };
             if t.dims() != var.as_tensor().dims() {
                 return Err(file_err(
                     path,
@@ -179,6 +187,43 @@ pub fn agent_of(cfg: &ModelConfig, tok: &Tokenizer, prm: Vlm, pgvla: Vlm) -> Res
 
 /// The runtime's atomic write, creating the parent directory first.
 /// A saved module's tensors by name, each dense (the file may be f32, f16 or int8).
+/// A patch embedding of `p`-pixel patches (`[hidden, 3 p p]`) as one of `s p`-pixel patches,
+/// where this model reads frames `s` times larger with the same patch grid: each weight
+/// spreads over the `s x s` pixels its pixel became, divided by `s^2`. The tower then computes
+/// on a frame exactly what the old one computed on the frame's `s x s` average pooling
+/// (docs/METHOD.md, "Frame resolution"). `None` for any other tensor or shape pair.
+fn upscale_patch_kernel(
+    name: &str,
+    t: &candle_core::Tensor,
+    ours: &[usize],
+) -> Result<Option<candle_core::Tensor>> {
+    let (&[rows, theirs], &[our_rows, wanted]) = (t.dims(), ours) else {
+        return Ok(None);
+    };
+    if !name.ends_with("embeddings.patch_embedding.weight") || rows != our_rows || theirs >= wanted
+    {
+        return Ok(None);
+    }
+    let side = |n: usize| {
+        let p = ((n / 3) as f64).sqrt().round() as usize;
+        (p * p * 3 == n).then_some(p)
+    };
+    let (Some(p), Some(big)) = (side(theirs), side(wanted)) else {
+        return Ok(None);
+    };
+    if !big.is_multiple_of(p) {
+        return Ok(None);
+    }
+    let s = big / p;
+    let up = t
+        .to_dtype(candle_core::DType::F32)?
+        .reshape((rows, 3, p, 1, p, 1))?
+        .broadcast_as((rows, 3, p, s, p, s))?
+        .reshape((rows, 3 * big * big))?
+        .affine(1.0 / (s * s) as f64, 0.0)?;
+    Ok(Some(up))
+}
+
 fn read_tensors(path: &Path) -> Result<BTreeMap<String, candle_core::Tensor>> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
     let store = io::deserialize(&path.display().to_string(), &bytes, true)?;

@@ -179,6 +179,9 @@ pub struct PgppBench {
 const VISION_PREFIX: &str = "vision_tower.";
 /// The most decisions of an expert rollout.
 const EXPERT_DECISIONS: usize = 200;
+/// Expert episodes rolled out before their frames are encoded and freed (bounds the frames
+/// held at once: about 1 GB at 128-pixel frames).
+const EXPERT_PART: usize = 2048;
 /// Sequences per batched labelling pass of the frozen PRM (stage 2).
 const LABEL_BATCH: usize = 128;
 /// Expert trajectories labelled per call before stage 2 (`Trainer::label_experts`).
@@ -389,13 +392,17 @@ impl Trainer {
             .collect()
     }
 
-    /// Fills the frozen tower's features of trajectories that lack them (no-op while the
-    /// tower trains).
+    /// Fills the frozen tower's features of trajectories that lack them and frees their
+    /// frames, which nothing reads again (no-op while the tower trains).
     fn features(&self, trajs: &mut [&mut Trajectory]) -> Result<()> {
         if self.spec.train.train_vision {
             return Ok(());
         }
-        data::compute_features(&self.pg.vlm, trajs)
+        data::compute_features(&self.pg.vlm, trajs)?;
+        for t in trajs.iter_mut() {
+            t.drop_frames();
+        }
+        Ok(())
     }
 
     fn open(
@@ -814,10 +821,14 @@ impl Trainer {
     /// The expert trajectories of training episodes `todo` (on all cores), with a frozen
     /// tower's features, added to the expert data.
     fn make_experts(&mut self, todo: &[usize]) -> Result<()> {
-        let picks: Vec<(usize, usize, u64)> =
-            todo.iter().map(|&i| (i, EXPERT_DECISIONS, 0)).collect();
-        let done = self.rollouts(&picks, None)?;
-        self.experts.extend(done);
+        // In parts, so that only one part's frames are held before the frozen tower's
+        // features replace them.
+        for part in todo.chunks(EXPERT_PART) {
+            let picks: Vec<(usize, usize, u64)> =
+                part.iter().map(|&i| (i, EXPERT_DECISIONS, 0)).collect();
+            let done = self.rollouts(&picks, None)?;
+            self.experts.extend(done);
+        }
         Ok(())
     }
 

@@ -960,3 +960,42 @@ fn a_grown_policy_starts_as_the_one_it_grew_from() {
         "{e}"
     );
 }
+
+#[test]
+fn a_tower_on_larger_frames_starts_as_the_old_one_on_pooled_frames() {
+    let s = setup();
+    let (_, pg) = modules(&s);
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("pg.safetensors");
+    pg.save(&f).unwrap();
+    let max = s.model.max_sequence(pthink_runtime::Module::Prm) + 64;
+    let (p, size) = (
+        s.model.pgvla.vision.patch_size,
+        s.model.pgvla.vision.image_size,
+    );
+    let mut big = s.model.pgvla.clone();
+    big.vision.patch_size = 2 * p;
+    big.vision.image_size = 2 * size;
+    let up = TrainModule::new(&big, 5, max).unwrap();
+    up.load(&f).unwrap();
+    // Any frame at twice the size, and its 2x2 average pooling.
+    let n = 2 * size;
+    let pixels: Vec<f32> = (0..3 * n * n)
+        .map(|i| ((i * 7919 % 251) as f32 / 125.0) - 1.0)
+        .collect();
+    let frame = Tensor::from_vec(pixels, (1, 3, n, n), &candle_core::Device::Cpu).unwrap();
+    let pooled = frame.avg_pool2d(2).unwrap();
+    let feats = |m: &TrainModule, x: &Tensor| m.vlm.vision_features(x, Mode::Infer).unwrap();
+    let diff = max_abs(&(feats(&pg, &pooled) - feats(&up, &frame)).unwrap());
+    assert!(diff < 1e-4, "upscaled patch kernel differs by {diff}");
+    // A kernel that is not a whole multiple of the file's is still a shape error.
+    let mut odd = s.model.pgvla.clone();
+    odd.vision.patch_size = p + 4;
+    odd.vision.image_size = (p + 4) * (size / p);
+    let e = TrainModule::new(&odd, 5, max)
+        .unwrap()
+        .load(&f)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("patch_embedding") && e.contains("shape"), "{e}");
+}
