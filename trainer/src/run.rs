@@ -334,6 +334,10 @@ impl Trainer {
     /// Continues the run in `dir` from its last checkpoint (or from the start if it has none).
     pub fn resume(dir: &Path) -> Result<Trainer> {
         let spec: RunSpec = read_json(&dir.join("run.json"))?;
+        // A hand-edited run.json is checked as `create` checks its settings.
+        spec.train
+            .validate()
+            .map_err(|e| file_err(&dir.join("run.json"), e))?;
         let lock = lock_run(dir)?;
         let d = ModelDir::open(dir)?;
         let model = d.config()?;

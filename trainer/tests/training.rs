@@ -999,3 +999,22 @@ fn a_tower_on_larger_frames_starts_as_the_old_one_on_pooled_frames() {
         .to_string();
     assert!(e.contains("patch_embedding") && e.contains("shape"), "{e}");
 }
+
+#[test]
+fn a_hand_edited_run_json_is_checked_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    drop(Trainer::create(dir.path(), tiny_spec(|_| {})).unwrap());
+    let path = dir.path().join("run.json");
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    spec["train"]["dagger_share"] = serde_json::json!(2.0);
+    std::fs::write(&path, spec.to_string()).unwrap();
+    let e = Trainer::resume(dir.path())
+        .err()
+        .expect("dagger_share 2 must be refused")
+        .to_string();
+    assert!(
+        e.contains("run.json") && e.contains("dagger_share 2"),
+        "{e}"
+    );
+}
