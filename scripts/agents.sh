@@ -1,28 +1,44 @@
 #!/usr/bin/env bash
-# The two agents of issue 16 for one seed, from the committed base: `no-progress` and `full`
-# (whose PRM is models/sapp-w32, SAPP from base3 with a 32-frame PRM window; the policy keeps
-# 8 frames and reads the progress in a fixed slot, `progress_slot`), at the np2 recipe (7,700
-# stage-2 steps, 8 DAgger rounds of 1,000 episodes, 40,000 train episodes in 2,000 houses),
-# then the report of both (int8, first 100 val_unseen and rxr_val_unseen episodes, alignment
-# and probe on 30).
+# The two agents of issue 16 for one seed, from a committed base: `no-progress` and `full`
+# (whose PRM is SAPP from the same base with a 32-frame PRM window; the policy keeps 8 frames
+# and reads the progress in a fixed slot, `progress_slot`), at the np2 recipe (7,700 stage-2
+# steps, 8 DAgger rounds of 1,000 episodes, 40,000 train episodes in 2,000 houses), then the
+# report of both (int8, first 100 val_unseen and rxr_val_unseen episodes, alignment and probe
+# on 30).
 #
-#   bash scripts/agents.sh SEED            # e.g. 1; runs/np_b3s1, runs/slot_w32s1
+#   bash scripts/agents.sh SEED            # 64-pixel frames (small): models/base3, models/sapp-w32;
+#                                          # runs/np_b3sSEED, runs/slot_w32sSEED
+#   bash scripts/agents.sh SEED small128   # 128-pixel frames: models/base4, then its PRM
+#                                          # (models/sapp128-w32, else SAPP into runs/sapp_small128_w32);
+#                                          # runs/np128_sSEED, runs/full128_sSEED
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
 # second run reads the first's expert data (--experts-from) instead of rolling out again, and
 # a second seed's `full` the first seed's stage-2 labels too (the same PRM).
-# Alone on a 2-core machine: `no-progress` about 75-100 min, `full` about 2.5 h. runs/ is
-# scratch: keep a run that a session cut off with scripts/keep.sh; this script restores a kept
-# run that runs/ lacks and continues it.
+# Alone on a 2-core machine: `no-progress` about 75-100 min, `full` about 2.5 h, SAPP about
+# 10 min. runs/ is scratch: keep a run that a session cut off with scripts/keep.sh; this script
+# restores a kept run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-seed="${1:?usage: scripts/agents.sh SEED}"
+seed="${1:?usage: scripts/agents.sh SEED [small|small128]}"
+preset="${2:-small}"
 pthink=target/release/pthink
 cargo build --release --bin pthink
 
-recipe=(--seed "$seed" --set pgpp.steps=7700 --set dagger_rounds=8 --set dagger_episodes=1000
-  --set eval_episodes=50 --set train_episodes=40000 --set train_houses=2000)
+case "$preset" in
+  small)
+    base=models/base3 prm=models/sapp-w32 np="runs/np_b3s$seed" full="runs/slot_w32s$seed"
+    fulls=(runs/slot_w32s*/checkpoint) ;;
+  small128)
+    base=models/base4 prm=models/sapp128-w32 np="runs/np128_s$seed" full="runs/full128_s$seed"
+    fulls=(runs/full128_s*/checkpoint) ;;
+  *) echo "preset $preset: expected small or small128" >&2; exit 1 ;;
+esac
+
+recipe=(--preset "$preset" --seed "$seed" --set pgpp.steps=7700 --set dagger_rounds=8
+  --set dagger_episodes=1000 --set eval_episodes=50 --set train_episodes=40000
+  --set train_houses=2000)
 
 # run DIR ARGS...: create the run, continue it, or leave it when it is done.
 run() {
@@ -40,20 +56,26 @@ run() {
   fi
 }
 
-np="runs/np_b3s$seed"
-full="runs/slot_w32s$seed"
-run "$np" --preset small --variant no-progress --base models/base3 "${recipe[@]}"
+# The PRM: stage 1 from the base (models/sapp-w32's recipe) where it is not committed.
+if [[ ! -d "$prm" ]]; then
+  sapp="runs/sapp_${preset}_w32"
+  run "$sapp" --preset "$preset" --variant full --base "$base" --time-prior 8.0 --prefix-progress \
+    --set sapp.steps=3000 --set train_episodes=10000 --set train_houses=480 \
+    --set eval_episodes=0 --set prm_window=32 --stages 1
+  prm="$sapp/model"
+fi
+
+run "$np" --variant no-progress --base "$base" "${recipe[@]}"
 # Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from;
 # the trainer checks both fingerprints and makes its own where they differ.
 from=()
-for ck in runs/slot_w32s*/checkpoint "$np/checkpoint"; do
+for ck in "${fulls[@]}" "$np/checkpoint"; do
   if [[ "$ck" != "$full/checkpoint" && -f "$ck/experts.bin" ]]; then
     from=(--experts-from "$ck/experts.bin")
     break
   fi
 done
-run "$full" --preset small --variant full --init models/sapp-w32 --stages 2,3 \
-  --prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true "${from[@]}" \
-  "${recipe[@]}"
+run "$full" --variant full --init "$prm" --stages 2,3 --prefix-progress --time-prior 8.0 \
+  --set prm_window=32 --set progress_slot=true "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \
-  --rxr-episodes 100 --alignment-episodes 30 --out "out/report_s$seed"
+  --rxr-episodes 100 --alignment-episodes 30 --out "out/report_${preset}_s$seed"
