@@ -339,7 +339,7 @@ impl ModelConfig {
 
 /// Presets. `vocab_size` is set from the tokenizer at `pthink init`.
 pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
-    let vlm = match name {
+    let mut vlm = match name {
         // Tests: well under 1M parameters per module.
         "tiny" => VlmConfig {
             vision: VitConfig {
@@ -427,7 +427,6 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         },
         other => return Err(RuntimeError::UnknownPreset(other.to_string())),
     };
-    let mut vlm = vlm;
     if name == "small128" {
         vlm.vision.patch_size = 16;
         vlm.vision.image_size = 128;

@@ -69,14 +69,8 @@ impl TrainModule {
                 }
                 return Err(file_err(path, format!("tensor `{n}` is missing")));
             };
-            let upscaled;
-            let t = match upscale_patch_kernel(&n, t, var.as_tensor().dims())? {
-                Some(u) => {
-                    upscaled = u;
-                    &upscaled
-                }
-                None => t,
-            };
+            let upscaled = upscale_patch_kernel(&n, t, var.as_tensor().dims())?;
+            let t = upscaled.as_ref().unwrap_or(t);
             if t.dims() != var.as_tensor().dims() {
                 return Err(file_err(
                     path,
@@ -185,8 +179,6 @@ pub fn agent_of(cfg: &ModelConfig, tok: &Tokenizer, prm: Vlm, pgvla: Vlm) -> Res
     )?))
 }
 
-/// The runtime's atomic write, creating the parent directory first.
-/// A saved module's tensors by name, each dense (the file may be f32, f16 or int8).
 /// A patch embedding of `p`-pixel patches (`[hidden, 3 p p]`) as one of `s p`-pixel patches,
 /// where this model reads frames `s` times larger with the same patch grid: each weight
 /// spreads over the `s x s` pixels its pixel became, divided by `s^2`. The tower then computes
@@ -224,12 +216,14 @@ fn upscale_patch_kernel(
     Ok(Some(up))
 }
 
+/// A saved module's tensors by name, each dense (the file may be f32, f16 or int8).
 fn read_tensors(path: &Path) -> Result<BTreeMap<String, candle_core::Tensor>> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e))?;
     let store = io::deserialize(&path.display().to_string(), &bytes, true)?;
     Ok(io::dense_tensors(&store)?)
 }
 
+/// The runtime's atomic write, creating the parent directory first.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).map_err(|e| file_err(d, e))?;

@@ -924,15 +924,22 @@ fn a_prm_of_another_window_is_refused_without_stage_one_and_nothing_is_written()
     }
 }
 
-#[test]
-fn a_grown_policy_starts_as_the_one_it_grew_from() {
-    use pthink_runtime::Piece;
-    let s = setup();
-    let (_, pg) = modules(&s);
+/// The setup's policy, saved to `pg.safetensors` in a fresh directory, and the positions a
+/// module built to load it needs.
+fn saved_policy(s: &Setup) -> (TrainModule, tempfile::TempDir, std::path::PathBuf, usize) {
+    let (_, pg) = modules(s);
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("pg.safetensors");
     pg.save(&f).unwrap();
     let max = s.model.max_sequence(pthink_runtime::Module::Prm) + 64;
+    (pg, dir, f, max)
+}
+
+#[test]
+fn a_grown_policy_starts_as_the_one_it_grew_from() {
+    use pthink_runtime::Piece;
+    let s = setup();
+    let (pg, dir, f, max) = saved_policy(&s);
     let layers = s.model.pgvla.llm.num_hidden_layers;
     let mut deeper = s.model.pgvla.clone();
     deeper.llm.num_hidden_layers = layers + 2;
@@ -964,11 +971,7 @@ fn a_grown_policy_starts_as_the_one_it_grew_from() {
 #[test]
 fn a_tower_on_larger_frames_starts_as_the_old_one_on_pooled_frames() {
     let s = setup();
-    let (_, pg) = modules(&s);
-    let dir = tempfile::tempdir().unwrap();
-    let f = dir.path().join("pg.safetensors");
-    pg.save(&f).unwrap();
-    let max = s.model.max_sequence(pthink_runtime::Module::Prm) + 64;
+    let (pg, _dir, f, max) = saved_policy(&s);
     let (p, size) = (
         s.model.pgvla.vision.patch_size,
         s.model.pgvla.vision.image_size,
