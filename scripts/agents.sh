@@ -14,7 +14,8 @@
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
-# second run reads the first's expert data (--experts-from) instead of rolling out again, and
+# second run reads the first's expert data (--experts-from) instead of rolling out again (so
+# does a first run where another seed's or an earlier run's is on disk), and
 # a second seed's `full` the first seed's stage-2 labels too (the same PRM).
 # Alone on a 2-core machine: `no-progress` about 75-100 min, `full` about 2.5 h, SAPP about
 # 10 min. runs/ is scratch: keep a run that a session cut off with scripts/keep.sh; this script
@@ -65,16 +66,21 @@ if [[ ! -d "$prm" ]]; then
   prm="$sapp/model"
 fi
 
-run "$np" --variant no-progress --base "$base" "${recipe[@]}"
-# Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from;
-# the trainer checks both fingerprints and makes its own where they differ.
-from=()
-for ck in "${fulls[@]}" "$np/checkpoint"; do
-  if [[ "$ck" != "$full/checkpoint" && -f "$ck/experts.bin" ]]; then
-    from=(--experts-from "$ck/experts.bin")
-    break
-  fi
-done
+# Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from:
+# any other run's, whichever of the two runs goes first; the trainer checks both fingerprints
+# and makes its own where they differ.
+experts_from() {
+  local own="$1/checkpoint" ck
+  for ck in "${fulls[@]}" "$np/checkpoint"; do
+    if [[ "$ck" != "$own" && -f "$ck/experts.bin" ]]; then
+      echo "--experts-from=$ck/experts.bin"
+      return
+    fi
+  done
+}
+mapfile -t from < <(experts_from "$np")
+run "$np" --variant no-progress --base "$base" "${from[@]}" "${recipe[@]}"
+mapfile -t from < <(experts_from "$full")
 run "$full" --variant full --init "$prm" --stages 2,3 --prefix-progress --time-prior 8.0 \
   --set prm_window=32 --set progress_slot=true "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \

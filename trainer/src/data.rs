@@ -226,8 +226,15 @@ impl TrajectoryRecord {
                     TrainError::Invalid(format!("pool: unknown action `{name}`"))
                 })?);
         }
+        if let Some(&d) = self.decisions.iter().find(|&&d| d > actions.len()) {
+            return Err(TrainError::Invalid(format!(
+                "pool: episode index {}: a decision at step {d} after only {} actions",
+                self.episode_index,
+                actions.len()
+            )));
+        }
         let mut next = 0;
-        for (i, &d) in self.decisions.iter().enumerate() {
+        for &d in &self.decisions {
             while next < d {
                 env.step(actions[next]);
                 next += 1;
@@ -235,7 +242,6 @@ impl TrajectoryRecord {
             let f = env.observe();
             size = (f.width as usize, f.height as usize);
             frames.push(f.data);
-            let _ = i;
         }
         Ok(Trajectory {
             episode_id: episode.episode_id,

@@ -351,18 +351,37 @@ impl Trainer {
             }
             t.prm.load(&ck.join(safetensors_name(Module::Prm.name())))?;
             t.pg.load(&ck.join(safetensors_name(Module::PgVla.name())))?;
-            let mut runner = Runner::new(&t.train, t.camera());
-            let mut pool = Vec::with_capacity(t.state.pool.len());
-            for r in &t.state.pool {
-                let mut tr = r.replay(&mut runner, &t.train, &t.tok)?;
-                t.features(&mut [&mut tr])?;
-                pool.push(tr);
-            }
-            t.pool = pool;
+            t.pool = t
+                .replay_pool()
+                .map_err(|e| file_err(&ck.join("state.json"), e))?;
         } else {
             t.initialise()?;
         }
         Ok(t)
+    }
+
+    /// The DAgger pool rebuilt from `state.json`'s records: replayed on all cores, in parts
+    /// (so that only one part's frames are held before the frozen tower's features replace
+    /// them), in the records' order.
+    fn replay_pool(&self) -> Result<Vec<Trajectory>> {
+        use rayon::prelude::*;
+        const PART: usize = 512;
+        let (train, camera, tok) = (&self.train, self.camera(), &self.tok);
+        let mut pool = Vec::with_capacity(self.state.pool.len());
+        for part in self.state.pool.chunks(PART) {
+            let mut replayed: Vec<Trajectory> = crate::parallel::install(|| {
+                part.par_iter()
+                    .map_init(
+                        || Runner::new(train, camera),
+                        |runner, r| r.replay(runner, train, tok),
+                    )
+                    .collect::<Result<Vec<_>>>()
+            })?;
+            let mut refs: Vec<&mut Trajectory> = replayed.iter_mut().collect();
+            self.features(&mut refs)?;
+            pool.extend(replayed);
+        }
+        Ok(pool)
     }
 
     /// The weights a new run starts from: the base (both modules), then `--init`'s; a frozen

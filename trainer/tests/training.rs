@@ -1021,3 +1021,29 @@ fn a_hand_edited_run_json_is_checked_on_resume() {
         "{e}"
     );
 }
+
+#[test]
+fn a_dagger_pool_record_that_cannot_be_replayed_is_named_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    // Killed in stage 2 after its DAgger round, so that the checkpoint holds a pool.
+    let mut t = Trainer::create(dir.path(), tiny_spec(|_| {})).unwrap();
+    t.stop_after = Some(11);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    let path = dir.path().join("checkpoint/state.json");
+    let mut state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let record = &mut state["pool"][0];
+    let actions = record["actions"].as_array().unwrap().len();
+    let decisions = record["decisions"].as_array_mut().unwrap();
+    *decisions.last_mut().unwrap() = serde_json::json!(actions + 5);
+    std::fs::write(&path, state.to_string()).unwrap();
+    let e = Trainer::resume(dir.path())
+        .err()
+        .expect("a decision past the record's actions must be refused")
+        .to_string();
+    assert!(
+        e.contains("state.json") && e.contains(&format!("step {}", actions + 5)),
+        "{e}"
+    );
+}
