@@ -215,6 +215,12 @@ pub struct TrainConfig {
     /// VLN-CE's DAgger trains mostly on its aggregated on-policy data.
     #[serde(default)]
     pub dagger_share: f64,
+    /// Loss weight (a factor on the others) of a DAgger-pool decision point whose expert chunk
+    /// starts with stop: the pool's rollouts seldom stand at the goal (2.6% of its points
+    /// against 12.7% of the expert's), so without it a pool-heavy stage 2 learns to stop too
+    /// rarely (docs/METHOD.md, stage 2). Runs written before it existed read 1.
+    #[serde(default = "one_f64")]
+    pub dagger_stop_weight: f64,
     /// Weight of the instruction-reasoning auxiliary loss.
     pub aux_weight: f64,
     /// GRPO group size N.
@@ -279,6 +285,10 @@ fn yes() -> bool {
     true
 }
 
+fn one_f64() -> f64 {
+    1.0
+}
+
 fn default_inflection() -> f64 {
     1.0
 }
@@ -318,6 +328,7 @@ impl TrainConfig {
             dagger_episodes: 150,
             dagger_beta: 0.5,
             dagger_share: 0.0,
+            dagger_stop_weight: 1.0,
             aux_weight: 1.0,
             group: 4,
             ppcf_states: 2,
@@ -416,6 +427,12 @@ impl TrainConfig {
                 self.dagger_beta
             ));
         }
+        if !(self.dagger_stop_weight.is_finite() && self.dagger_stop_weight > 0.0) {
+            return bad(format!(
+                "dagger_stop_weight {} must be a positive number",
+                self.dagger_stop_weight
+            ));
+        }
         Ok(())
     }
 }
@@ -442,5 +459,20 @@ mod tests {
         let mut c = ok.clone();
         c.dagger_share = 1.0;
         assert!(c.validate().is_ok());
+        for w in [0.0, -1.0, f64::NAN] {
+            let mut c = ok.clone();
+            c.dagger_stop_weight = w;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("dagger_stop_weight"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_run_written_before_the_pool_stop_weight_reads_one() {
+        let c = TrainConfig::new("small", Variant::Full, 0).unwrap();
+        let mut v = serde_json::to_value(&c).unwrap();
+        v.as_object_mut().unwrap().remove("dagger_stop_weight");
+        let back: TrainConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.dagger_stop_weight, 1.0);
     }
 }

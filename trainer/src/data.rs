@@ -44,6 +44,8 @@ pub struct Trajectory {
     /// computed once and reused by every pass over this trajectory and by both modules
     /// (docs/METHOD.md, "Frozen vision"). `None` while the tower trains or until computed.
     pub features: Option<candle_core::Tensor>,
+    /// A DAgger rollout (the agent chose some of its actions), not the expert's own path.
+    pub on_policy: bool,
 }
 
 impl Trajectory {
@@ -147,6 +149,7 @@ pub fn rollout(
         actions: Vec::new(),
         progress: Vec::new(),
         features: None,
+        on_policy: matches!(driver, Driver::Mixed { .. }),
     };
     while !env.done() && t.frames.len() < max_decisions {
         let f = env.observe();
@@ -255,6 +258,7 @@ impl TrajectoryRecord {
             actions,
             progress: self.progress.clone(),
             features: None,
+            on_policy: true,
         })
     }
 }
@@ -378,6 +382,7 @@ pub fn read_offline(dir: &Path, tok: &Tokenizer, k: usize) -> Result<Vec<Traject
             actions: Vec::new(),
             progress: vec![None; n_frames],
             features: None,
+            on_policy: false,
         });
     }
     Ok(out)

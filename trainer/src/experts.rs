@@ -320,6 +320,7 @@ pub fn read(
                 actions,
                 progress: vec![None; t],
                 features,
+                on_policy: false,
             },
         ));
     }

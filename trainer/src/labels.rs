@@ -181,6 +181,7 @@ mod tests {
             actions: Vec::new(),
             progress,
             features: None,
+            on_policy: false,
         }
     }
 

@@ -17,6 +17,7 @@ use pthink_runtime::{
     numeric_progress_text, Mode, ModelConfig, Module, Piece, ProgressDecode, ProgressKind,
     Tokenizer, Vlm,
 };
+use pthink_sim::Action;
 use std::collections::BTreeMap;
 
 pub type Metrics = BTreeMap<String, f64>;
@@ -807,12 +808,25 @@ fn layout(
 }
 
 /// The loss weight of decision point `t`: `inflection_weight` where the expert's action
-/// changes (VLN-CE), 1 elsewhere.
-pub fn point_weight(traj: &Trajectory, t: usize, inflection_weight: f64) -> f64 {
-    if traj.inflection(t) {
+/// changes (VLN-CE), 1 elsewhere; times `pool_stop_weight` where a DAgger rollout's expert
+/// chunk starts with stop (`dagger_stop_weight`: the pool's rollouts seldom stand at the goal,
+/// so they teach stops far more rarely than the expert's paths do).
+pub fn point_weight(
+    traj: &Trajectory,
+    t: usize,
+    inflection_weight: f64,
+    pool_stop_weight: f64,
+) -> f64 {
+    let w = if traj.inflection(t) {
         inflection_weight
     } else {
         1.0
+    };
+    let stop = Action::Stop.index();
+    if traj.on_policy && traj.labels.get(t).and_then(|l| l.first()) == Some(&stop) {
+        w * pool_stop_weight
+    } else {
+        w
     }
 }
 
@@ -859,7 +873,7 @@ pub fn pgpp_batch(
         if traj.inflection(p.t) {
             add(&mut m, "inflections", 1.0);
         }
-        let w = point_weight(traj, p.t, inflection_weight);
+        let w = point_weight(traj, p.t, inflection_weight, ctx.cfg.dagger_stop_weight);
         seqs[p.seq].targets(p.row + p.len - k, &targets, w as f32, group);
     }
     let group = placed.len();
@@ -952,7 +966,11 @@ pub fn pgpp_sharded(
 ) -> Result<(GradStore, f64, Metrics)> {
     let norm: f64 = items
         .iter()
-        .flat_map(|(t, steps)| steps.iter().map(|&i| point_weight(t, i, inflection_weight)))
+        .flat_map(|(t, steps)| {
+            steps
+                .iter()
+                .map(|&i| point_weight(t, i, inflection_weight, ctx.cfg.dagger_stop_weight))
+        })
         .sum();
     let sizes: Vec<usize> = items.iter().map(|(_, s)| s.len()).collect();
     grads_in_parallel(&balance(&sizes, shards), |part| {
@@ -962,4 +980,43 @@ pub fn pgpp_sharded(
             .collect();
         pgpp_batch(pg, &sub, ctx, inflection_weight, norm)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three decision points, one action apart: forward, forward, then the stop.
+    fn walk(on_policy: bool) -> Trajectory {
+        let (f, s) = (Action::Forward25.index(), Action::Stop.index());
+        Trajectory {
+            episode_id: 0,
+            scene_id: String::new(),
+            instruction_text: String::new(),
+            instruction: Vec::new(),
+            frames: vec![Vec::new(); 3],
+            frame_size: (1, 1),
+            labels: vec![vec![f, f, s], vec![f, s, s], vec![s, s, s]],
+            decisions: vec![0, 1, 2],
+            actions: vec![Action::Forward25, Action::Forward25],
+            progress: vec![None; 3],
+            features: None,
+            on_policy,
+        }
+    }
+
+    #[test]
+    fn the_pool_stop_weight_multiplies_only_a_dagger_rollouts_stops() {
+        // Point 0 is an inflection (the first), point 1 is not, point 2 is (forward -> stop).
+        let expert = walk(false);
+        let pool = walk(true);
+        let w = |t: &Trajectory, i| point_weight(t, i, 3.2, 5.0);
+        assert_eq!(
+            [w(&expert, 0), w(&expert, 1), w(&expert, 2)],
+            [3.2, 1.0, 3.2]
+        );
+        assert_eq!([w(&pool, 0), w(&pool, 1), w(&pool, 2)], [3.2, 1.0, 16.0]);
+        // At 1 the pool weighs as the expert's paths do.
+        assert_eq!(point_weight(&pool, 2, 3.2, 1.0), 3.2);
+    }
 }
