@@ -180,6 +180,11 @@ struct ServeArgs {
     /// Actions executed per call (E, 1..=3).
     #[arg(long, default_value_t = 3)]
     executed: usize,
+    /// Break two-cycles of turns: after a call that turned one way and one that turned
+    /// straight back, the next may not start by turning the first way again (greedy decoding
+    /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
+    #[arg(long)]
+    break_cycles: bool,
     /// Also serve this directory's static files, e.g. the browser demo: `--web wasm/web`
     /// (build it first with `bash wasm/build.sh`).
     #[arg(long)]
@@ -306,6 +311,11 @@ struct EvalArgs {
     /// Actions executed per model call (E, 1..=3).
     #[arg(long, default_value_t = 3)]
     executed: usize,
+    /// Break two-cycles of turns: after a call that turned one way and one that turned
+    /// straight back, the next may not start by turning the first way again (greedy decoding
+    /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
+    #[arg(long)]
+    break_cycles: bool,
     #[arg(long, default_value = "val_unseen")]
     split: Split,
     /// Evaluate the first N episodes of the split.

@@ -28,6 +28,13 @@ pub struct AgentOptions {
     pub speculative: bool,
     /// Encode each frame once and extend the KV caches (false: recompute everything per call).
     pub cache: bool,
+    /// Break two-cycles of turns. Greedy decoding from the same view picks the same chunk, so
+    /// an agent that turns one way and then straight back (only turns in both calls, to
+    /// opposite sides) is back where the loop started and would repeat it to the step limit.
+    /// With this on, the first action after such a pair may not turn to the older call's side:
+    /// the most probable of the other actions is taken instead. Off by default.
+    #[serde(default)]
+    pub break_cycles: bool,
 }
 
 impl Default for AgentOptions {
@@ -36,6 +43,7 @@ impl Default for AgentOptions {
             executed: 3,
             speculative: true,
             cache: true,
+            break_cycles: false,
         }
     }
 }
@@ -267,6 +275,7 @@ impl Agent {
             instruction: ids,
             pixels: Vec::new(),
             steps: 0,
+            turns: [None, None],
         })
     }
 
@@ -366,6 +375,41 @@ pub struct Episode {
     /// Preprocessed frames, kept for the sampled mode (which re-encodes every call).
     pixels: Vec<Tensor>,
     steps: usize,
+    /// The turn side of the last two calls' executed actions, oldest first (`turn_side`).
+    turns: [Option<Side>; 2],
+}
+
+/// The side an action turns to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Side {
+    Left,
+    Right,
+}
+
+/// `Some(side)` when every one of `actions` (indices into [`ACTION_NAMES`]) turns to that
+/// side; `None` for an empty list, a forward move, a stop or a mix of sides.
+fn turn_side(actions: &[usize]) -> Option<Side> {
+    let side = |i: usize| match ACTION_NAMES.get(i) {
+        Some(n) if n.starts_with("left") => Some(Side::Left),
+        Some(n) if n.starts_with("right") => Some(Side::Right),
+        _ => None,
+    };
+    let first = side(*actions.first()?)?;
+    actions
+        .iter()
+        .all(|&i| side(i) == Some(first))
+        .then_some(first)
+}
+
+/// The actions the first of a chunk may not be under `break_cycles`: after two calls that
+/// turned to opposite sides, every action that turns to the older call's side.
+fn cycle_breaking_mask(turns: &[Option<Side>; 2]) -> Vec<usize> {
+    match turns {
+        [Some(a), Some(b)] if a != b => (0..ACTION_NAMES.len())
+            .filter(|&i| turn_side(&[i]) == Some(*a))
+            .collect(),
+        _ => Vec::new(),
+    }
 }
 
 /// `[1, 3, size, size]` in [-1, 1] from RGB bytes (bilinear resize when sizes differ).
@@ -594,12 +638,18 @@ impl Episode {
         self.pgvla
             .cache
             .skip_positions(cfg.policy_gap(progress.len()));
+        let forbid = if opts.break_cycles {
+            cycle_breaking_mask(&self.turns)
+        } else {
+            Vec::new()
+        };
         let chunk = decode_actions(
             &agent.pgvla,
             &mut self.pgvla.cache,
             &suffix,
             &sp.action,
             cfg.chunk,
+            &forbid,
             None,
         )?;
         let pg_decoded = self.pgvla.cache.len() - ck;
@@ -614,6 +664,8 @@ impl Episode {
         if let Some(p) = actions.iter().position(|a| a.name == "stop") {
             actions.truncate(p + 1);
         }
+        let executed: Vec<usize> = actions.iter().map(|a| a.index).collect();
+        self.turns = [self.turns[1], turn_side(&executed)];
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
         Ok(StepOutput {
             actions,
@@ -659,5 +711,42 @@ fn named(a: &DecodedAction) -> ChosenAction {
         index: a.index,
         name: ACTION_NAMES[a.index].to_string(),
         prob: a.prob,
+    }
+}
+
+#[cfg(test)]
+mod cycle_tests {
+    use super::*;
+
+    fn index(name: &str) -> usize {
+        ACTION_NAMES.iter().position(|n| *n == name).unwrap()
+    }
+
+    #[test]
+    fn a_call_turns_to_a_side_only_when_all_its_actions_do() {
+        let (l45, l15, r30) = (index("left_45"), index("left_15"), index("right_30"));
+        let (f75, stop) = (index("forward_75"), index("stop"));
+        assert_eq!(turn_side(&[l45, l15, l45]), Some(Side::Left));
+        assert_eq!(turn_side(&[r30]), Some(Side::Right));
+        assert_eq!(turn_side(&[l45, r30]), None);
+        assert_eq!(turn_side(&[l45, f75]), None);
+        assert_eq!(turn_side(&[stop]), None);
+        assert_eq!(turn_side(&[]), None);
+    }
+
+    #[test]
+    fn only_a_turn_and_its_reversal_forbid_the_older_side() {
+        let lefts: Vec<usize> = ["left_15", "left_30", "left_45"].map(index).into();
+        let rights: Vec<usize> = ["right_15", "right_30", "right_45"].map(index).into();
+        let (l, r) = (Some(Side::Left), Some(Side::Right));
+        let mut got = cycle_breaking_mask(&[l, r]);
+        got.sort();
+        assert_eq!(got, lefts);
+        let mut got = cycle_breaking_mask(&[r, l]);
+        got.sort();
+        assert_eq!(got, rights);
+        for turns in [[l, l], [None, r], [l, None], [None, None]] {
+            assert!(cycle_breaking_mask(&turns).is_empty(), "{turns:?}");
+        }
     }
 }

@@ -295,20 +295,33 @@ pub struct DecodedAction {
 
 /// Constrained action decoding: feeds `prompt` (ending with the actions marker), then picks
 /// exactly `k` tokens among `actions`, each fed back through the cache for the next. The
-/// grammar cannot produce anything but a valid chunk.
+/// grammar cannot produce anything but a valid chunk. The first may not be one of
+/// `forbid_first` (indices into `actions`; `AgentOptions::break_cycles`).
 pub fn decode_actions(
     vlm: &Vlm,
     cache: &mut KvCache,
     prompt: &[u32],
     actions: &[u32; 10],
     k: usize,
+    forbid_first: &[usize],
     mut sampler: Option<&mut Sampler>,
 ) -> Result<Vec<DecodedAction>> {
+    if forbid_first.len() >= actions.len() || forbid_first.iter().any(|&i| i >= actions.len()) {
+        candle_core::bail!(
+            "forbidden first actions {forbid_first:?}: expected some of 0..{}, not all",
+            actions.len()
+        );
+    }
     let mut out = Vec::with_capacity(k);
     let h = vlm.forward(&[Piece::Tokens(prompt)], Some(cache), Mode::Infer)?;
     let mut logits = last_logits(vlm, &h)?;
     for j in 0..k {
-        let restricted: Vec<f32> = actions.iter().map(|&a| logits[a as usize]).collect();
+        let mut restricted: Vec<f32> = actions.iter().map(|&a| logits[a as usize]).collect();
+        if j == 0 {
+            for &i in forbid_first {
+                restricted[i] = f32::NEG_INFINITY;
+            }
+        }
         let lp = log_softmax(&restricted, 1.0);
         let index = match sampler.as_deref_mut() {
             Some(s) => s.sample(&restricted).0,

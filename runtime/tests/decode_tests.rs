@@ -74,8 +74,16 @@ fn the_action_grammar_always_yields_k_valid_actions() {
             .collect();
         for k in 1..=3 {
             let mut cache = KvCache::new(&cfg.prm.llm, 32).unwrap();
-            let out = decode_actions(&vlm, &mut cache, &prompt, &sp.action, k, Some(&mut sampler))
-                .unwrap();
+            let out = decode_actions(
+                &vlm,
+                &mut cache,
+                &prompt,
+                &sp.action,
+                k,
+                &[],
+                Some(&mut sampler),
+            )
+            .unwrap();
             assert_eq!(out.len(), k);
             for a in &out {
                 assert!(a.index < 10);
@@ -83,6 +91,51 @@ fn the_action_grammar_always_yields_k_valid_actions() {
             }
         }
     }
+}
+
+#[test]
+fn a_forbidden_first_action_gives_the_next_most_probable_one() {
+    let tok = common::tokenizer();
+    let cfg = common::config(&tok);
+    let sp = tok.special.clone();
+    let vlm = common::vlm(&cfg, &common::vars(&cfg, 4));
+    let prompt = [3u32, 7, 11, sp.actions];
+    let decode = |forbid: &[usize]| {
+        let mut cache = KvCache::new(&cfg.prm.llm, 32).unwrap();
+        decode_actions(&vlm, &mut cache, &prompt, &sp.action, 3, forbid, None)
+    };
+    let free = decode(&[]).unwrap();
+    let best = free[0].index;
+    let masked = decode(&[best]).unwrap();
+    let m = masked[0].index;
+    assert_ne!(m, best);
+    // All but two allowed: the first action is the more probable of the two.
+    let pair = |a: usize, b: usize| {
+        let forbid: Vec<usize> = (0..10).filter(|&j| j != a && j != b).collect();
+        decode(&forbid).unwrap()[0]
+    };
+    for i in (0..10).filter(|&i| i != best && i != m) {
+        assert_eq!(
+            pair(m, i).index,
+            m,
+            "action {i} beats the masked choice {m}"
+        );
+    }
+    // And its probability is renormalised over the allowed actions: p_m / (1 - p_best), with
+    // p_m from the pair (best, m), where best wins with p_best / (p_best + p_m).
+    let q = pair(best, m);
+    assert_eq!(q.index, best);
+    let (p_best, q) = (free[0].prob as f64, q.prob as f64);
+    let p_m = p_best * (1.0 - q) / q;
+    assert!(
+        (masked[0].prob as f64 - p_m / (1.0 - p_best)).abs() < 1e-4,
+        "{} against {}",
+        masked[0].prob,
+        p_m / (1.0 - p_best)
+    );
+    // Forbidding every action, or one that does not exist, is an error, not a panic.
+    assert!(decode(&(0..10).collect::<Vec<_>>()).is_err());
+    assert!(decode(&[10]).is_err());
 }
 
 #[test]

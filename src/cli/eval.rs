@@ -80,6 +80,7 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
             let mut agent = Agent::load_on(&dir, args.precision, &args.device.device)
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
             agent.options.executed = args.executed;
+            agent.options.break_cycles = args.break_cycles;
             let size = agent.image_size() as u32;
             let agent = Arc::new(agent);
             let (policy, name) = if args.oracle_progress {
