@@ -11,7 +11,7 @@ use crate::history::history_frames;
 use crate::model::{Mode, Piece, Vlm};
 use crate::model_dir::{ModelDir, Module};
 use crate::prompt;
-use crate::tokenizer::{Tokenizer, ACTION_NAMES};
+use crate::tokenizer::{Tokenizer, ACTIONS, ACTION_NAMES};
 use crate::weights::{io, Loader, Precision, Store};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -386,12 +386,12 @@ enum Side {
     Right,
 }
 
-/// `Some(side)` when every one of `actions` (indices into [`ACTION_NAMES`]) turns to that
+/// `Some(side)` when every one of `actions` (indices into [`ACTIONS`]) turns to that
 /// side; `None` for an empty list, a forward move, a stop or a mix of sides.
 fn turn_side(actions: &[usize]) -> Option<Side> {
-    let side = |i: usize| match ACTION_NAMES.get(i) {
-        Some(n) if n.starts_with("left") => Some(Side::Left),
-        Some(n) if n.starts_with("right") => Some(Side::Right),
+    let side = |i: usize| match ACTIONS.get(i).map(|a| a.turn_deg) {
+        Some(d) if d > 0.0 => Some(Side::Left),
+        Some(d) if d < 0.0 => Some(Side::Right),
         _ => None,
     };
     let first = side(*actions.first()?)?;

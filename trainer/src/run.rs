@@ -364,24 +364,33 @@ impl Trainer {
     /// (so that only one part's frames are held before the frozen tower's features replace
     /// them), in the records' order.
     fn replay_pool(&self) -> Result<Vec<Trajectory>> {
-        use rayon::prelude::*;
         const PART: usize = 512;
-        let (train, camera, tok) = (&self.train, self.camera(), &self.tok);
         let mut pool = Vec::with_capacity(self.state.pool.len());
         for part in self.state.pool.chunks(PART) {
-            let mut replayed: Vec<Trajectory> = crate::parallel::install(|| {
-                part.par_iter()
-                    .map_init(
-                        || Runner::new(train, camera),
-                        |runner, r| r.replay(runner, train, tok),
-                    )
-                    .collect::<Result<Vec<_>>>()
-            })?;
+            let mut replayed =
+                self.on_runners(part, |runner, r| r.replay(runner, &self.train, &self.tok))?;
             let mut refs: Vec<&mut Trajectory> = replayed.iter_mut().collect();
             self.features(&mut refs)?;
             pool.extend(replayed);
         }
         Ok(pool)
+    }
+
+    /// `f` over `items` on all cores, each thread with its own [`Runner`] of the train split;
+    /// the results in `items`' order.
+    fn on_runners<T: Sync, R: Send>(
+        &self,
+        items: &[T],
+        f: impl Fn(&mut Runner, &T) -> Result<R> + Sync + Send,
+    ) -> Result<Vec<R>> {
+        use rayon::prelude::*;
+        let (train, camera) = (&*self.train, self.camera());
+        crate::parallel::install(|| {
+            items
+                .par_iter()
+                .map_init(|| Runner::new(train, camera), |runner, x| f(runner, x))
+                .collect::<Result<Vec<_>>>()
+        })
     }
 
     /// The weights a new run starts from: the base (both modules), then `--init`'s; a frozen
@@ -864,38 +873,27 @@ impl Trainer {
         picks: &[(usize, usize, u64)],
         mixed: Option<(&Arc<Agent>, f64)>,
     ) -> Result<Vec<(usize, Trajectory)>> {
-        use rayon::prelude::*;
-        let train = self.train.clone();
-        let camera = self.camera();
-        let (tok, chunk) = (&self.tok, self.model.chunk);
-        let mut done: Vec<(usize, Trajectory)> = crate::parallel::install(|| {
-            picks
-                .par_iter()
-                .map_init(
-                    || Runner::new(&train, camera),
-                    |runner, &(i, max, seed)| {
-                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                        let driver = match mixed {
-                            None => Driver::Expert,
-                            Some((agent, beta)) => Driver::Mixed {
-                                agent,
-                                beta,
-                                rng: &mut rng,
-                            },
-                        };
-                        let t = data::rollout(
-                            runner,
-                            &train.episodes[i],
-                            tok,
-                            chunk,
-                            chunk,
-                            max,
-                            driver,
-                        )?;
-                        Ok((i, t))
-                    },
-                )
-                .collect::<Result<Vec<_>>>()
+        let chunk = self.model.chunk;
+        let mut done = self.on_runners(picks, |runner, &(i, max, seed)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let driver = match mixed {
+                None => Driver::Expert,
+                Some((agent, beta)) => Driver::Mixed {
+                    agent,
+                    beta,
+                    rng: &mut rng,
+                },
+            };
+            let t = data::rollout(
+                runner,
+                &self.train.episodes[i],
+                &self.tok,
+                chunk,
+                chunk,
+                max,
+                driver,
+            )?;
+            Ok((i, t))
         })?;
         {
             let mut refs: Vec<&mut Trajectory> = done.iter_mut().map(|(_, t)| t).collect();

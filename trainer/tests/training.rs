@@ -303,17 +303,23 @@ fn log_events(dir: &std::path::Path, name: &str) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// A tiny run in `dir` killed in stage 2 after its DAgger round (6 SAPP steps, then 5 of
+/// PGPP; the last checkpoint is after PGPP step 4, so one step is lost and redone on resume).
+/// The trainer is returned alive: it still holds the run's lock.
+fn killed_after_dagger(dir: &std::path::Path) -> Trainer {
+    let mut t = Trainer::create(dir, tiny_spec(|_| {})).unwrap();
+    t.stop_after = Some(11);
+    t.run(&mut Quiet).unwrap();
+    t
+}
+
 #[test]
 fn a_killed_and_resumed_run_ends_with_the_same_parameters() {
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     let mut t = Trainer::create(a.path(), tiny_spec(|_| {})).unwrap();
     t.run(&mut Quiet).unwrap();
-    // Killed in stage 2 after the DAgger round (6 SAPP steps, then 5 of PGPP; the last
-    // checkpoint is after PGPP step 4, so one step is lost and redone).
-    let mut t = Trainer::create(b.path(), tiny_spec(|_| {})).unwrap();
-    t.stop_after = Some(11);
-    t.run(&mut Quiet).unwrap();
+    let t = killed_after_dagger(b.path());
     assert!(
         !b.path().join("model").exists(),
         "the interrupted run must not have finished"
@@ -1025,11 +1031,8 @@ fn a_hand_edited_run_json_is_checked_on_resume() {
 #[test]
 fn a_dagger_pool_record_that_cannot_be_replayed_is_named_on_resume() {
     let dir = tempfile::tempdir().unwrap();
-    // Killed in stage 2 after its DAgger round, so that the checkpoint holds a pool.
-    let mut t = Trainer::create(dir.path(), tiny_spec(|_| {})).unwrap();
-    t.stop_after = Some(11);
-    t.run(&mut Quiet).unwrap();
-    drop(t);
+    // The checkpoint holds a DAgger pool.
+    drop(killed_after_dagger(dir.path()));
     let path = dir.path().join("checkpoint/state.json");
     let mut state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
