@@ -540,8 +540,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
     if a.episodes > 0 {
         plots::granularity(&for_plot, &a.out)?;
     }
-    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside %: all (t < W / t >= W) | policy NLL: frames / black / prior / step prior | NLL with true / empty progress | s/episode |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| variant | NE | OSR | SR | SPL | RxR SR | RxR SPL | |k_hat-k_true| | inside %: all (t < W / t >= W) | policy NLL: frames / black / prior / step prior | NLL with true / empty progress | NLL with own / other instruction | s/episode |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (n, v, r) in &rows {
         let s = &v.summary;
         let (rs, rp) = r.as_ref().map_or(("-".into(), "-".into()), |r| {
@@ -571,13 +571,19 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 _ => "-".into(),
             }
         });
+        let other = v.policy.as_ref().map_or("-".into(), |p| {
+            match (p.nll_same_instruction, p.nll_other_instruction) {
+                (Some(s), Some(o)) => format!("{s:.2} / {o:.2}"),
+                _ => "-".into(),
+            }
+        });
         let closed = if s.episodes == 0 {
             "- | - | - | - ".to_string()
         } else {
             format!("{:.2} | {:.1} | {:.1} | {:.1} ", s.ne, s.osr, s.sr, s.spl)
         };
         println!(
-            "| {n} | {closed}| {rs} | {rp} | {ae} | {ins} | {probe} | {oracle} | {:.2} |",
+            "| {n} | {closed}| {rs} | {rp} | {ae} | {ins} | {probe} | {oracle} | {other} | {:.2} |",
             v.seconds_per_episode
         );
     }

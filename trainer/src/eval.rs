@@ -112,6 +112,17 @@ pub struct PolicyProbe {
     /// `nll`: the policy ignores the progress.
     #[serde(default)]
     pub nll_empty_progress: Option<f64>,
+    /// Does the policy read the instruction? The NLL with the instruction of another episode
+    /// of the same house in its place (the split's next such episode; a progress text is cut
+    /// from that instruction at the same length), over the `other_samples` decision points of
+    /// episodes that have such a neighbour; `nll_same_instruction` is the real instruction's NLL
+    /// over those same points. Equal: the policy navigates on the frames alone.
+    #[serde(default)]
+    pub nll_other_instruction: Option<f64>,
+    #[serde(default)]
+    pub nll_same_instruction: Option<f64>,
+    #[serde(default)]
+    pub other_samples: usize,
 }
 
 /// A split's data set with its first `n` episodes (the sim's default generator).
@@ -362,13 +373,26 @@ pub fn policy_probe(
     let (mut nll, mut nll_black, mut acc, mut acc_black, mut acc_major) = (0.0, 0.0, 0.0, 0.0, 0);
     let text = agent.config.use_progress && agent.config.progress == ProgressKind::Text;
     let (mut nll_true, mut nll_empty) = (0.0, 0.0);
-    for ep in ds.episodes.iter().take(n) {
+    let (mut nll_other, mut nll_same) = (0.0, 0.0);
+    let episodes = &ds.episodes[..n.min(ds.episodes.len())];
+    for (i, ep) in episodes.iter().enumerate() {
         let traj = expert_with_progress(&mut runner, ep, agent, &mut rng)?;
         if traj.is_empty() {
             continue;
         }
         let steps: Vec<usize> = (0..traj.len()).collect();
         let (_, m) = stages::pgpp(&agent.pgvla, &traj, &steps, &ctx)?;
+        let neighbour = (1..episodes.len())
+            .map(|d| &episodes[(i + d) % episodes.len()])
+            .find(|o| o.scene_id == ep.scene_id && o.instruction_text != ep.instruction_text);
+        if let Some(o) = neighbour {
+            let tokens = agent.tokenizer.encode(&o.instruction_text)?;
+            let other = with_instruction(&traj, &o.instruction_text, &tokens);
+            let (_, mo) = stages::pgpp(&agent.pgvla, &other, &steps, &ctx)?;
+            nll_other += mo.get("nll").copied().unwrap_or(0.0);
+            nll_same += m.get("nll").copied().unwrap_or(0.0);
+            p.other_samples += traj.len();
+        }
         if text {
             let subs = ds
                 .ground_truth
@@ -420,7 +444,24 @@ pub fn policy_probe(
         p.nll_true_progress = Some(nll_true / s);
         p.nll_empty_progress = Some(nll_empty / s);
     }
+    if p.other_samples > 0 {
+        let so = p.other_samples as f64;
+        p.nll_other_instruction = Some(nll_other / so);
+        p.nll_same_instruction = Some(nll_same / so);
+    }
     Ok(p)
+}
+
+/// `traj` with `instruction` in place of its own; each progress text becomes the same number
+/// of `instruction`'s first tokens (at most all of them).
+fn with_instruction(traj: &data::Trajectory, text: &str, instruction: &[u32]) -> data::Trajectory {
+    let mut t = traj.clone();
+    t.instruction_text = text.to_string();
+    t.instruction = instruction.to_vec();
+    for p in t.progress.iter_mut().flatten() {
+        *p = instruction[..p.len().min(instruction.len())].to_vec();
+    }
+    t
 }
 
 /// Ranks from 1, ties given their mean rank.

@@ -426,20 +426,24 @@ fn policy_probe_scores_every_expert_decision_point() {
     let prm = TrainModule::new(&model.prm, 1, max).unwrap();
     let pg = TrainModule::new(&model.pgvla, 2, max).unwrap();
     let agent = module::agent(&model, &tok, &prm, &pg).unwrap();
-    let p = pthink_trainer::eval::policy_probe(&agent, Split::ValUnseen, 2, 10).unwrap();
+    // 13 episodes: val_unseen deals its episodes round the houses, so the first and the last
+    // of them share a house and the other 11 have no neighbour for the other-instruction probe.
+    let n = 13;
+    let p = pthink_trainer::eval::policy_probe(&agent, Split::ValUnseen, n, 10).unwrap();
     // The same expert trajectories, counted independently.
-    let ds = Dataset::standard(Split::ValUnseen, 2).unwrap();
+    let ds = Dataset::standard(Split::ValUnseen, n).unwrap();
     let mut runner = Runner::new(&ds, data::camera(model.pgvla.vision.image_size));
-    let points: usize = ds
+    let lens: Vec<usize> = ds
         .episodes
         .iter()
-        .take(2)
+        .take(n)
         .map(|e| {
             data::rollout(&mut runner, e, &tok, 3, 3, 200, Driver::Expert)
                 .unwrap()
                 .len()
         })
-        .sum();
+        .collect();
+    let points: usize = lens.iter().sum();
     assert_eq!(p.samples, points);
     // A random policy is near uniform over the vocabulary at each of the 3 actions (the NLL is
     // over the whole vocabulary, as trained); the fitted prior is far better.
@@ -452,8 +456,28 @@ fn policy_probe_scores_every_expert_decision_point() {
     assert!(model.use_progress);
     for v in [p.nll_true_progress, p.nll_empty_progress] {
         let v = v.expect("a progress-reading policy gets both counterfactual NLLs");
-        assert!((v - uniform).abs() < 0.5, "{v} vs {uniform}");
+        // Within a nat: an untrained decoder's logits are near flat, not flat.
+        assert!((v - uniform).abs() < 1.0, "{v} vs {uniform}");
     }
+    // The other-instruction probe scores exactly the points of episodes that have another
+    // episode of their house among the scored ones.
+    let paired: Vec<usize> = (0..n)
+        .filter(|&i| {
+            let e = &ds.episodes[i];
+            ds.episodes[..n]
+                .iter()
+                .any(|o| o.scene_id == e.scene_id && o.instruction_text != e.instruction_text)
+        })
+        .collect();
+    assert_eq!(paired, [0, n - 1], "the split's layout changed");
+    assert_eq!(p.other_samples, lens[0] + lens[n - 1]);
+    let same = p.nll_same_instruction.expect("scored");
+    let other = p.nll_other_instruction.expect("scored");
+    assert!((other - uniform).abs() < 1.0 && (same - uniform).abs() < 1.0);
+    assert!(
+        other != same,
+        "another instruction changes the prompt: {other} vs {same}"
+    );
 }
 
 #[test]
