@@ -185,6 +185,10 @@ struct ServeArgs {
     /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
     #[arg(long)]
     break_cycles: bool,
+    /// Back off a wall: after a call of only forward moves that left the frame as it was,
+    /// the next call may not start by moving forward (docs/METHOD.md, "Inference").
+    #[arg(long)]
+    unstick: bool,
     /// Also serve this directory's static files, e.g. the browser demo: `--web wasm/web`
     /// (build it first with `bash wasm/build.sh`).
     #[arg(long)]
@@ -316,6 +320,10 @@ struct EvalArgs {
     /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
     #[arg(long)]
     break_cycles: bool,
+    /// Back off a wall: after a call of only forward moves that left the frame as it was,
+    /// the next call may not start by moving forward (docs/METHOD.md, "Inference").
+    #[arg(long)]
+    unstick: bool,
     #[arg(long, default_value = "val_unseen")]
     split: Split,
     /// Evaluate the first N episodes of the split.

@@ -35,6 +35,12 @@ pub struct AgentOptions {
     /// the most probable of the other actions is taken instead. Off by default.
     #[serde(default)]
     pub break_cycles: bool,
+    /// Back off a wall. Forward moves stop at contact, so an agent that drives into a wall
+    /// sees the same frame again and greedy decoding drives on to the step limit. With this
+    /// on, when a call executed only forward moves and the next frame is the same, bit for
+    /// bit, as that call's, the next call's first action may not move forward. Off by default.
+    #[serde(default)]
+    pub unstick: bool,
 }
 
 impl Default for AgentOptions {
@@ -44,6 +50,7 @@ impl Default for AgentOptions {
             speculative: true,
             cache: true,
             break_cycles: false,
+            unstick: false,
         }
     }
 }
@@ -276,6 +283,7 @@ impl Agent {
             pixels: Vec::new(),
             steps: 0,
             turns: [None, None],
+            blocked: None,
         })
     }
 
@@ -377,6 +385,9 @@ pub struct Episode {
     steps: usize,
     /// The turn side of the last two calls' executed actions, oldest first (`turn_side`).
     turns: [Option<Side>; 2],
+    /// After a call that executed only forward moves: a hash of that call's frame (its bytes
+    /// and size), which the next frame matches when none of the moves got anywhere.
+    blocked: Option<u64>,
 }
 
 /// The side an action turns to.
@@ -410,6 +421,28 @@ fn cycle_breaking_mask(turns: &[Option<Side>; 2]) -> Vec<usize> {
             .collect(),
         _ => Vec::new(),
     }
+}
+
+/// Whether every one of `actions` (indices into [`ACTIONS`]) moves forward; false for none.
+fn all_forward(actions: &[usize]) -> bool {
+    !actions.is_empty()
+        && actions
+            .iter()
+            .all(|&i| ACTIONS.get(i).is_some_and(|a| a.forward_m > 0.0))
+}
+
+/// The actions that move forward: what `unstick` forbids against a wall.
+fn forward_mask() -> Vec<usize> {
+    (0..ACTIONS.len()).filter(|&i| all_forward(&[i])).collect()
+}
+
+/// A hash of a frame's bytes and size (deterministic: the std hasher with fixed keys).
+fn frame_hash(rgb: &[u8], width: usize, height: usize) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::hash::DefaultHasher::new();
+    (width, height).hash(&mut h);
+    rgb.hash(&mut h);
+    h.finish()
 }
 
 /// `[1, 3, size, size]` in [-1, 1] from RGB bytes (bilinear resize when sizes differ).
@@ -638,11 +671,15 @@ impl Episode {
         self.pgvla
             .cache
             .skip_positions(cfg.policy_gap(progress.len()));
-        let forbid = if opts.break_cycles {
+        let mut forbid = if opts.break_cycles {
             cycle_breaking_mask(&self.turns)
         } else {
             Vec::new()
         };
+        let hash = opts.unstick.then(|| frame_hash(rgb, width, height));
+        if hash.is_some() && hash == self.blocked {
+            forbid.extend(forward_mask());
+        }
         let chunk = decode_actions(
             &agent.pgvla,
             &mut self.pgvla.cache,
@@ -666,6 +703,7 @@ impl Episode {
         }
         let executed: Vec<usize> = actions.iter().map(|a| a.index).collect();
         self.turns = [self.turns[1], turn_side(&executed)];
+        self.blocked = hash.filter(|_| all_forward(&executed));
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
         Ok(StepOutput {
             actions,
@@ -732,6 +770,29 @@ mod cycle_tests {
         assert_eq!(turn_side(&[l45, f75]), None);
         assert_eq!(turn_side(&[stop]), None);
         assert_eq!(turn_side(&[]), None);
+    }
+
+    #[test]
+    fn a_wall_forbids_the_three_forward_moves_only_after_a_call_of_them() {
+        let forwards: Vec<usize> = ["forward_25", "forward_50", "forward_75"].map(index).into();
+        assert_eq!(forward_mask(), forwards);
+        let (f25, f75, l15, stop) = (
+            index("forward_25"),
+            index("forward_75"),
+            index("left_15"),
+            index("stop"),
+        );
+        assert!(all_forward(&[f75, f25, f75]));
+        for mixed in [&[f75, l15][..], &[f75, stop], &[stop], &[]] {
+            assert!(!all_forward(mixed), "{mixed:?}");
+        }
+        // The same bytes at the same size hash alike; a changed pixel or size does not.
+        let a = vec![7u8; 4 * 4 * 3];
+        let mut b = a.clone();
+        b[5] = 8;
+        assert_eq!(frame_hash(&a, 4, 4), frame_hash(&a.clone(), 4, 4));
+        assert_ne!(frame_hash(&a, 4, 4), frame_hash(&b, 4, 4));
+        assert_ne!(frame_hash(&a, 4, 4), frame_hash(&a, 2, 8));
     }
 
     #[test]

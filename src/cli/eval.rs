@@ -81,6 +81,8 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
             agent.options.executed = args.executed;
             agent.options.break_cycles = args.break_cycles;
+            agent.options.unstick = args.unstick;
+            agent.options.unstick = args.unstick;
             let size = agent.image_size() as u32;
             let agent = Arc::new(agent);
             let (policy, name) = if args.oracle_progress {

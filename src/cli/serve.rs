@@ -24,6 +24,7 @@ pub(crate) fn serve(args: ServeArgs) -> Result<()> {
         .with_context(|| format!("loading the model in {}", dir.display()))?;
     agent.options.executed = args.executed;
     agent.options.break_cycles = args.break_cycles;
+    agent.options.unstick = args.unstick;
     let limits = pthink_server::Limits {
         workers: args.workers.max(1),
         queue: args.queue,
