@@ -217,3 +217,44 @@ fn model_directories_load_with_clear_errors() {
     let err = load_err(Precision::Int8);
     assert!(err.contains("num_key_value_heads"), "{err}");
 }
+
+/// `unstick`: a call of only forward moves followed by the same frame (the agent hit a wall)
+/// makes the next call start with something other than a forward move; the same agent without
+/// the guard, fed the same frames, starts that call by moving forward.
+#[test]
+fn unstick_turns_away_from_a_frame_that_forward_moves_did_not_change() {
+    let forward = |name: &str| name.starts_with("forward_");
+    let mut triggered = 0;
+    for seed in 0..12 {
+        let plain = common::agent(Precision::F32, seed);
+        let mut guarded = Arc::try_unwrap(common::agent(Precision::F32, seed)).unwrap();
+        guarded.options.unstick = true;
+        let guarded = Arc::new(guarded);
+        let size = plain.image_size();
+        let text = common::TEXTS[seed as usize % common::TEXTS.len()];
+        let (mut a, mut b) = (plain.start(text).unwrap(), guarded.start(text).unwrap());
+        let wall = common::frame(size, 100 + seed);
+        let mut stuck = false;
+        for _ in 0..4 {
+            let (oa, ob) = (
+                a.step(&wall, size, size).unwrap(),
+                b.step(&wall, size, size).unwrap(),
+            );
+            if stuck {
+                assert!(
+                    !forward(&ob.actions[0].name),
+                    "seed {seed}: {:?}",
+                    ob.actions
+                );
+                if forward(&oa.actions[0].name) {
+                    triggered += 1;
+                }
+                break;
+            }
+            // Until the guard acts, both agents choose alike.
+            assert_eq!(oa.actions, ob.actions, "seed {seed}");
+            stuck = ob.actions.iter().all(|x| forward(&x.name));
+        }
+    }
+    assert!(triggered > 0, "no seed drove forward into the wall twice");
+}
