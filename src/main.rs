@@ -18,6 +18,31 @@ struct DeviceArg {
     device: pthink_runtime::device::Device,
 }
 
+/// How an agent steps (`AgentOptions`), shared by `serve` and `eval`.
+#[derive(Args, Clone)]
+struct StepArgs {
+    /// Actions executed per model call (E, 1..=3).
+    #[arg(long, default_value_t = 3)]
+    executed: usize,
+    /// Break two-cycles of turns: after a call that turned one way and one that turned
+    /// straight back, the next may not start by turning the first way again (greedy decoding
+    /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
+    #[arg(long)]
+    break_cycles: bool,
+    /// Back off a wall: after a call of only forward moves that left the frame as it was,
+    /// the next call may not start by moving forward (docs/METHOD.md, "Inference").
+    #[arg(long)]
+    unstick: bool,
+}
+
+impl StepArgs {
+    fn apply(&self, o: &mut pthink_runtime::AgentOptions) {
+        o.executed = self.executed;
+        o.break_cycles = self.break_cycles;
+        o.unstick = self.unstick;
+    }
+}
+
 /// The model a command runs: which directory, at which precision, on which device.
 #[derive(Args, Clone)]
 struct LoadArgs {
@@ -177,18 +202,8 @@ struct ServeArgs {
     /// Largest request body, MiB.
     #[arg(long, default_value_t = 16)]
     body_limit_mib: usize,
-    /// Actions executed per call (E, 1..=3).
-    #[arg(long, default_value_t = 3)]
-    executed: usize,
-    /// Break two-cycles of turns: after a call that turned one way and one that turned
-    /// straight back, the next may not start by turning the first way again (greedy decoding
-    /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
-    #[arg(long)]
-    break_cycles: bool,
-    /// Back off a wall: after a call of only forward moves that left the frame as it was,
-    /// the next call may not start by moving forward (docs/METHOD.md, "Inference").
-    #[arg(long)]
-    unstick: bool,
+    #[command(flatten)]
+    step: StepArgs,
     /// Also serve this directory's static files, e.g. the browser demo: `--web wasm/web`
     /// (build it first with `bash wasm/build.sh`).
     #[arg(long)]
@@ -312,18 +327,8 @@ struct EvalArgs {
     precision: Precision,
     #[command(flatten)]
     device: DeviceArg,
-    /// Actions executed per model call (E, 1..=3).
-    #[arg(long, default_value_t = 3)]
-    executed: usize,
-    /// Break two-cycles of turns: after a call that turned one way and one that turned
-    /// straight back, the next may not start by turning the first way again (greedy decoding
-    /// from the same view would repeat the loop; docs/METHOD.md, "Inference").
-    #[arg(long)]
-    break_cycles: bool,
-    /// Back off a wall: after a call of only forward moves that left the frame as it was,
-    /// the next call may not start by moving forward (docs/METHOD.md, "Inference").
-    #[arg(long)]
-    unstick: bool,
+    #[command(flatten)]
+    step: StepArgs,
     #[arg(long, default_value = "val_unseen")]
     split: Split,
     /// Evaluate the first N episodes of the split.

@@ -79,10 +79,7 @@ pub(crate) fn eval(args: EvalArgs) -> Result<()> {
         Ok(AgentSpec::Model(dir)) => {
             let mut agent = Agent::load_on(&dir, args.precision, &args.device.device)
                 .with_context(|| format!("loading the model in {}", dir.display()))?;
-            agent.options.executed = args.executed;
-            agent.options.break_cycles = args.break_cycles;
-            agent.options.unstick = args.unstick;
-            agent.options.unstick = args.unstick;
+            args.step.apply(&mut agent.options);
             let size = agent.image_size() as u32;
             let agent = Arc::new(agent);
             let (policy, name) = if args.oracle_progress {

@@ -22,9 +22,7 @@ pub(crate) fn serve(args: ServeArgs) -> Result<()> {
     }
     let mut agent = Agent::load_on(&dir, args.load.precision, &args.load.device.device)
         .with_context(|| format!("loading the model in {}", dir.display()))?;
-    agent.options.executed = args.executed;
-    agent.options.break_cycles = args.break_cycles;
-    agent.options.unstick = args.unstick;
+    args.step.apply(&mut agent.options);
     let limits = pthink_server::Limits {
         workers: args.workers.max(1),
         queue: args.queue,
