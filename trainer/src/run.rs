@@ -316,6 +316,12 @@ impl Trainer {
                 )));
             }
         }
+        if let Some(src) = spec.experts_from.as_ref().filter(|p| !p.exists()) {
+            return Err(file_err(
+                src,
+                "no such file (--experts-from names another run's checkpoint/experts.bin)",
+            ));
+        }
         let lock = lock_run(dir)?;
         // Another process may have made the run between the check above and the lock.
         refuse_existing_run(dir)?;
@@ -811,7 +817,11 @@ impl Trainer {
         let n = self.train.episodes.len();
         if let Some(src) = self.spec.experts_from.clone() {
             if !path.exists() {
-                let msg = if experts::stored_fingerprint(&src)? == fp {
+                // The source was there when the run began (`create` checks); a resumed run on
+                // another machine may find it gone, and rolls the expert out instead.
+                let msg = if !src.exists() {
+                    format!("{} is gone; rolling the expert out", src.display())
+                } else if experts::stored_fingerprint(&src)? == fp {
                     experts::link_or_copy(&src, &path)?;
                     format!(
                         "expert data from {} (made from the same data)",

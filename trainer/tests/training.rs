@@ -853,13 +853,32 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
     assert!(e[0]["read"].is_null(), "{e:?}");
     assert_eq!(std::fs::read(&src).unwrap(), before);
 
-    // A file that is not there is an error that names it.
+    // A file that is not there is an error that names it, before the run is made.
     let d = tempfile::tempdir().unwrap();
     let mut spec = tiny_spec(|_| {});
     spec.experts_from = Some(d.path().join("missing.bin"));
-    let mut t = Trainer::create(d.path(), spec).unwrap();
-    let err = t.run(&mut Quiet).unwrap_err().to_string();
+    let err = Trainer::create(d.path(), spec).err().unwrap().to_string();
     assert!(err.contains("missing.bin"), "{err}");
+    assert!(!d.path().join("run.json").exists());
+
+    // One that is gone when a run resumes (a kept run restored on another machine, its
+    // checkpoint without expert data): the expert is rolled out again.
+    let (e_dir, f_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let src_e = e_dir.path().join("experts.bin");
+    std::fs::copy(&src, &src_e).unwrap();
+    let mut spec = tiny_spec(|_| {});
+    spec.experts_from = Some(src_e.clone());
+    let mut t = Trainer::create(f_dir.path(), spec).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    drop(t);
+    std::fs::remove_file(&src_e).unwrap();
+    let _ = std::fs::remove_file(f_dir.path().join("checkpoint").join("experts.bin"));
+    let mut t = Trainer::resume(f_dir.path()).unwrap();
+    t.stop_after = Some(1);
+    t.run(&mut Quiet).unwrap();
+    let e = events(f_dir.path());
+    assert!(e.last().unwrap()["read"].is_null(), "{e:?}");
 }
 
 #[test]
