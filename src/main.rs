@@ -240,6 +240,10 @@ enum SimCommand {
         /// Frames in the strip.
         #[arg(long, default_value_t = 10)]
         frames: usize,
+        /// Render the path of this episode's record in a `pthink eval --records` file (the
+        /// agent's executed actions) instead of the expert's; the map shows both paths.
+        #[arg(long)]
+        records: Option<PathBuf>,
         #[command(flatten)]
         data: DataArgs,
     },
@@ -442,8 +446,17 @@ fn main() -> Result<()> {
                 out,
                 resolution,
                 frames,
+                records,
                 data,
-            } => cli::sim::render(split, episode, &out, resolution, frames, &data),
+            } => cli::sim::render(
+                split,
+                episode,
+                &out,
+                resolution,
+                frames,
+                records.as_deref(),
+                &data,
+            ),
             SimCommand::Trajectories {
                 split,
                 episodes,

@@ -158,6 +158,72 @@ fn render_writes_the_strip_and_the_map() {
 }
 
 #[test]
+fn render_replays_a_recorded_agents_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |n: &str| dir.path().join(n).to_str().unwrap().to_owned();
+    let render = |out: &str, records: Option<&str>, id: &str| {
+        let mut args = vec![
+            "sim",
+            "render",
+            "--split",
+            "val_unseen",
+            "--episode",
+            id,
+            "--out",
+            out,
+            "--resolution",
+            "32",
+            "--frames",
+            "3",
+        ];
+        if let Some(r) = records {
+            args.extend(["--records", r]);
+        }
+        pthink(&args)
+    };
+    for agent in ["expert", "forward"] {
+        let records = path(&format!("{agent}.jsonl"));
+        pthink_ok(&[
+            "eval",
+            "--agent",
+            agent,
+            "--episodes",
+            "2",
+            "--records",
+            &records,
+        ]);
+    }
+    let first: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(path("expert.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    let id = first["episode_id"].to_string();
+    let map = |out: &str| std::fs::read(format!("{out}/val_unseen_{id}_map.png")).unwrap();
+    let (plain, expert, forward) = (path("plain"), path("expert"), path("forward"));
+    assert!(render(&plain, None, &id).status.success());
+    assert!(render(&expert, Some(&path("expert.jsonl")), &id)
+        .status
+        .success());
+    assert!(render(&forward, Some(&path("forward.jsonl")), &id)
+        .status
+        .success());
+    // The expert's recorded actions retrace the expert's path; the forward agent's do not.
+    assert_eq!(map(&expert), map(&plain));
+    assert_ne!(map(&forward), map(&plain));
+    // An episode the file has no record of is named.
+    let out = render(&path("none"), Some(&path("forward.jsonl")), "99");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no record of episode 99"),
+        "{err}"
+    );
+}
+
+#[test]
 fn bad_arguments_give_clear_errors() {
     let err = pthink_err(&["eval", "--agent", "expert", "--split", "val_unknown"]);
     assert!(

@@ -164,7 +164,7 @@ pub(crate) fn demo(args: DemoArgs) -> Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut html = String::from("<!doctype html><meta charset=utf-8><title>pthink demo</title><body style=\"font-family:sans-serif\"><h1>pthink: expert on val_unseen</h1>");
     for ep in ds.episodes.iter().take(3) {
-        let files = render_episode(&ds, ep, &args.out, 128, 8)?;
+        let files = render_episode(&ds, ep, &args.out, 128, 8, None)?;
         html.push_str(&format!(
             "<h2>episode {}</h2><p>{}</p><img src=\"{}\"><br><img src=\"{}\" style=\"max-width:600px\">",
             ep.episode_id,

@@ -4,7 +4,7 @@ use super::{config, dataset, progress, spinner};
 use crate::DataArgs;
 use anyhow::{bail, Context, Result};
 use pthink_sim::map::{top_down, Image};
-use pthink_sim::{Camera, Dataset, Episode, Runner, Split};
+use pthink_sim::{Action, Camera, Dataset, Episode, Runner, Split};
 use std::path::{Path, PathBuf};
 
 pub(crate) fn generate(
@@ -37,13 +37,15 @@ pub(crate) fn generate(
     Ok(())
 }
 
-/// Writes `{id}_frames.png` (egocentric frames along the expert path) and `{id}_map.png`.
+/// Writes `{id}_frames.png` (egocentric frames along the path) and `{id}_map.png`: the
+/// expert's path, or the path of `actions` (an agent's, from `pthink eval --records`).
 pub(crate) fn render_episode(
     ds: &Dataset,
     ep: &Episode,
     out: &Path,
     resolution: u32,
     frames: usize,
+    actions: Option<&[Action]>,
 ) -> Result<Vec<PathBuf>> {
     if !(16..=1024).contains(&resolution) {
         bail!("--resolution must be between 16 and 1024, got {resolution}");
@@ -52,8 +54,15 @@ pub(crate) fn render_episode(
     let world = ds.world(ep)?;
     let mut env = pthink_sim::Env::new(world.clone(), ep, Camera::square(resolution));
     let mut poses = vec![env.pose()];
+    let mut replay = actions.map(|a| a.iter());
     while !env.done() {
-        let a = env.expert_action();
+        let a = match replay.as_mut() {
+            Some(r) => match r.next() {
+                Some(&a) => a,
+                None => break,
+            },
+            None => env.expert_action(),
+        };
         env.step(a);
         poses.push(env.pose());
     }
@@ -76,18 +85,48 @@ pub(crate) fn render_episode(
     Ok(vec![f1, f2])
 }
 
-/// `pthink sim render`: a strip of frames along the expert path and the top-down map.
+/// The executed actions of episode `id` in a `pthink eval --records` file.
+fn recorded_actions(path: &Path, id: u64) -> Result<Vec<Action>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    for (n, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let r: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{}: line {}: not JSON", path.display(), n + 1))?;
+        if r["episode_id"].as_u64() != Some(id) {
+            continue;
+        }
+        return serde_json::from_value(r["actions"].clone()).with_context(|| {
+            format!(
+                "{}: line {} (episode {id}): `actions` is not a list of action names",
+                path.display(),
+                n + 1
+            )
+        });
+    }
+    bail!("{}: no record of episode {id}", path.display())
+}
+
+/// `pthink sim render`: a strip of frames along the expert path (or a recorded agent's) and
+/// the top-down map.
 pub(crate) fn render(
     split: Split,
     episode: u64,
     out: &Path,
     resolution: u32,
     frames: usize,
+    records: Option<&Path>,
     data: &DataArgs,
 ) -> Result<()> {
     let ds = dataset(split, data, None)?;
     let ep = ds.episode(episode)?.clone();
-    for f in render_episode(&ds, &ep, out, resolution, frames)? {
+    let actions = match records {
+        Some(path) => Some(recorded_actions(path, episode)?),
+        None => None,
+    };
+    for f in render_episode(&ds, &ep, out, resolution, frames, actions.as_deref())? {
         println!("{}", f.display());
     }
     Ok(())
