@@ -18,7 +18,7 @@ struct DeviceArg {
     device: pthink_runtime::device::Device,
 }
 
-/// How an agent steps (`AgentOptions`), shared by `serve` and `eval`.
+/// How an agent steps (`AgentOptions`), shared by `serve`, `eval` and `report`.
 #[derive(Args, Clone)]
 struct StepArgs {
     /// Actions executed per model call (E, 1..=3).

@@ -149,6 +149,9 @@ pub struct ReportArgs {
     /// Where the JSON reports and plots go.
     #[arg(long, default_value = "out/report")]
     out: PathBuf,
+    /// How the agents step in the closed-loop episodes (recorded in each JSON report).
+    #[command(flatten)]
+    step: crate::StepArgs,
 }
 
 fn set_path(v: &mut serde_json::Value, path: &str, value: &str) -> Result<()> {
@@ -485,10 +488,11 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 mdir
             }
         };
-        let agent = Arc::new(
-            Agent::load(&mdir, a.precision)
-                .with_context(|| format!("loading {}", mdir.display()))?,
-        );
+        let mut agent = Agent::load(&mdir, a.precision)
+            .with_context(|| format!("loading {}", mdir.display()))?;
+        a.step.apply(&mut agent.options);
+        let options = agent.options.clone();
+        let agent = Arc::new(agent);
         let bar = super::bar(
             a.episodes + a.rxr_episodes,
             "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})",
@@ -527,7 +531,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
         std::fs::write(
             &j,
             serde_json::to_string_pretty(
-                &serde_json::json!({split.name(): val, "rxr_val_unseen": rxr}),
+                &serde_json::json!({split.name(): val, "rxr_val_unseen": rxr,
+                    "agent_options": options}),
             )?,
         )
         .with_context(|| format!("writing {}", j.display()))?;
