@@ -4,7 +4,7 @@ use super::{config, dataset, progress, spinner};
 use crate::DataArgs;
 use anyhow::{bail, Context, Result};
 use pthink_sim::map::{top_down, Image};
-use pthink_sim::{Action, Camera, Dataset, Episode, Runner, Split};
+use pthink_sim::{Action, Camera, Dataset, Episode, EpisodeRecord, Runner, Split};
 use std::path::{Path, PathBuf};
 
 pub(crate) fn generate(
@@ -85,7 +85,8 @@ pub(crate) fn render_episode(
     Ok(vec![f1, f2])
 }
 
-/// The executed actions of episode `id` in a `pthink eval --records` file.
+/// The executed actions of episode `id` in a `pthink eval --records` file (one
+/// [`EpisodeRecord`] a line).
 fn recorded_actions(path: &Path, id: u64) -> Result<Vec<Action>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -93,18 +94,12 @@ fn recorded_actions(path: &Path, id: u64) -> Result<Vec<Action>> {
         if line.trim().is_empty() {
             continue;
         }
-        let r: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{}: line {}: not JSON", path.display(), n + 1))?;
-        if r["episode_id"].as_u64() != Some(id) {
-            continue;
+        let r: EpisodeRecord = serde_json::from_str(line).with_context(|| {
+            format!("{}: line {}: not an episode record", path.display(), n + 1)
+        })?;
+        if r.episode_id == id {
+            return Ok(r.actions);
         }
-        return serde_json::from_value(r["actions"].clone()).with_context(|| {
-            format!(
-                "{}: line {} (episode {id}): `actions` is not a list of action names",
-                path.display(),
-                n + 1
-            )
-        });
     }
     bail!("{}: no record of episode {id}", path.display())
 }

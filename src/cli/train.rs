@@ -491,7 +491,6 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let mut agent = Agent::load(&mdir, a.precision)
             .with_context(|| format!("loading {}", mdir.display()))?;
         a.step.apply(&mut agent.options);
-        let options = agent.options.clone();
         let agent = Arc::new(agent);
         let bar = super::bar(
             a.episodes + a.rxr_episodes,
@@ -532,7 +531,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
             &j,
             serde_json::to_string_pretty(
                 &serde_json::json!({split.name(): val, "rxr_val_unseen": rxr,
-                    "agent_options": options}),
+                    "agent_options": agent.options}),
             )?,
         )
         .with_context(|| format!("writing {}", j.display()))?;

@@ -873,7 +873,8 @@ fn a_run_starts_from_another_runs_expert_data_only_when_it_was_made_from_the_sam
     t.run(&mut Quiet).unwrap();
     drop(t);
     std::fs::remove_file(&src_e).unwrap();
-    let _ = std::fs::remove_file(f_dir.path().join("checkpoint").join("experts.bin"));
+    // The first run took the file over; a restored kept run has no expert data of its own.
+    std::fs::remove_file(f_dir.path().join("checkpoint").join("experts.bin")).unwrap();
     let mut t = Trainer::resume(f_dir.path()).unwrap();
     t.stop_after = Some(1);
     t.run(&mut Quiet).unwrap();
