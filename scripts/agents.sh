@@ -24,8 +24,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 seed="${1:?usage: scripts/agents.sh SEED [small|small128]}"
 preset="${2:-small}"
-pthink=target/release/pthink
-cargo build --release --bin pthink
+source scripts/lib.sh
+build
 
 case "$preset" in
   small)
@@ -37,25 +37,7 @@ case "$preset" in
   *) echo "preset $preset: expected small or small128" >&2; exit 1 ;;
 esac
 
-recipe=(--preset "$preset" --seed "$seed" --set pgpp.steps=7700 --set dagger_rounds=8
-  --set dagger_episodes=1000 --set eval_episodes=50 --set train_episodes=40000
-  --set train_houses=2000)
-
-# run DIR ARGS...: create the run, continue it, or leave it when it is done.
-run() {
-  local dir="$1"
-  shift
-  if [[ ! -e "$dir" && -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
-    bash scripts/keep.sh --restore "$(basename "$dir")"
-  fi
-  if [[ -d "$dir/model" ]]; then
-    echo "$dir: finished"
-  elif [[ -f "$dir/run.json" ]]; then
-    nice -n 5 "$pthink" train --resume --out "$dir"
-  else
-    nice -n 5 "$pthink" train --out "$dir" "$@"
-  fi
-}
+recipe_for "$preset" "$seed"
 
 # The PRM: stage 1 from the base (models/sapp-w32's recipe) where it is not committed.
 if [[ ! -d "$prm" ]]; then
@@ -67,20 +49,10 @@ if [[ ! -d "$prm" ]]; then
 fi
 
 # Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from:
-# any other run's, whichever of the two runs goes first; the trainer checks both fingerprints
-# and makes its own where they differ.
-experts_from() {
-  local own="$1/checkpoint" ck
-  for ck in "${fulls[@]}" "$np/checkpoint"; do
-    if [[ "$ck" != "$own" && -f "$ck/experts.bin" ]]; then
-      echo "--experts-from=$ck/experts.bin"
-      return
-    fi
-  done
-}
-mapfile -t from < <(experts_from "$np")
+# any other run's, whichever of the two runs goes first.
+mapfile -t from < <(experts_from "$np" "${fulls[@]}" "$np/checkpoint")
 run "$np" --variant no-progress --base "$base" "${from[@]}" "${recipe[@]}"
-mapfile -t from < <(experts_from "$full")
+mapfile -t from < <(experts_from "$full" "${fulls[@]}" "$np/checkpoint")
 run "$full" --variant full --init "$prm" --stages 2,3 --prefix-progress --time-prior 8.0 \
   --set prm_window=32 --set progress_slot=true "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \

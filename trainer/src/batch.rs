@@ -142,6 +142,9 @@ pub struct Scored {
     pub logprob: Tensor,
     /// `[R, vocab]` log-softmax rows.
     pub rows: Tensor,
+    /// `[R, hidden]`: the decoder's output at each target's row (differentiable; what a
+    /// scalar head such as the numeric PRM's reads).
+    pub hidden: Tensor,
     pub targets: Vec<Target>,
 }
 
@@ -364,6 +367,7 @@ pub fn forward_as(
     Ok(Scored {
         logprob,
         rows: lsm,
+        hidden: hr,
         targets,
     })
 }

@@ -1156,23 +1156,21 @@ impl Trainer {
         let n = picks.iter().map(|(_, s)| s.len()).sum::<usize>().max(1) as f64;
         let ctx = self.ctx();
         let prm = &self.prm.vlm;
-        let (grads, loss, m) = if numeric {
-            stages::grads_in_parallel(&picks, |(traj, steps)| {
-                let (l, m) = stages::numeric(prm, traj, steps, &ctx)?;
-                Ok(((l / n)?, m))
-            })?
-        } else {
-            // One batched pass per shard (`stages::sapp_batch`), the shards at once.
-            let sizes: Vec<usize> = picks.iter().map(|(_, s)| s.len()).collect();
-            let parts = stages::balance(&sizes, self.spec.train.shards);
-            stages::grads_in_parallel(&parts, |part| {
-                let sub: Vec<(&Trajectory, Vec<usize>)> = part
-                    .iter()
-                    .map(|&i| (&picks[i].0, picks[i].1.clone()))
-                    .collect();
+        // One batched pass per shard (`stages::sapp_batch`, `stages::numeric_batch`), the
+        // shards at once.
+        let sizes: Vec<usize> = picks.iter().map(|(_, s)| s.len()).collect();
+        let parts = stages::balance(&sizes, self.spec.train.shards);
+        let (grads, loss, m) = stages::grads_in_parallel(&parts, |part| {
+            let sub: Vec<(&Trajectory, Vec<usize>)> = part
+                .iter()
+                .map(|&i| (&picks[i].0, picks[i].1.clone()))
+                .collect();
+            if numeric {
+                stages::numeric_batch(prm, &sub, &ctx, n)
+            } else {
                 stages::sapp_batch(prm, &sub, &ctx, mono, n)
-            })?
-        };
+            }
+        })?;
         Ok((grads, loss, per_sample(m)))
     }
 
@@ -1182,8 +1180,7 @@ impl Trainer {
         rng: &mut ChaCha8Rng,
         frozen: &pthink_runtime::Vlm,
     ) -> Result<(GradStore, f64, Metrics)> {
-        let aux = self.spec.train.variant == Variant::InstructionReasoning;
-        if self.spec.train.batch_trajectories > 0 && !aux {
+        if self.spec.train.batch_trajectories > 0 {
             return self.pgpp_batch_step(rng, frozen);
         }
         let (loss, m) = self.pgpp_unbatched(rng, frozen)?;
@@ -1209,8 +1206,10 @@ impl Trainer {
             losses.push(l);
             merge(&mut metrics, m);
             if aux {
-                let (a, m) = stages::instruction_reasoning(&self.pg.vlm, &traj, &ctx)?;
+                let (a, mut m) = stages::instruction_reasoning(&self.pg.vlm, &traj, &ctx)?;
                 losses.push((a * (self.spec.train.aux_weight * steps.len() as f64))?);
+                // Once per decision point: a mean over them after `finish`.
+                m.values_mut().for_each(|v| *v *= steps.len() as f64);
                 merge(&mut metrics, m);
             }
         }
@@ -1290,6 +1289,8 @@ impl Trainer {
             &items,
             &ctx,
             self.spec.train.inflection_weight,
+            (self.spec.train.variant == Variant::InstructionReasoning)
+                .then_some(self.spec.train.aux_weight),
             self.spec.train.shards,
         )?;
         Ok((grads, loss, per_sample(m)))

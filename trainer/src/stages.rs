@@ -224,6 +224,46 @@ pub fn numeric(
     Ok((Tensor::stack(&total, 0)?.sum_all()?, m))
 }
 
+/// [`numeric`] over many trajectories in one batched pass (`crate::batch`, decision points laid
+/// out as [`sapp_batch`] lays them out): the summed squared errors divided by `norm`. Equals
+/// the per-point passes up to float rounding. Metrics: mse (summed), samples.
+pub fn numeric_batch(
+    prm: &Vlm,
+    items: &[(&Trajectory, Vec<usize>)],
+    ctx: &Ctx,
+    norm: f64,
+) -> Result<(Tensor, Metrics)> {
+    let sp = &ctx.tok.special;
+    let marker = prompt::prm_suffix(sp).to_vec();
+    let suffixes: Vec<Vec<Vec<u32>>> = items
+        .iter()
+        .map(|(_, steps)| vec![marker.clone(); steps.len()])
+        .collect();
+    let (mut seqs, keys, placed) = layout(ctx, Module::Prm, prm, items, &suffixes, &|_, _| 0);
+    // One unweighted target per point at the marker's last row: only its hidden state is read.
+    for (g, p) in placed.iter().enumerate() {
+        seqs[p.seq].targets(p.row + p.len - 1, &[sp.eos], 0.0, g);
+    }
+    let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
+    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Train)?;
+    let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Train)?;
+    let f = prm.progress_fraction(&scored.hidden)?.flatten_all()?;
+    let truth: Vec<f32> = scored
+        .targets
+        .iter()
+        .map(|t| {
+            let p = &placed[t.group];
+            items[p.item].0.fraction(p.t) as f32
+        })
+        .collect();
+    let n = truth.len();
+    let err = (f - Tensor::from_vec(truth, n, &candle_core::Device::Cpu)?)?.sqr()?;
+    let mut m = Metrics::new();
+    add(&mut m, "mse", err.sum_all()?.to_scalar::<f32>()? as f64);
+    add(&mut m, "samples", n as f64);
+    Ok(((err.sum_all()? / norm.max(1e-9))?, m))
+}
+
 /// The frozen PRM's progress at decision points `steps`, computed as the runtime computes it
 /// (speculative = greedy decoding, prefix decoding, or the numeric head), stored in the
 /// trajectory.
@@ -278,7 +318,8 @@ pub fn label_progress(prm: &Vlm, traj: &mut Trajectory, steps: &[usize], ctx: &C
 /// trajectories holding about `batch` decision points (one trajectory at least), each point's
 /// CE_k read from its rows
 /// as the runtime's `prefix_progress` reads them; otherwise each trajectory goes through
-/// [`label_progress`]. Points already labelled are skipped.
+/// [`label_progress`], the trajectories spread over the trainer's pool. Points already labelled
+/// are skipped.
 pub fn label_progress_batch(
     prm: &Vlm,
     trajs: &mut [&mut Trajectory],
@@ -289,11 +330,15 @@ pub fn label_progress_batch(
         && ctx.model.progress == ProgressKind::Text
         && ctx.model.progress_decode == ProgressDecode::Prefix;
     if !prefix {
-        for t in trajs.iter_mut() {
-            let steps: Vec<usize> = (0..t.len()).collect();
-            label_progress(prm, t, &steps, ctx)?;
-        }
-        return Ok(());
+        // One trajectory at a time on each of the pool's threads (each is independent of the
+        // others, so the labels are the same on any number of threads).
+        use rayon::prelude::*;
+        return crate::parallel::install(|| {
+            trajs.par_iter_mut().try_for_each(|t| {
+                let steps: Vec<usize> = (0..t.len()).collect();
+                label_progress(prm, t, &steps, ctx)
+            })
+        });
     }
     // Trajectories in runs whose sequences fill about one batch, each run's passes on one of
     // rayon's threads; in order of instruction length, so that a run's trunks and branches
@@ -535,22 +580,9 @@ fn pgpp_with(
 /// instruction; mean token NLL.
 pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
-    let n = traj.len();
-    let w = ctx.model.window.min(n);
-    let hist: Vec<Option<usize>> = (0..w)
-        .map(|i| {
-            Some(if w <= 1 {
-                n - 1
-            } else {
-                (i * (n - 1) + (w - 1) / 2) / (w - 1)
-            })
-        })
-        .collect();
+    let hist = reasoning_frames(ctx, traj.len());
     let bank = FrameBank::encode(pg, traj, hist.clone(), Mode::Train)?;
-    let mut suffix = prompt::prm_suffix(sp).to_vec();
-    suffix.extend_from_slice(&traj.instruction);
-    let mut targets = traj.instruction.clone();
-    targets.push(sp.eos);
+    let (suffix, targets) = reasoning_text(ctx, traj);
     let h =
         prompt::Prompt::new(&bank, &[sp.bos], sp.image).forward(pg, &hist, &suffix, Mode::Train)?;
     let rows = prompt::last_rows_logsoftmax(pg, &h, targets.len())?;
@@ -558,6 +590,32 @@ pub fn instruction_reasoning(pg: &Vlm, traj: &Trajectory, ctx: &Ctx) -> Result<(
     let mut m = Metrics::new();
     add(&mut m, "aux_nll", nll.to_scalar::<f32>()? as f64);
     Ok((nll, m))
+}
+
+/// The `window` frames of instruction reasoning's prompt: spread evenly over a trajectory of
+/// `n` frames, first and last included.
+fn reasoning_frames(ctx: &Ctx, n: usize) -> Vec<Option<usize>> {
+    let w = ctx.model.window.min(n);
+    (0..w)
+        .map(|i| {
+            Some(if w <= 1 {
+                n - 1
+            } else {
+                (i * (n - 1) + (w - 1) / 2) / (w - 1)
+            })
+        })
+        .collect()
+}
+
+/// Instruction reasoning's suffix after the frames (the PRM's answer marker, then the
+/// instruction, teacher-forced) and its targets (the instruction, then EOS).
+fn reasoning_text(ctx: &Ctx, traj: &Trajectory) -> (Vec<u32>, Vec<u32>) {
+    let sp = &ctx.tok.special;
+    let mut suffix = prompt::prm_suffix(sp).to_vec();
+    suffix.extend_from_slice(&traj.instruction);
+    let mut targets = traj.instruction.clone();
+    targets.push(sp.eos);
+    (suffix, targets)
 }
 
 /// One GRPO group for one state: N progress hypotheses, each conditioning one sampled chunk.
@@ -834,13 +892,16 @@ pub fn point_weight(
 /// points whose history starts at frame 0 share one packed sequence, the others get one each;
 /// the loss is the sum over decision points of the chunk NLL, weighted by [`point_weight`],
 /// divided by `norm` (the points' total weight, or the total of a larger batch that `items` is
-/// one shard of). Progress must be labelled.
-/// Metrics: nll (unweighted sum), acc_first, samples, inflections.
+/// one shard of). Progress must be labelled. With `aux_weight` (the instruction-reasoning
+/// variant) each trajectory adds [`instruction_reasoning`]'s loss, times `aux_weight` and its
+/// number of decision points, in the same pass.
+/// Metrics: nll (unweighted sum), acc_first, samples, inflections (and aux_nll).
 pub fn pgpp_batch(
     pg: &Vlm,
     items: &[(&Trajectory, Vec<usize>)],
     ctx: &Ctx,
     inflection_weight: f64,
+    aux_weight: Option<f64>,
     norm: f64,
 ) -> Result<(Tensor, Metrics)> {
     let sp = &ctx.tok.special;
@@ -877,17 +938,65 @@ pub fn pgpp_batch(
         seqs[p.seq].targets(p.row + p.len - k, &targets, w as f32, group);
     }
     let group = placed.len();
+    let mut keys = keys;
+    if let Some(aux) = aux_weight {
+        // Instruction reasoning: one more sequence per trajectory, its mean token NLL counted
+        // `aux` times per decision point of the trajectory (as `instruction_reasoning` in
+        // the unbatched step). Its targets take groups after the decision points'.
+        let mut key_of: std::collections::HashMap<(usize, Option<usize>), usize> =
+            keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+        let marker = pthink_runtime::prompt::frame_marker(sp);
+        let per_frame = pg.config().tokens_per_frame();
+        for (ti, (traj, steps)) in items.iter().enumerate() {
+            let mut q = crate::batch::Seq::new();
+            q.tokens(&[sp.bos]);
+            for f in reasoning_frames(ctx, traj.len()) {
+                let key = *key_of.entry((ti, f)).or_insert_with(|| {
+                    keys.push((ti, f));
+                    keys.len() - 1
+                });
+                q.image(&marker, key, per_frame);
+            }
+            let (suffix, targets) = reasoning_text(ctx, traj);
+            let row = q.tokens(&suffix);
+            let w = aux * steps.len() as f64 / targets.len() as f64;
+            q.targets(
+                row + suffix.len() - targets.len(),
+                &targets,
+                w as f32,
+                group + ti,
+            );
+            seqs.push(q);
+        }
+    }
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
     let frames = prompt::frame_tokens(pg, &trajs, &keys, Mode::Train)?;
     let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
     let loss = scored.weighted_nll(norm)?;
     let stats = scored.target_stats(&sp.action)?;
     let mut seen = vec![false; group];
+    let mut aux_nll = vec![0.0; items.len()];
     for (t, (nll, ok)) in scored.targets.iter().zip(&stats) {
+        if t.group >= group {
+            aux_nll[t.group - group] += *nll;
+            continue;
+        }
         add(&mut m, "nll", *nll);
         if !seen[t.group] {
             seen[t.group] = true;
             add(&mut m, "acc_first", *ok as u8 as f64);
+        }
+    }
+    if aux_weight.is_some() {
+        // Per-token NLL of each trajectory's reconstruction, once per decision point (a mean
+        // over decision points once the step divides by `samples`).
+        for (ti, (traj, steps)) in items.iter().enumerate() {
+            let tokens = traj.instruction.len() + 1;
+            add(
+                &mut m,
+                "aux_nll",
+                aux_nll[ti] / tokens as f64 * steps.len() as f64,
+            );
         }
     }
     add(&mut m, "samples", group as f64);
@@ -962,6 +1071,7 @@ pub fn pgpp_sharded(
     items: &[(&Trajectory, Vec<usize>)],
     ctx: &Ctx,
     inflection_weight: f64,
+    aux_weight: Option<f64>,
     shards: usize,
 ) -> Result<(GradStore, f64, Metrics)> {
     let norm: f64 = items
@@ -978,7 +1088,7 @@ pub fn pgpp_sharded(
             .iter()
             .map(|&i| (items[i].0, items[i].1.clone()))
             .collect();
-        pgpp_batch(pg, &sub, ctx, inflection_weight, norm)
+        pgpp_batch(pg, &sub, ctx, inflection_weight, aux_weight, norm)
     })
 }
 

@@ -608,6 +608,9 @@ fn batched_pgpp_case(s: Setup) {
     let frozen = prm.snapshot().unwrap();
     let mut labelled = Vec::new();
     let mut reference = 0f32;
+    // Instruction reasoning's loss, counted once per decision point, at weight 0.5.
+    let mut aux_reference = 0f32;
+    let mut aux_nll = 0.0;
     let mut acc = 0.0;
     let mut points = 0.0;
     for traj in &s.trajs {
@@ -616,6 +619,9 @@ fn batched_pgpp_case(s: Setup) {
         stages::label_progress(&frozen, &mut t, &steps, &ctx).unwrap();
         let (b, mb) = stages::pgpp_unpacked(&pg.vlm, &t, &steps, &ctx).unwrap();
         reference += b.to_scalar::<f32>().unwrap();
+        let (a, ma) = stages::instruction_reasoning(&pg.vlm, &t, &ctx).unwrap();
+        aux_reference += a.to_scalar::<f32>().unwrap() * 0.5 * steps.len() as f32;
+        aux_nll += ma["aux_nll"] * steps.len() as f64;
         acc += mb["acc_first"];
         points += mb["samples"];
         labelled.push((t, steps));
@@ -624,13 +630,29 @@ fn batched_pgpp_case(s: Setup) {
     assert!(labelled.iter().any(|(t, _)| t.len() > s.model.window));
     let items: Vec<(&Trajectory, Vec<usize>)> =
         labelled.iter().map(|(t, st)| (t, st.clone())).collect();
-    let (loss, m) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, points).unwrap();
+    let (loss, m) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, None, points).unwrap();
     assert_eq!(m["samples"], points);
     assert_eq!(m["acc_first"], acc);
     let got = loss.to_scalar::<f32>().unwrap() * points as f32;
     assert!(
         (got - reference).abs() <= 1e-4 * reference.abs(),
         "batched {got} vs one pass per point {reference}"
+    );
+    // The instruction-reasoning sequences ride in the same pass, adding their loss only.
+    let (with_aux, ma) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, Some(0.5), points).unwrap();
+    assert_eq!(ma["samples"], points);
+    assert_eq!(ma["acc_first"], acc);
+    assert!(
+        (ma["aux_nll"] - aux_nll).abs() <= 1e-4 * aux_nll,
+        "{} vs {aux_nll}",
+        ma["aux_nll"]
+    );
+    let both = reference + aux_reference;
+    let got = with_aux.to_scalar::<f32>().unwrap() * points as f32;
+    assert!(aux_reference > 0.0);
+    assert!(
+        (got - both).abs() <= 1e-4 * both,
+        "batched with the auxiliary task {got} vs {both}"
     );
     // With frozen-tower features the batch gives the same loss as from pixels.
     let mut with_features: Vec<(Trajectory, Vec<usize>)> = labelled.clone();
@@ -642,7 +664,7 @@ fn batched_pgpp_case(s: Setup) {
         .iter()
         .map(|(t, st)| (t, st.clone()))
         .collect();
-    let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, points).unwrap();
+    let (cached, _) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 1.0, None, points).unwrap();
     let c = cached.to_scalar::<f32>().unwrap() * points as f32;
     // f16 features: within half a percent.
     assert!(
@@ -650,7 +672,7 @@ fn batched_pgpp_case(s: Setup) {
         "{c} vs {reference}"
     );
     // Inflection weighting moves the loss towards the inflection points' NLL.
-    let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2, points).unwrap();
+    let (weighted, mw) = stages::pgpp_batch(&pg.vlm, &items, &ctx, 3.2, None, points).unwrap();
     assert!(mw["inflections"] > 0.0);
     assert_ne!(
         weighted.to_scalar::<f32>().unwrap(),
@@ -703,7 +725,7 @@ fn sharded_pgpp_equals_one_pass_in_loss_and_gradients_on_any_thread_count() {
     let run = |shards: usize, threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads);
         let pool = pool.build().unwrap();
-        pool.install(|| stages::pgpp_sharded(&pg.vlm, &items, &ctx, 3.2, shards).unwrap())
+        pool.install(|| stages::pgpp_sharded(&pg.vlm, &items, &ctx, 3.2, None, shards).unwrap())
     };
     let (g1, l1, m1) = run(1, 1);
     let (g3, l3, m3) = run(3, 2);
@@ -1093,4 +1115,86 @@ fn a_dagger_pool_record_that_cannot_be_replayed_is_named_on_resume() {
         e.contains("state.json") && e.contains(&format!("step {}", actions + 5)),
         "{e}"
     );
+}
+
+#[test]
+fn batched_numeric_progress_equals_one_pass_per_decision_point() {
+    let mut s = setup();
+    s.model.progress = pthink_runtime::ProgressKind::Numeric;
+    s.model.prm.progress_head = true;
+    let (prm, _) = modules(&s);
+    let ctx = s.ctx();
+    let mut reference = 0f32;
+    let mut mse = 0.0;
+    let mut items = Vec::new();
+    for traj in &s.trajs {
+        // Every other point, so that the layout has both packed and single sequences.
+        let steps: Vec<usize> = (0..traj.len()).step_by(2).collect();
+        let (l, m) = stages::numeric(&prm.vlm, traj, &steps, &ctx).unwrap();
+        reference += l.to_scalar::<f32>().unwrap();
+        mse += m["mse"];
+        items.push((traj, steps));
+    }
+    let points: usize = items.iter().map(|(_, s)| s.len()).sum();
+    let (loss, m) = stages::numeric_batch(&prm.vlm, &items, &ctx, points as f64).unwrap();
+    assert_eq!(m["samples"], points as f64);
+    assert!(
+        (m["mse"] - mse).abs() <= 1e-4 * mse,
+        "{} vs {mse}",
+        m["mse"]
+    );
+    let got = loss.to_scalar::<f32>().unwrap() * points as f32;
+    assert!(reference > 0.0);
+    assert!(
+        (got - reference).abs() <= 1e-4 * reference,
+        "batched {got} vs one pass per point {reference}"
+    );
+    // The head and the decoder learn from it.
+    let g = loss.backward().unwrap();
+    let head: Vec<String> = prm
+        .vars()
+        .into_iter()
+        .filter(|(n, v)| n.starts_with("progress_head") && g.get(v.as_tensor()).is_some())
+        .map(|(n, _)| n)
+        .collect();
+    assert!(!head.is_empty(), "no gradient reaches the progress head");
+}
+
+/// The two variants of the paper's Table 4 besides `full` train through the batched passes:
+/// the numeric PRM's squared error and instruction reasoning's reconstruction NLL are logged
+/// at every step of their stage, and the policy that each trains exports.
+#[test]
+fn numeric_progress_and_instruction_reasoning_train_end_to_end() {
+    for (variant, stage, metric) in [
+        (Variant::NumericProgress, "sapp", "mse"),
+        (Variant::InstructionReasoning, "pgpp", "aux_nll"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut spec = tiny_spec(|c| {
+            c.variant = variant;
+            c.dagger_rounds = 0;
+            c.sapp.steps = 3;
+            c.pgpp.steps = 3;
+        });
+        spec.stages = variant.stages();
+        let mut t = Trainer::create(dir.path(), spec).unwrap();
+        t.run(&mut Quiet).unwrap();
+        let steps: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["stage"] == stage && v["step"].is_u64() && v["event"].is_null())
+            .collect();
+        assert_eq!(steps.len(), 3, "{variant}: {steps:?}");
+        for s in &steps {
+            let m = s[metric].as_f64().unwrap_or(f64::NAN);
+            assert!(m.is_finite() && m > 0.0, "{variant} {metric}: {s}");
+            assert!(s["samples"].as_f64().unwrap() > 0.0, "{variant}: {s}");
+        }
+        assert!(dir
+            .path()
+            .join("model")
+            .join("pgvla.f32.safetensors")
+            .exists());
+    }
 }

@@ -1,0 +1,43 @@
+# Shared by scripts/agents.sh and scripts/tables.sh (source it from the repository root).
+# PTHINK=/path/to/pthink runs that binary (a copy, so that rebuilding during a long run does
+# not change the binary its later stages run); else the script builds target/release/pthink.
+pthink="${PTHINK:-target/release/pthink}"
+build() { [[ -n "${PTHINK:-}" ]] || cargo build --release --bin pthink; }
+
+# The budget of issue 16's agents (the np2 recipe): 7,700 stage-2 steps, 8 DAgger rounds of
+# 1,000 episodes, 40,000 train episodes in 2,000 houses, 50 val_seen episodes checked per stage.
+recipe_for() {
+  recipe=(--preset "$1" --seed "$2" --set pgpp.steps=7700 --set dagger_rounds=8
+    --set dagger_episodes=1000 --set eval_episodes=50 --set train_episodes=40000
+    --set train_houses=2000)
+}
+
+# run DIR ARGS...: create the run, continue it, or leave it when it is done. A run that
+# runs/ lacks but models/ckpt keeps (scripts/keep.sh) is restored first.
+run() {
+  local dir="$1"
+  shift
+  if [[ ! -e "$dir" && -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
+    bash scripts/keep.sh --restore "$(basename "$dir")"
+  fi
+  if [[ -d "$dir/model" ]]; then
+    echo "$dir: finished"
+  elif [[ -f "$dir/run.json" ]]; then
+    nice -n 5 "$pthink" train --resume --out "$dir"
+  else
+    nice -n 5 "$pthink" train --out "$dir" "$@"
+  fi
+}
+
+# experts_from OWN_RUN CHECKPOINT...: `--experts-from=` the first other run's expert data on
+# disk (the trainer checks its fingerprint and rolls the expert out where it differs).
+experts_from() {
+  local own="$1/checkpoint" ck
+  shift
+  for ck in "$@"; do
+    if [[ "$ck" != "$own" && -f "$ck/experts.bin" ]]; then
+      echo "--experts-from=$ck/experts.bin"
+      return
+    fi
+  done
+}

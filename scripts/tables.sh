@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# The rows of the paper's Tables 4 and 5 (issue 17) that scripts/agents.sh does not make, for
+# one seed, from the same base and at the same budget as its `no-progress` (Table 5's first row)
+# and `full` (both tables' last row): each row its own run, then its report (int8, first 100
+# val_unseen and rxr_val_unseen episodes, alignment and probe on 30).
+#
+#   bash scripts/tables.sh ROW SEED
+#
+# ROW (runs/ names; each run branches from the stages it shares with `full`, as the paper's
+# ablation rows do):
+#   sapp-prefix            SAPP without L_mono (runs/sapp_prefix_w32, one PRM for both seeds, as
+#                          models/sapp-w32 is `full`'s), then stage 2: runs/sappP_w32sSEED
+#   sapp-prefix-mono       `full`'s stages 1 and 2 exactly: runs/slot_w32sSEED/after_pgpp
+#   ppcf-ar-fr             stage 3 without r_len from that model: runs/arfr_w32sSEED
+#   numeric-progress       a scalar-head PRM (runs/numeric_w32), then stage 2: runs/numeric_sSEED
+#   instruction-reasoning  stage 2 with the instruction-reconstruction loss: runs/ireason_b3sSEED
+#
+# Like agents.sh, each run is created, continued (--resume) or skipped when finished, and a
+# run kept by scripts/keep.sh is restored first. Alone on a 2-core machine a row with its own
+# stage 2 takes about 2 to 2.5 h; ppcf-ar-fr a few minutes (plus its report).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+row="${1:?usage: scripts/tables.sh ROW SEED}"
+seed="${2:?usage: scripts/tables.sh ROW SEED}"
+source scripts/lib.sh
+build
+recipe_for small "$seed"
+base=models/base3
+full="runs/slot_w32s$seed"
+others=(runs/slot_w32s*/checkpoint runs/np_b3s*/checkpoint runs/*_w32s*/checkpoint)
+# `full`'s PRM (models/sapp-w32): SAPP from the base with the time prior, prefix decoding and a
+# 32-frame window; a row's own stage 1 changes only what the row names.
+sapp=(--preset small --base "$base" --time-prior 8.0 --prefix-progress --set sapp.steps=3000
+  --set train_episodes=10000 --set train_houses=480 --set eval_episodes=0 --set prm_window=32
+  --stages 1)
+# `full`'s stage 2 and 3 settings (progress in the fixed slot).
+policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true)
+
+case "$row" in
+  sapp-prefix)
+    run runs/sapp_prefix_w32 --variant sapp-prefix "${sapp[@]}"
+    out="runs/sappP_w32s$seed"
+    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    run "$out" --variant sapp-prefix --init runs/sapp_prefix_w32/model --stages 2 "${policy[@]}" \
+      "${from[@]}" "${recipe[@]}" ;;
+  sapp-prefix-mono)
+    run "$full"
+    out="$full/after_pgpp" ;;
+  ppcf-ar-fr)
+    run "$full"
+    out="runs/arfr_w32s$seed"
+    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    run "$out" --variant ppcf-ar-fr --init "$full/after_pgpp" --stages 3 "${policy[@]}" \
+      "${from[@]}" "${recipe[@]}" ;;
+  numeric-progress)
+    run runs/numeric_w32 --variant numeric-progress "${sapp[@]}"
+    out="runs/numeric_s$seed"
+    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    run "$out" --variant numeric-progress --init runs/numeric_w32/model --stages 2 "${policy[@]}" \
+      "${from[@]}" "${recipe[@]}" ;;
+  instruction-reasoning)
+    out="runs/ireason_b3s$seed"
+    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    run "$out" --variant instruction-reasoning --base "$base" "${from[@]}" "${recipe[@]}" ;;
+  *) echo "row $row: expected sapp-prefix, sapp-prefix-mono, ppcf-ar-fr, numeric-progress or instruction-reasoning" >&2
+    exit 1 ;;
+esac
+nice -n 5 "$pthink" report --run "$row=$out" --episodes 100 --rxr-episodes 100 \
+  --alignment-episodes 30 --out "out/table_${row}_s$seed"
