@@ -10,8 +10,8 @@ use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use pthink_runtime::cache::KvCache;
 use pthink_runtime::decode::{
-    decode_progress, log_softmax as lsm_vec, most_likely_prefix_len, prefix_loglik, sample_prefix,
-    sample_progress, ProgressQuery, Sampler,
+    decode_progress, most_likely_prefix_len, prefix_loglik, sample_prefix, sample_progress,
+    ProgressQuery, Sampler,
 };
 use pthink_runtime::{
     numeric_progress_text, Mode, ModelConfig, Module, Piece, ProgressDecode, ProgressKind,
@@ -700,7 +700,6 @@ pub fn ppcf_sample(
         g.chunks.push(chunk);
     }
     g.advantages = losses::advantages(&g.rewards);
-    let _ = lsm_vec;
     Ok(g)
 }
 
