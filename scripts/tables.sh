@@ -8,11 +8,13 @@
 #
 # ROW (runs/ names; each run branches from the stages it shares with `full`, as the paper's
 # ablation rows do):
-#   sapp-prefix            SAPP without L_mono (runs/sapp_prefix_w32, one PRM for both seeds, as
-#                          models/sapp-w32 is `full`'s), then stage 2: runs/sappP_w32sSEED
+#   sapp-prefix            SAPP without L_mono (models/sapp-prefix-w32, else runs/sapp_prefix_w32;
+#                          one PRM for both seeds, as models/sapp-w32 is `full`'s), then stage 2:
+#                          runs/sappP_w32sSEED
 #   sapp-prefix-mono       `full`'s stages 1 and 2 exactly: runs/slot_w32sSEED/after_pgpp
 #   ppcf-ar-fr             stage 3 without r_len from that model: runs/arfr_w32sSEED
-#   numeric-progress       a scalar-head PRM (runs/numeric_w32), then stage 2: runs/numeric_sSEED
+#   numeric-progress       a scalar-head PRM (models/numeric-w32, else runs/numeric_w32), then
+#                          stage 2: runs/numeric_sSEED
 #   instruction-reasoning  stage 2 with the instruction-reconstruction loss: runs/ireason_b3sSEED
 #
 # Like agents.sh, each run is created, continued (--resume) or skipped when finished, and a
@@ -38,10 +40,14 @@ policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_sl
 
 case "$row" in
   sapp-prefix)
-    run runs/sapp_prefix_w32 --variant sapp-prefix "${sapp[@]}"
+    prm=models/sapp-prefix-w32
+    if [[ ! -d "$prm" ]]; then
+      run runs/sapp_prefix_w32 --variant sapp-prefix "${sapp[@]}"
+      prm=runs/sapp_prefix_w32/model
+    fi
     out="runs/sappP_w32s$seed"
     mapfile -t from < <(experts_from "$out" "${others[@]}")
-    run "$out" --variant sapp-prefix --init runs/sapp_prefix_w32/model --stages 2 "${policy[@]}" \
+    run "$out" --variant sapp-prefix --init "$prm" --stages 2 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   sapp-prefix-mono)
     run "$full"
@@ -53,10 +59,14 @@ case "$row" in
     run "$out" --variant ppcf-ar-fr --init "$full/after_pgpp" --stages 3 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   numeric-progress)
-    run runs/numeric_w32 --variant numeric-progress "${sapp[@]}"
+    prm=models/numeric-w32
+    if [[ ! -d "$prm" ]]; then
+      run runs/numeric_w32 --variant numeric-progress "${sapp[@]}"
+      prm=runs/numeric_w32/model
+    fi
     out="runs/numeric_s$seed"
     mapfile -t from < <(experts_from "$out" "${others[@]}")
-    run "$out" --variant numeric-progress --init runs/numeric_w32/model --stages 2 "${policy[@]}" \
+    run "$out" --variant numeric-progress --init "$prm" --stages 2 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   instruction-reasoning)
     out="runs/ireason_b3s$seed"
