@@ -257,11 +257,13 @@ pub fn numeric_batch(
         })
         .collect();
     let n = truth.len();
-    let err = (f - Tensor::from_vec(truth, n, &candle_core::Device::Cpu)?)?.sqr()?;
+    let err = (f - Tensor::from_vec(truth, n, &candle_core::Device::Cpu)?)?
+        .sqr()?
+        .sum_all()?;
     let mut m = Metrics::new();
-    add(&mut m, "mse", err.sum_all()?.to_scalar::<f32>()? as f64);
+    add(&mut m, "mse", err.to_scalar::<f32>()? as f64);
     add(&mut m, "samples", n as f64);
-    Ok(((err.sum_all()? / norm.max(1e-9))?, m))
+    Ok(((err / norm.max(1e-9))?, m))
 }
 
 /// The frozen PRM's progress at decision points `steps`, computed as the runtime computes it
