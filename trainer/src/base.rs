@@ -211,6 +211,19 @@ pub fn caption_vocabulary() -> String {
 /// The keys of the category accuracy of near, mid and far landmarks in [`BaseEval::caption`].
 const CATEGORY_BANDS: [&str; 3] = ["category_near", "category_mid", "category_far"];
 
+/// The key of the order-free category diagnostic: the first token of a landmark's category
+/// predicted as that of any landmark the caption has not listed yet (`Built::unlisted`).
+const CATEGORY_ANY: &str = "category_unlisted";
+
+/// The order-free key of a [`CATEGORY_BANDS`] key.
+fn any_key(band: &'static str) -> &'static str {
+    match band {
+        "category_near" => "category_near_unlisted",
+        "category_mid" => "category_mid_unlisted",
+        _ => "category_far_unlisted",
+    }
+}
+
 /// The [`CATEGORY_BANDS`] key of a distance band word.
 fn band_key(band: &str) -> Option<&'static str> {
     match band {
@@ -502,6 +515,12 @@ struct Built {
     pixels: Vec<Tensor>,
     /// Per target: the task and attribute it scores.
     kinds: Vec<(Task, Option<Attribute>)>,
+    /// For the target of each landmark's first category token (by target index): the first
+    /// category tokens of that landmark and of every landmark listed after it. A caption lists
+    /// landmarks nearest first, so naming the next one's category also means knowing which of
+    /// the visible ones is nearest; a prediction in this set names a visible landmark that the
+    /// caption has not listed yet (the order-free diagnostic of [`BaseEval::caption`]).
+    unlisted: std::collections::HashMap<usize, Vec<u32>>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -582,6 +601,7 @@ fn build(
         seqs: Vec::new(),
         pixels: Vec::new(),
         kinds: Vec::new(),
+        unlisted: Default::default(),
     };
     let frame = |b: &mut Built, rgb: &[u8]| -> Result<usize> {
         b.pixels.push(preprocess(rgb, size, size, size)?);
@@ -622,7 +642,11 @@ fn build(
                 }
                 let mut words: Vec<u32> = Vec::new();
                 let mut attrs = Vec::new();
+                // (token index in `words`, first category token) of each landmark, in order.
+                let mut landmarks: Vec<(usize, u32)> = Vec::new();
                 for (i, (w, a)) in caption.words.iter().enumerate() {
+                    let starts = *a == Attribute::Category
+                        && (i == 0 || caption.words[i - 1].1 != Attribute::Category);
                     // A category's landmark is banded by the next distance word.
                     let band = (*a == Attribute::Category)
                         .then(|| {
@@ -632,10 +656,18 @@ fn build(
                                 .and_then(|(d, _)| band_key(d))
                         })
                         .flatten();
-                    for id in tok.encode(w)? {
+                    for (j, id) in tok.encode(w)?.into_iter().enumerate() {
+                        if starts && j == 0 {
+                            landmarks.push((words.len(), id));
+                        }
                         words.push(id);
                         attrs.push((Some(*a), band));
                     }
+                }
+                // The caption's targets start after the kinds pushed so far.
+                for (l, &(at, _)) in landmarks.iter().enumerate() {
+                    let later = landmarks[l..].iter().map(|&(_, id)| id).collect();
+                    b.unlisted.insert(b.kinds.len() + at, later);
                 }
                 let mut input = caption_marker.clone();
                 input.extend_from_slice(&words);
@@ -689,6 +721,11 @@ pub struct BaseEval {
     pub step: usize,
     /// Caption accuracy per attribute (fraction of that attribute's words predicted right), and
     /// of the category words of near, mid and far landmarks (`category_near`, `_mid`, `_far`).
+    /// The measure is `category`. A diagnostic beside it, `category_unlisted` (and
+    /// `category_near_unlisted`, `_mid_`, `_far_`): the share of landmarks whose first category
+    /// token is predicted as that of any landmark the caption has not listed yet, which scores
+    /// recognition without the nearest-first order (two far landmarks a few cm apart in depth
+    /// make the strict score a coin flip).
     pub caption: std::collections::BTreeMap<String, f64>,
     pub caption_nll: f64,
     pub dynamics_accuracy: f64,
@@ -711,7 +748,7 @@ impl BaseEval {
     pub fn summary(&self) -> String {
         let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
         format!(
-            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% (near / mid / far landmarks {:.1} / {:.1} / {:.1}%) colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% (near / mid / far landmarks {:.1} / {:.1} / {:.1}%; naming any landmark not yet listed {:.1}%: {:.1} / {:.1} / {:.1}%) colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
@@ -720,6 +757,10 @@ impl BaseEval {
             c(CATEGORY_BANDS[0]),
             c(CATEGORY_BANDS[1]),
             c(CATEGORY_BANDS[2]),
+            c(CATEGORY_ANY),
+            c(any_key(CATEGORY_BANDS[0])),
+            c(any_key(CATEGORY_BANDS[1])),
+            c(any_key(CATEGORY_BANDS[2])),
             c("colour"),
             c("side"),
             c("distance"),
@@ -787,6 +828,12 @@ impl Pretrainer {
         if ck.join("state.json").exists() {
             p.state = read_json(&ck.join("state.json"))?;
             p.base.load(&ck.join(safetensors_name("base")))?;
+        } else if let Ok(model) = ModelDir::open(dir.join("model")) {
+            // A finished run kept without its checkpoint (the committed bases): its model, not
+            // the weights it started from.
+            p.base
+                .load(&model.weights_path(Module::PgVla, Precision::F32))?;
+            p.state.step = p.cfg.schedule.steps;
         }
         Ok(p)
     }
@@ -877,9 +924,21 @@ impl Pretrainer {
             let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
             let stats = scored.target_stats(&[])?;
             let actions = scored.target_stats(&self.tok.special.action)?;
+            let best: Vec<u32> = scored.rows.argmax(1)?.to_vec1()?;
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
                     Task::Caption(band) => {
+                        if let Some(later) = built.unlisted.get(&i) {
+                            let any = later.contains(&best[i]) as u8 as f64;
+                            for k in [Some(CATEGORY_ANY), band.map(any_key)]
+                                .into_iter()
+                                .flatten()
+                            {
+                                let e = hits.entry(k).or_default();
+                                e.0 += any;
+                                e.1 += 1.0;
+                            }
+                        }
                         cap_nll += nll;
                         cap_n += 1.0;
                         if let Some(a) = attr {
@@ -921,6 +980,8 @@ impl Pretrainer {
             .iter()
             .map(|a| a.name())
             .chain(CATEGORY_BANDS)
+            .chain([CATEGORY_ANY])
+            .chain(CATEGORY_BANDS.map(any_key))
         {
             if let Some((h, n)) = hits.get(k) {
                 caption.insert(k.to_string(), h / n.max(1.0));
@@ -1050,5 +1111,57 @@ impl Pretrainer {
             &self.base,
             &[Precision::F32],
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each landmark's first category target carries the categories of it and of every
+    /// landmark listed after it, its own first.
+    #[test]
+    fn unlisted_sets_start_with_the_landmark_they_belong_to() {
+        let tok = sim_tokenizer().unwrap();
+        let model = preset("tiny", tok.vocab_size()).unwrap();
+        let size = model.pgvla.vision.image_size;
+        let houses = Houses::new(Split::ValUnseen, 4, size, 0).unwrap();
+        let all = samples(&houses, (0, 1), 24, 0, grid(&model));
+        let cfg = BaseConfig::new("tiny", 0).unwrap();
+        let built = build(&all, &[], &tok, &model, Weights::of(&cfg)).unwrap();
+        let targets: Vec<u32> = built
+            .seqs
+            .iter()
+            .flat_map(|q| q.targets.iter().map(|t| t.token))
+            .collect();
+        assert_eq!(targets.len(), built.kinds.len());
+        let landmarks: usize = all
+            .iter()
+            .map(|s| match s {
+                Sample::Caption { caption, .. } => caption
+                    .words
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, (_, a))| {
+                        *a == Attribute::Category
+                            && (*i == 0 || caption.words[i - 1].1 != Attribute::Category)
+                    })
+                    .count(),
+                Sample::Dynamics { .. } => 0,
+            })
+            .sum();
+        assert!(landmarks > 10, "{landmarks}");
+        assert_eq!(built.unlisted.len(), landmarks);
+        let mut sizes = Vec::new();
+        for (&i, later) in &built.unlisted {
+            assert_eq!(later[0], targets[i], "target {i}");
+            assert!(matches!(
+                built.kinds[i],
+                (Task::Caption(Some(_)), Some(Attribute::Category))
+            ));
+            sizes.push(later.len());
+        }
+        // Some caption lists more than one landmark.
+        assert!(sizes.iter().any(|&n| n > 1), "{sizes:?}");
     }
 }

@@ -301,6 +301,23 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
             .unwrap();
         assert!(d < 1e-6, "{n} differs by {d} after resume");
     }
+    // A finished run kept without its checkpoint (as models/base3 is) opens with its model's
+    // weights, not its start's.
+    drop(full);
+    std::fs::remove_dir_all(dir.path().join("full/checkpoint")).unwrap();
+    let kept = Pretrainer::resume(&dir.path().join("full")).unwrap();
+    for ((n, a), (_, b)) in kept.base.vars().iter().zip(resumed.base.vars().iter()) {
+        let d = (a.as_tensor() - b.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "{n} differs by {d} once the checkpoint is gone");
+    }
+    assert_eq!(kept.evaluate(false).unwrap().step, 6);
     let e: pthink_trainer::base::BaseEval =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())
             .unwrap();
@@ -317,6 +334,21 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
         .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
     let cat = e.caption["category"];
     assert!(lo - 1e-9 <= cat && cat <= hi + 1e-9, "{:?}", e.caption);
+    // The order-free diagnostic is there, for every band that has landmarks.
+    let v = e.caption.get("category_unlisted").copied();
+    assert!(
+        v.is_some_and(|v| (0.0..=1.0).contains(&v)),
+        "{:?}",
+        e.caption
+    );
+    for b in ["near", "mid", "far"] {
+        assert_eq!(
+            e.caption.contains_key(&format!("category_{b}")),
+            e.caption.contains_key(&format!("category_{b}_unlisted")),
+            "{:?}",
+            e.caption
+        );
+    }
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!((0.0..=1.0).contains(&e.semantic_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
