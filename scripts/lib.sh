@@ -13,7 +13,8 @@ recipe_for() {
 }
 
 # run DIR ARGS...: create the run, continue it, or leave it when it is done. A run that
-# runs/ lacks but models/ckpt keeps (scripts/keep.sh) is restored first.
+# runs/ lacks but models/ckpt keeps (scripts/keep.sh) is restored first. `run DIR --refuse`
+# continues or restores a run but never creates one (it fails instead).
 run() {
   local dir="$1"
   shift
@@ -24,6 +25,9 @@ run() {
     echo "$dir: finished"
   elif [[ -f "$dir/run.json" ]]; then
     nice -n 5 "$pthink" train --resume --out "$dir"
+  elif [[ "${1:-}" == "--refuse" ]]; then
+    echo "$dir: no such run here or in models/ckpt" >&2
+    return 1
   else
     nice -n 5 "$pthink" train --out "$dir" "$@"
   fi

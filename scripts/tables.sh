@@ -38,6 +38,12 @@ sapp=(--preset small --base "$base" --time-prior 8.0 --prefix-progress --set sap
 # `full`'s stage 2 and 3 settings (progress in the fixed slot).
 policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true)
 
+# `full` of this seed (runs/slot_w32sSEED, or kept in models/ckpt), which two rows branch from.
+need_full() {
+  run "$full" --refuse && [[ -d "$full/after_pgpp" ]] ||
+    { echo "$full has no after_pgpp/: run bash scripts/agents.sh $seed first" >&2; exit 1; }
+}
+
 case "$row" in
   sapp-prefix)
     prm=models/sapp-prefix-w32
@@ -50,10 +56,10 @@ case "$row" in
     run "$out" --variant sapp-prefix --init "$prm" --stages 2 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   sapp-prefix-mono)
-    run "$full"
+    need_full
     out="$full/after_pgpp" ;;
   ppcf-ar-fr)
-    run "$full"
+    need_full
     out="runs/arfr_w32s$seed"
     mapfile -t from < <(experts_from "$out" "${others[@]}")
     run "$out" --variant ppcf-ar-fr --init "$full/after_pgpp" --stages 3 "${policy[@]}" \
