@@ -52,7 +52,8 @@ case "$row" in
       prm=runs/sapp_prefix_w32/model
     fi
     out="runs/sappP_w32s$seed"
-    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    # The other seed's first: its stage-2 labels come too (the same PRM).
+    mapfile -t from < <(experts_from "$out" runs/sappP_w32s*/checkpoint "${others[@]}")
     run "$out" --variant sapp-prefix --init "$prm" --stages 2 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   sapp-prefix-mono)
@@ -71,7 +72,7 @@ case "$row" in
       prm=runs/numeric_w32/model
     fi
     out="runs/numeric_s$seed"
-    mapfile -t from < <(experts_from "$out" "${others[@]}")
+    mapfile -t from < <(experts_from "$out" runs/numeric_s*/checkpoint "${others[@]}")
     run "$out" --variant numeric-progress --init "$prm" --stages 2 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   instruction-reasoning)
