@@ -44,18 +44,25 @@ need_full() {
     { echo "$full has no after_pgpp/: run bash scripts/agents.sh $seed first" >&2; exit 1; }
 }
 
+# own_prm_row VARIANT COMMITTED_PRM SAPP_RUN PREFIX: a row with a stage 1 of its own, then
+# stage 2 from it into PREFIX$seed: the committed PRM where there is one, else its SAPP run
+# (made here). The other seed's run (PREFIX*) is read first for expert data: its stage-2 labels
+# come too (the same PRM).
+own_prm_row() {
+  local variant="$1" prm="$2" sapp_run="$3" prefix="$4"
+  out="$prefix$seed"
+  if [[ ! -d "$prm" ]]; then
+    run "$sapp_run" --variant "$variant" "${sapp[@]}"
+    prm="$sapp_run/model"
+  fi
+  mapfile -t from < <(experts_from "$out" "$prefix"*/checkpoint "${others[@]}")
+  run "$out" --variant "$variant" --init "$prm" --stages 2 "${policy[@]}" "${from[@]}" \
+    "${recipe[@]}"
+}
+
 case "$row" in
   sapp-prefix)
-    prm=models/sapp-prefix-w32
-    if [[ ! -d "$prm" ]]; then
-      run runs/sapp_prefix_w32 --variant sapp-prefix "${sapp[@]}"
-      prm=runs/sapp_prefix_w32/model
-    fi
-    out="runs/sappP_w32s$seed"
-    # The other seed's first: its stage-2 labels come too (the same PRM).
-    mapfile -t from < <(experts_from "$out" runs/sappP_w32s*/checkpoint "${others[@]}")
-    run "$out" --variant sapp-prefix --init "$prm" --stages 2 "${policy[@]}" \
-      "${from[@]}" "${recipe[@]}" ;;
+    own_prm_row sapp-prefix models/sapp-prefix-w32 runs/sapp_prefix_w32 runs/sappP_w32s ;;
   sapp-prefix-mono)
     need_full
     out="$full/after_pgpp" ;;
@@ -66,15 +73,7 @@ case "$row" in
     run "$out" --variant ppcf-ar-fr --init "$full/after_pgpp" --stages 3 "${policy[@]}" \
       "${from[@]}" "${recipe[@]}" ;;
   numeric-progress)
-    prm=models/numeric-w32
-    if [[ ! -d "$prm" ]]; then
-      run runs/numeric_w32 --variant numeric-progress "${sapp[@]}"
-      prm=runs/numeric_w32/model
-    fi
-    out="runs/numeric_s$seed"
-    mapfile -t from < <(experts_from "$out" runs/numeric_s*/checkpoint "${others[@]}")
-    run "$out" --variant numeric-progress --init "$prm" --stages 2 "${policy[@]}" \
-      "${from[@]}" "${recipe[@]}" ;;
+    own_prm_row numeric-progress models/numeric-w32 runs/numeric_w32 runs/numeric_s ;;
   instruction-reasoning)
     out="runs/ireason_b3s$seed"
     mapfile -t from < <(experts_from "$out" "${others[@]}")

@@ -215,13 +215,17 @@ const CATEGORY_BANDS: [&str; 3] = ["category_near", "category_mid", "category_fa
 /// predicted as that of any landmark the caption has not listed yet (`Built::unlisted`).
 const CATEGORY_ANY: &str = "category_unlisted";
 
+/// The order-free keys of [`CATEGORY_BANDS`], in the same order.
+const UNLISTED_BANDS: [&str; 3] = [
+    "category_near_unlisted",
+    "category_mid_unlisted",
+    "category_far_unlisted",
+];
+
 /// The order-free key of a [`CATEGORY_BANDS`] key.
-fn any_key(band: &'static str) -> &'static str {
-    match band {
-        "category_near" => "category_near_unlisted",
-        "category_mid" => "category_mid_unlisted",
-        _ => "category_far_unlisted",
-    }
+fn any_key(band: &str) -> Option<&'static str> {
+    let i = CATEGORY_BANDS.iter().position(|b| *b == band)?;
+    Some(UNLISTED_BANDS[i])
 }
 
 /// The [`CATEGORY_BANDS`] key of a distance band word.
@@ -758,9 +762,9 @@ impl BaseEval {
             c(CATEGORY_BANDS[1]),
             c(CATEGORY_BANDS[2]),
             c(CATEGORY_ANY),
-            c(any_key(CATEGORY_BANDS[0])),
-            c(any_key(CATEGORY_BANDS[1])),
-            c(any_key(CATEGORY_BANDS[2])),
+            c(UNLISTED_BANDS[0]),
+            c(UNLISTED_BANDS[1]),
+            c(UNLISTED_BANDS[2]),
             c("colour"),
             c("side"),
             c("distance"),
@@ -930,7 +934,7 @@ impl Pretrainer {
                     Task::Caption(band) => {
                         if let Some(later) = built.unlisted.get(&i) {
                             let any = later.contains(&best[i]) as u8 as f64;
-                            for k in [Some(CATEGORY_ANY), band.map(any_key)]
+                            for k in [Some(CATEGORY_ANY), band.and_then(any_key)]
                                 .into_iter()
                                 .flatten()
                             {
@@ -981,7 +985,7 @@ impl Pretrainer {
             .map(|a| a.name())
             .chain(CATEGORY_BANDS)
             .chain([CATEGORY_ANY])
-            .chain(CATEGORY_BANDS.map(any_key))
+            .chain(UNLISTED_BANDS)
         {
             if let Some((h, n)) = hits.get(k) {
                 caption.insert(k.to_string(), h / n.max(1.0));

@@ -271,6 +271,21 @@ fn semantic_tokens_name_the_landmark_in_front() {
     assert!(checked >= 3, "only {checked} landmarks could be checked");
 }
 
+/// Every variable of `a`'s base within 1e-6 of `b`'s.
+fn assert_same_weights(a: &Pretrainer, b: &Pretrainer, when: &str) {
+    for ((n, x), (_, y)) in a.base.vars().iter().zip(b.base.vars().iter()) {
+        let d = (x.as_tensor() - y.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "{n} differs by {d} {when}");
+    }
+}
+
 #[test]
 fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     let dir = tempfile::tempdir().unwrap();
@@ -290,33 +305,13 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     drop(killed);
     let mut resumed = Pretrainer::resume(&dir.path().join("killed")).unwrap();
     resumed.run(&mut Quiet).unwrap();
-    for ((n, a), (_, b)) in full.base.vars().iter().zip(resumed.base.vars().iter()) {
-        let d = (a.as_tensor() - b.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(d < 1e-6, "{n} differs by {d} after resume");
-    }
+    assert_same_weights(&full, &resumed, "after resume");
     // A finished run kept without its checkpoint (as models/base3 is) opens with its model's
     // weights, not its start's.
     drop(full);
     std::fs::remove_dir_all(dir.path().join("full/checkpoint")).unwrap();
     let kept = Pretrainer::resume(&dir.path().join("full")).unwrap();
-    for ((n, a), (_, b)) in kept.base.vars().iter().zip(resumed.base.vars().iter()) {
-        let d = (a.as_tensor() - b.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(d < 1e-6, "{n} differs by {d} once the checkpoint is gone");
-    }
+    assert_same_weights(&kept, &resumed, "once the checkpoint is gone");
     assert_eq!(kept.evaluate(false).unwrap().step, 6);
     let e: pthink_trainer::base::BaseEval =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())

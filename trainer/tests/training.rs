@@ -1149,7 +1149,7 @@ fn batched_numeric_progress_equals_one_pass_per_decision_point() {
         (got - reference).abs() <= 1e-4 * reference,
         "batched {got} vs one pass per point {reference}"
     );
-    // The head and the decoder learn from it.
+    // The head learns from it.
     let g = loss.backward().unwrap();
     let head: Vec<String> = prm
         .vars()
