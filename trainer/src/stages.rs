@@ -165,7 +165,7 @@ pub fn sapp_batch(
         seqs[p.seq].targets(p.row + p.len - toks.len(), &toks, 1.0, g);
     }
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
-    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Train)?;
+    let frames = prompt::frame_tokens(prm, &trajs, &keys.keys, Mode::Train)?;
     let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Train)?;
     // Each point's rows are consecutive in the scored order.
     let first = scored.first_rows(placed.len());
@@ -245,7 +245,7 @@ pub fn numeric_batch(
         seqs[p.seq].targets(p.row + p.len - 1, &[sp.eos], 0.0, g);
     }
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
-    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Train)?;
+    let frames = prompt::frame_tokens(prm, &trajs, &keys.keys, Mode::Train)?;
     let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Train)?;
     let f = prm.progress_fraction(&scored.hidden)?.flatten_all()?;
     let truth: Vec<f32> = scored
@@ -432,7 +432,7 @@ pub fn prefix_scores(
         seqs[p.seq].targets(p.row, &toks, 1.0, g);
     }
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
-    let frames = prompt::frame_tokens(prm, &trajs, &keys, Mode::Infer)?;
+    let frames = prompt::frame_tokens(prm, &trajs, &keys.keys, Mode::Infer)?;
     let scored = crate::batch::forward(prm, &seqs, Some(&frames), Mode::Infer)?;
     // Each point's rows are consecutive in the scored order.
     let first = scored.first_rows(placed.len());
@@ -783,13 +783,27 @@ impl Placed {
     }
 }
 
-/// Batch sequences (without targets), the frame keys for `prompt::frame_tokens`, and where
-/// each decision point went.
-type Layout = (
-    Vec<crate::batch::Seq>,
-    Vec<(usize, Option<usize>)>,
-    Vec<Placed>,
-);
+/// The frames a batch reads, each once: `(item, frame)` keys in first-use order (what
+/// `prompt::frame_tokens` takes) and the index of each.
+#[derive(Default)]
+struct FrameKeys {
+    keys: Vec<(usize, Option<usize>)>,
+    index: std::collections::HashMap<(usize, Option<usize>), usize>,
+}
+
+impl FrameKeys {
+    /// The index of frame `f` of item `ti`, added on first use.
+    fn key(&mut self, ti: usize, f: Option<usize>) -> usize {
+        *self.index.entry((ti, f)).or_insert_with(|| {
+            self.keys.push((ti, f));
+            self.keys.len() - 1
+        })
+    }
+}
+
+/// Batch sequences (without targets), the frames they read, and where each decision point
+/// went.
+type Layout = (Vec<crate::batch::Seq>, FrameKeys, Vec<Placed>);
 
 /// Lays out decision points as batch sequences (`crate::batch`): each trajectory's points whose
 /// histories are runs of frames from the same first frame (the streaming window between two
@@ -809,15 +823,7 @@ fn layout(
     let sp = &ctx.tok.special;
     let per_frame = vlm.config().tokens_per_frame();
     let marker = pthink_runtime::prompt::frame_marker(sp);
-    let mut keys: Vec<(usize, Option<usize>)> = Vec::new();
-    let mut key_of = std::collections::HashMap::new();
-    let mut frame =
-        |keys: &mut Vec<(usize, Option<usize>)>, ti: usize, f: Option<usize>| -> usize {
-            *key_of.entry((ti, f)).or_insert_with(|| {
-                keys.push((ti, f));
-                keys.len() - 1
-            })
-        };
+    let mut keys = FrameKeys::default();
     let mut seqs = Vec::new();
     let mut placed = Vec::new();
     for (ti, (traj, steps)) in items.iter().enumerate() {
@@ -842,7 +848,7 @@ fn layout(
             q.tokens(&pre);
             let mut next = points.iter().peekable();
             for f in s0..=last {
-                q.image(&marker, frame(&mut keys, ti, Some(f)), per_frame);
+                q.image(&marker, keys.key(ti, Some(f)), per_frame);
                 while let Some(&(t, j)) = next.next_if(|p| p.0 == f) {
                     let sfx = &suffixes[ti][j];
                     let row = q.branch_after(gap(ti, j), sfx);
@@ -855,7 +861,7 @@ fn layout(
             let mut q = Seq::new();
             q.tokens(&pre);
             for f in prompt::history(ctx.model, module, t) {
-                q.image(&marker, frame(&mut keys, ti, f), per_frame);
+                q.image(&marker, keys.key(ti, f), per_frame);
             }
             let sfx = &suffixes[ti][j];
             q.skip(gap(ti, j));
@@ -928,7 +934,7 @@ pub fn pgpp_batch(
         let m = traj.progress[steps[j]].as_ref().map_or(0, Vec::len);
         ctx.model.policy_gap(m)
     };
-    let (mut seqs, keys, placed) = layout(ctx, Module::PgVla, pg, items, &suffixes, &gap);
+    let (mut seqs, mut keys, placed) = layout(ctx, Module::PgVla, pg, items, &suffixes, &gap);
     for (group, p) in placed.iter().enumerate() {
         let traj = items[p.item].0;
         let targets: Vec<u32> = traj.labels[p.t].iter().map(|&i| sp.action[i]).collect();
@@ -939,24 +945,17 @@ pub fn pgpp_batch(
         seqs[p.seq].targets(p.row + p.len - k, &targets, w as f32, group);
     }
     let group = placed.len();
-    let mut keys = keys;
     if let Some(aux) = aux_weight {
         // Instruction reasoning: one more sequence per trajectory, its mean token NLL counted
         // `aux` times per decision point of the trajectory (as `instruction_reasoning` in
         // the unbatched step). Its targets take groups after the decision points'.
-        let mut key_of: std::collections::HashMap<(usize, Option<usize>), usize> =
-            keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
         let marker = pthink_runtime::prompt::frame_marker(sp);
         let per_frame = pg.config().tokens_per_frame();
         for (ti, (traj, steps)) in items.iter().enumerate() {
             let mut q = crate::batch::Seq::new();
             q.tokens(&[sp.bos]);
             for f in reasoning_frames(ctx, traj.len()) {
-                let key = *key_of.entry((ti, f)).or_insert_with(|| {
-                    keys.push((ti, f));
-                    keys.len() - 1
-                });
-                q.image(&marker, key, per_frame);
+                q.image(&marker, keys.key(ti, f), per_frame);
             }
             let (suffix, targets) = reasoning_text(ctx, traj);
             let row = q.tokens(&suffix);
@@ -971,7 +970,7 @@ pub fn pgpp_batch(
         }
     }
     let trajs: Vec<&Trajectory> = items.iter().map(|(t, _)| *t).collect();
-    let frames = prompt::frame_tokens(pg, &trajs, &keys, Mode::Train)?;
+    let frames = prompt::frame_tokens(pg, &trajs, &keys.keys, Mode::Train)?;
     let scored = crate::batch::forward(pg, &seqs, Some(&frames), Mode::Train)?;
     let loss = scored.weighted_nll(norm)?;
     let stats = scored.target_stats(&sp.action)?;

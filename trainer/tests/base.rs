@@ -477,3 +477,86 @@ fn time_oracle_alignment() {
         err / n as f64
     );
 }
+
+/// How much of each landmark a caption names the frame shows: per distance band, the share of
+/// captioned landmarks with no pixel of their category in the rendered frame (hidden behind a
+/// nearer landmark: the caption checks walls only) and with fewer than 4, on 4,000 frames from
+/// unseen houses. Prints the shares; run by hand.
+#[test]
+#[ignore]
+fn captioned_landmark_pixels() {
+    use pthink_sim::house::Category;
+    use pthink_sim::{Camera, Label, Renderer};
+    let worlds: Vec<World> = (500_000..500_012)
+        .map(|s| World::new(House::generate(s).unwrap()))
+        .collect();
+    let renderers: Vec<Renderer> = worlds
+        .iter()
+        .map(|w| Renderer::new(w, Camera::default()))
+        .collect();
+    let mut rng = 11u64;
+    let mut next = || {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    // band -> (landmarks, none, under 4, pixel counts)
+    let mut by_band: std::collections::BTreeMap<String, (usize, usize, usize, Vec<usize>)> =
+        Default::default();
+    let mut frames = 0;
+    while frames < 4000 {
+        let i = (next() * worlds.len() as f32) as usize % worlds.len();
+        let w = &worlds[i];
+        let (wm, hm) = w.house.size_m();
+        let (x, y) = (next() * wm, next() * hm);
+        if !w.is_navigable(x, y) {
+            continue;
+        }
+        let pose = Pose::new(x, y, next() * std::f32::consts::TAU);
+        frames += 1;
+        let c = caption(w, &pose);
+        let dense = renderers[i].render_dense(w, &pose);
+        // Group the caption's words into landmarks: category words, then colour, side, band.
+        let mut cat = String::new();
+        let mut landmark: Option<Category> = None;
+        for (word, a) in &c.words {
+            match a {
+                Attribute::Category => {
+                    if !cat.is_empty() {
+                        cat.push(' ');
+                    }
+                    cat.push_str(word);
+                }
+                Attribute::Colour if !cat.is_empty() => {
+                    landmark = Category::ALL.iter().copied().find(|k| k.name() == cat);
+                    cat.clear();
+                }
+                Attribute::Distance => {
+                    if let Some(k) = landmark.take() {
+                        let px = dense
+                            .labels
+                            .iter()
+                            .filter(|l| **l == Label::Object(k))
+                            .count();
+                        let e = by_band.entry(word.clone()).or_default();
+                        e.0 += 1;
+                        e.1 += usize::from(px == 0);
+                        e.2 += usize::from(px < 4);
+                        e.3.push(px);
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    for (band, (n, none, few, mut px)) in by_band {
+        px.sort_unstable();
+        println!(
+            "{band}: {n} captioned landmarks, {:.1}% show no pixel of their category, {:.1}% under 4; median {} px",
+            100.0 * none as f64 / n as f64,
+            100.0 * few as f64 / n as f64,
+            px[px.len() / 2]
+        );
+    }
+}
