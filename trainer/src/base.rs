@@ -62,6 +62,11 @@ pub struct BaseConfig {
     /// 0: off (runs made before it existed).
     #[serde(default)]
     pub semantic_weight: f64,
+    /// How many times a landmark's or a doorway's pixel counts when the dense semantic task
+    /// picks the label a token's region shows ([`semantic_words`]); 3 (the runs made before
+    /// it was a setting): a landmark covering a quarter of the region names it.
+    #[serde(default = "default_semantic_landmark_weight")]
+    pub semantic_landmark_weight: u32,
     /// Continue pretraining from this base (a base run or a model directory) rather than from
     /// random weights; the schedule (warm-up included) starts again.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -71,6 +76,10 @@ pub struct BaseConfig {
     /// Samples of each task in a measurement.
     pub eval_samples: usize,
     pub checkpoint_every: usize,
+}
+
+fn default_semantic_landmark_weight() -> u32 {
+    3
 }
 
 impl BaseConfig {
@@ -94,6 +103,7 @@ impl BaseConfig {
                 lm_weight: 0.5,
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
+                semantic_landmark_weight: 3,
                 init: None,
                 eval_every: 250,
                 eval_samples: 200,
@@ -110,6 +120,7 @@ impl BaseConfig {
                 lm_weight: 0.5,
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
+                semantic_landmark_weight: 3,
                 init: None,
                 eval_every: 3,
                 eval_samples: 8,
@@ -397,7 +408,7 @@ pub enum Sample {
     },
 }
 
-fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize) -> Sample {
+fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize, landmark_weight: u32) -> Sample {
     let (i, pose) = h.pose(rng);
     let (w, r) = &h.worlds[i];
     let d = r.render_dense(w, &pose);
@@ -405,7 +416,7 @@ fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize) -> Sample {
     Sample::Caption {
         frame: d.frame.data,
         caption: caption(w, &pose),
-        semantic: semantic_words(w, &d.labels, size, grid),
+        semantic: semantic_words(w, &d.labels, size, grid, landmark_weight),
         depth: depth_bands(&d.depth, size, grid),
     }
 }
@@ -427,13 +438,14 @@ pub fn semantic_word(world: &World, label: Label) -> &'static str {
 
 /// What each image token's region shows (row-major tokens, each covering a square of
 /// `size / grid` pixels): the label with the most pixels, where landmark and door pixels
-/// count three times, so that a landmark covering a quarter of a region names it rather than
-/// the wall behind.
+/// count `landmark_weight` times (at 3, a landmark covering a quarter of a region names it
+/// rather than the wall behind).
 pub fn semantic_words(
     world: &World,
     labels: &[Label],
     size: usize,
     grid: usize,
+    landmark_weight: u32,
 ) -> Vec<&'static str> {
     let mut counts: Vec<(Label, u32)> = Vec::new();
     token_regions(size, grid)
@@ -442,7 +454,7 @@ pub fn semantic_words(
             for i in region {
                 let l = labels[i];
                 let w = if matches!(l, Label::Object(_) | Label::Door) {
-                    3
+                    landmark_weight
                 } else {
                     1
                 };
@@ -490,13 +502,13 @@ fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
 
 /// `n` caption and `n` dynamics samples (`tag` separates steps and the evaluation set),
 /// rendered in parallel; deterministic in (seed, tag).
-/// `grid`: image tokens a side.
+/// `grid`: image tokens a side; `landmark_weight`: [`semantic_words`]'.
 fn samples(
     h: &Houses,
     (seed, tag): (u64, u64),
     captions: usize,
     dynamics: usize,
-    grid: usize,
+    (grid, landmark_weight): (usize, u32),
 ) -> Vec<Sample> {
     crate::parallel::install(|| {
         (0..captions + dynamics)
@@ -504,7 +516,7 @@ fn samples(
             .map(|i| {
                 let mut rng = sample_rng(seed, tag, i as u64);
                 if i < captions {
-                    caption_sample(h, &mut rng, grid)
+                    caption_sample(h, &mut rng, grid, landmark_weight)
                 } else {
                     dynamics_sample(h, &mut rng)
                 }
@@ -911,7 +923,8 @@ impl Pretrainer {
         let houses = if seen { &self.train } else { &self.unseen };
         let n = self.cfg.eval_samples;
         let tag = 0xE7A1_0000 + seen as u64;
-        let all = samples(houses, (self.cfg.seed, tag), n, n, grid(&self.model));
+        let dense = (grid(&self.model), self.cfg.semantic_landmark_weight);
+        let all = samples(houses, (self.cfg.seed, tag), n, n, dense);
         let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
         let texts = self.texts(houses, &mut rng, n.min(100))?;
         let mut hits: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
@@ -1041,7 +1054,7 @@ impl Pretrainer {
                 (c.seed, step as u64 + 1),
                 c.captions,
                 c.dynamics,
-                grid(&self.model),
+                (grid(&self.model), c.semantic_landmark_weight),
             );
             let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
             let texts = self.texts(&self.train, &mut rng, c.texts)?;
@@ -1122,6 +1135,19 @@ impl Pretrainer {
 mod tests {
     use super::*;
 
+    /// A base run made before the landmark weight was a setting reads as the weight it used.
+    #[test]
+    fn old_base_runs_read_the_landmark_weight_they_used() {
+        let cfg = BaseConfig::new("small", 0).unwrap();
+        let mut json = serde_json::to_value(&cfg).unwrap();
+        json.as_object_mut()
+            .unwrap()
+            .remove("semantic_landmark_weight");
+        let old: BaseConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old.semantic_landmark_weight, 3);
+        assert_eq!(old, cfg);
+    }
+
     /// Each landmark's first category target carries the categories of it and of every
     /// landmark listed after it, its own first.
     #[test]
@@ -1130,8 +1156,8 @@ mod tests {
         let model = preset("tiny", tok.vocab_size()).unwrap();
         let size = model.pgvla.vision.image_size;
         let houses = Houses::new(Split::ValUnseen, 4, size, 0).unwrap();
-        let all = samples(&houses, (0, 1), 24, 0, grid(&model));
         let cfg = BaseConfig::new("tiny", 0).unwrap();
+        let all = samples(&houses, (0, 1), 24, 0, (grid(&model), 3));
         let built = build(&all, &[], &tok, &model, Weights::of(&cfg)).unwrap();
         let targets: Vec<u32> = built
             .seqs

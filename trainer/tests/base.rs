@@ -253,7 +253,7 @@ fn semantic_tokens_name_the_landmark_in_front() {
     for o in &world.house.objects {
         if let Some(pose) = facing(&world, o, 0.9) {
             let d = r.render_dense(&world, &pose);
-            let words = semantic_words(&world, &d.labels, 64, 4);
+            let words = semantic_words(&world, &d.labels, 64, 4, 3);
             assert_eq!(words.len(), 16);
             let name = o.category.name().split(' ').next().unwrap();
             // The two centre columns of the 4x4 grid, below the top row (a lamp's shade is above
@@ -480,8 +480,9 @@ fn time_oracle_alignment() {
 
 /// How much of each landmark a caption names the frame shows: per distance band, the share of
 /// captioned landmarks with no pixel of their category in the rendered frame (hidden behind a
-/// nearer landmark: the caption checks walls only) and with fewer than 4, on 4,000 frames from
-/// unseen houses. Prints the shares; run by hand.
+/// nearer landmark: the caption checks walls only) and with fewer than 4, and the share that
+/// some token of the dense semantic task names, at landmark weights 3, 8 and 16, on 4,000
+/// frames from unseen houses. Prints the shares; run by hand.
 #[test]
 #[ignore]
 fn captioned_landmark_pixels() {
@@ -501,9 +502,10 @@ fn captioned_landmark_pixels() {
             .wrapping_add(1442695040888963407);
         (rng >> 40) as f32 / (1u64 << 24) as f32
     };
-    // band -> (landmarks, none, under 4, pixel counts)
-    let mut by_band: std::collections::BTreeMap<String, (usize, usize, usize, Vec<usize>)> =
-        Default::default();
+    const WEIGHTS: [u32; 3] = [3, 8, 16];
+    // band -> (landmarks, none, under 4, pixel counts, named by a token at each weight)
+    type Band = (usize, usize, usize, Vec<usize>, [usize; 3]);
+    let mut by_band: std::collections::BTreeMap<String, Band> = Default::default();
     let mut frames = 0;
     while frames < 4000 {
         let i = (next() * worlds.len() as f32) as usize % worlds.len();
@@ -517,6 +519,7 @@ fn captioned_landmark_pixels() {
         frames += 1;
         let c = caption(w, &pose);
         let dense = renderers[i].render_dense(w, &pose);
+        let named = WEIGHTS.map(|k| semantic_words(w, &dense.labels, 64, 4, k));
         // Group the caption's words into landmarks: category words, then colour, side, band.
         let mut cat = String::new();
         let mut landmark: Option<Category> = None;
@@ -544,19 +547,27 @@ fn captioned_landmark_pixels() {
                         e.1 += usize::from(px == 0);
                         e.2 += usize::from(px < 4);
                         e.3.push(px);
+                        let word = k.name().split(' ').next().unwrap();
+                        for (n, words) in e.4.iter_mut().zip(&named) {
+                            *n += usize::from(words.contains(&word));
+                        }
                     }
                 }
                 _ => {}
             }
         }
     }
-    for (band, (n, none, few, mut px)) in by_band {
+    for (band, (n, none, few, mut px, named)) in by_band {
         px.sort_unstable();
+        let pct = |k: usize| 100.0 * k as f64 / n as f64;
         println!(
-            "{band}: {n} captioned landmarks, {:.1}% show no pixel of their category, {:.1}% under 4; median {} px",
-            100.0 * none as f64 / n as f64,
-            100.0 * few as f64 / n as f64,
-            px[px.len() / 2]
+            "{band}: {n} captioned landmarks, {:.1}% show no pixel of their category, {:.1}% under 4; median {} px; named by a semantic token at weight 3 / 8 / 16: {:.1} / {:.1} / {:.1}%",
+            pct(none),
+            pct(few),
+            px[px.len() / 2],
+            pct(named[0]),
+            pct(named[1]),
+            pct(named[2])
         );
     }
 }
