@@ -762,9 +762,15 @@ pub struct BaseEval {
 
 impl BaseEval {
     pub fn summary(&self) -> String {
-        let c = |k: &str| self.caption.get(k).copied().unwrap_or(f64::NAN) * 100.0;
+        // A share in percent, or `-` where the samples held no such word (a band no landmark
+        // of a small measurement fell in).
+        let c = |k: &str| {
+            self.caption
+                .get(k)
+                .map_or_else(|| "-".to_string(), |v| format!("{:.1}", v * 100.0))
+        };
         format!(
-            "base on {} ({} samples a task, step {}): caption room {:.1}% category {:.1}% (near / mid / far landmarks {:.1} / {:.1} / {:.1}%; naming any landmark not yet listed {:.1}%: {:.1} / {:.1} / {:.1}%) colour {:.1}% side {:.1}% distance {:.1}% door {:.1}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
