@@ -591,6 +591,32 @@ impl Weights {
     }
 }
 
+/// A step's batches, each its own pass and backward, run at once on the trainer's pool: one
+/// pass per task (their sequence lengths differ, and padding them to the longest costs more
+/// than the extra passes), the captions and the frame pairs each in two halves so that both
+/// cores get about the same work. Which parts there are does not depend on the threads, so a
+/// step gives the same bits on any number of them. `all`: the captions, then the frame pairs.
+fn step_parts(
+    all: &[Sample],
+    captions: usize,
+    texts: &[(Vec<u32>, usize)],
+    tok: &Tokenizer,
+    model: &ModelConfig,
+    c: &BaseConfig,
+) -> Result<Vec<Built>> {
+    let (caps, dyns) = all.split_at(captions);
+    let w = Weights::of(c);
+    let (c0, c1) = caps.split_at(caps.len() / 2);
+    let (d0, d1) = dyns.split_at(dyns.len() / 2);
+    let mut parts = Vec::new();
+    for half in [c0, c1, d0, d1] {
+        parts.push(build(half, &[], tok, model, w)?);
+    }
+    parts.push(build(&[], texts, tok, model, w)?);
+    parts.retain(|b| !b.seqs.is_empty());
+    Ok(parts)
+}
+
 /// Image tokens a side of one frame.
 fn grid(model: &ModelConfig) -> usize {
     (model.pgvla.tokens_per_frame() as f64).sqrt().round() as usize
@@ -1064,29 +1090,18 @@ impl Pretrainer {
             );
             let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
             let texts = self.texts(&self.train, &mut rng, c.texts)?;
-            // One pass per task: their sequence lengths differ, and padding them to the longest
-            // costs more than the extra passes.
-            let (caps, dyns) = all.split_at(c.captions);
-            let w = Weights::of(c);
-            let parts = [
-                build(caps, &[], &self.tok, &self.model, w)?,
-                build(dyns, &[], &self.tok, &self.model, w)?,
-                build(&[], &texts, &self.tok, &self.model, w)?,
-            ];
+            let parts = step_parts(&all, c.captions, &texts, &self.tok, &self.model, c)?;
             // Per sample, not per sequence: a caption's semantic sequence is part of its sample.
             let total = c.captions + c.dynamics + texts.len();
             let t_data = ts.elapsed().as_secs_f64();
-            let mut terms = Vec::new();
-            for b in parts.iter().filter(|b| !b.seqs.is_empty()) {
-                let (l, _) = self.pass(b, Mode::Train, total)?;
-                terms.push(l);
-            }
-            let loss = Tensor::stack(&terms, 0)?.sum_all()?;
-            let grads = loss.backward()?;
+            // The parts on every core at once, their gradients summed in part order.
+            let (grads, l, _) = crate::stages::grads_in_parallel(&parts, |b| {
+                let (loss, _) = self.pass(b, Mode::Train, total)?;
+                Ok((loss, crate::stages::Metrics::new()))
+            })?;
             let lr = sched.lr_at(step);
             let info = opt.step(&grads, lr, sched.weight_decay, sched.clip)?;
             self.state.step = step + 1;
-            let l = loss.to_scalar::<f32>()? as f64;
             let mut metrics = crate::stages::Metrics::new();
             metrics.insert("loss".into(), l);
             metrics.insert("grad_norm".into(), info.grad_norm);
@@ -1140,6 +1155,76 @@ impl Pretrainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A step's parts (the captions and frame pairs in halves, on the pool at once) give the
+    /// loss and gradients of one pass per task, within float rounding.
+    #[test]
+    fn step_parts_equal_one_pass_per_task() {
+        let dir = std::env::temp_dir().join(format!("pthink-base-parts-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = BaseConfig::new("tiny", 3).unwrap();
+        let p = Pretrainer::create(&dir, cfg.clone()).unwrap();
+        let all = samples(&p.train, (3, 1), 6, 5, (grid(&p.model), 3));
+        let mut rng = sample_rng(3, 0x7E47, 0);
+        let texts = p.texts(&p.train, &mut rng, 3).unwrap();
+        let total = 6 + 5 + texts.len();
+        let parts = step_parts(&all, 6, &texts, &p.tok, &p.model, &cfg).unwrap();
+        assert_eq!(parts.len(), 5);
+        let (grads, loss, _) = crate::stages::grads_in_parallel(&parts, |b| {
+            Ok((
+                p.pass(b, Mode::Train, total)?.0,
+                crate::stages::Metrics::new(),
+            ))
+        })
+        .unwrap();
+        // One pass per task, one backward.
+        let (caps, dyns) = all.split_at(6);
+        let w = Weights::of(&cfg);
+        let mut terms = Vec::new();
+        for b in [
+            build(caps, &[], &p.tok, &p.model, w).unwrap(),
+            build(dyns, &[], &p.tok, &p.model, w).unwrap(),
+            build(&[], &texts, &p.tok, &p.model, w).unwrap(),
+        ] {
+            terms.push(p.pass(&b, Mode::Train, total).unwrap().0);
+        }
+        let one = Tensor::stack(&terms, 0).unwrap().sum_all().unwrap();
+        let one_grads = one.backward().unwrap();
+        let one = one.to_scalar::<f32>().unwrap() as f64;
+        assert!(
+            (loss - one).abs() < 1e-5 * one.abs().max(1.0),
+            "{loss} vs {one}"
+        );
+        let mut checked = 0;
+        for (name, v) in p.base.vars() {
+            // (The tower's last layer feeds nothing: the projector reads the one before.)
+            let (Some(a), Some(b)) = (grads.get(v.as_tensor()), one_grads.get(v.as_tensor()))
+            else {
+                assert!(
+                    grads.get(v.as_tensor()).is_none() && one_grads.get(v.as_tensor()).is_none(),
+                    "{name}: a gradient in one of the two only"
+                );
+                continue;
+            };
+            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let diff = diff.to_scalar::<f32>().unwrap();
+            assert!(
+                diff <= 1e-4 * scale.max(1e-3),
+                "{name}: {diff} against {scale}"
+            );
+            checked += 1;
+        }
+        assert!(checked > 10);
+        drop(p);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     /// A base run made before the landmark weight was a setting reads as the weight it used.
     #[test]
