@@ -63,8 +63,9 @@ pub struct BaseConfig {
     #[serde(default)]
     pub semantic_weight: f64,
     /// How many times a landmark's or a doorway's pixel counts when the dense semantic task
-    /// picks the label a token's region shows ([`semantic_words`]); 3 (the runs made before
-    /// it was a setting): a landmark covering a quarter of the region names it.
+    /// picks the label a token's region shows ([`semantic_words`]): at 3 (the runs made before
+    /// it was a setting, base3 among them) a landmark covering a quarter of the region names
+    /// it, at 8 (small's default since models/base5) one covering an eighth.
     #[serde(default = "default_semantic_landmark_weight")]
     pub semantic_landmark_weight: u32,
     /// Continue pretraining from this base (a base run or a model directory) rather than from
@@ -96,14 +97,15 @@ impl BaseConfig {
                 preset: preset_name.into(),
                 seed,
                 train_houses: 240,
-                schedule: sched(2000, 1e-3, 100),
+                // models/base5's recipe: one run from random weights, about 40 min on 2 cores.
+                schedule: sched(3000, 1e-3, 100),
                 captions: 32,
                 dynamics: 24,
                 texts: 16,
                 lm_weight: 0.5,
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
-                semantic_landmark_weight: 3,
+                semantic_landmark_weight: 8,
                 init: None,
                 eval_every: 250,
                 eval_samples: 200,
@@ -1236,7 +1238,14 @@ mod tests {
             .remove("semantic_landmark_weight");
         let old: BaseConfig = serde_json::from_value(json).unwrap();
         assert_eq!(old.semantic_landmark_weight, 3);
-        assert_eq!(old, cfg);
+        assert_ne!(cfg.semantic_landmark_weight, 3, "small's default is models/base5's 8");
+        assert_eq!(
+            old,
+            BaseConfig {
+                semantic_landmark_weight: 3,
+                ..cfg
+            }
+        );
     }
 
     /// Each landmark's first category target carries the categories of it and of every
