@@ -1238,7 +1238,10 @@ mod tests {
             .remove("semantic_landmark_weight");
         let old: BaseConfig = serde_json::from_value(json).unwrap();
         assert_eq!(old.semantic_landmark_weight, 3);
-        assert_ne!(cfg.semantic_landmark_weight, 3, "small's default is models/base5's 8");
+        assert_ne!(
+            cfg.semantic_landmark_weight, 3,
+            "small's default is models/base5's 8"
+        );
         assert_eq!(
             old,
             BaseConfig {
