@@ -11,6 +11,9 @@
 #   bash scripts/agents.sh SEED small128   # 128-pixel frames: models/base4, then its PRM
 #                                          # (models/sapp128-w32, else SAPP into runs/sapp_small128_w32);
 #                                          # runs/np128_sSEED, runs/full128_sSEED
+#   bash scripts/agents.sh SEED base5      # 64-pixel frames from the one-run base models/base5,
+#                                          # then its PRM (models/sapp-b5-w32, else SAPP into
+#                                          # runs/sapp_base5_w32); runs/np_b5sSEED, runs/full_b5sSEED
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
@@ -22,26 +25,29 @@
 # restores a kept run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-seed="${1:?usage: scripts/agents.sh SEED [small|small128]}"
-preset="${2:-small}"
+seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5]}"
+which="${2:-small}"
 source scripts/lib.sh
 build
 
-case "$preset" in
+case "$which" in
   small)
-    base=models/base3 prm=models/sapp-w32 np="runs/np_b3s$seed" full="runs/slot_w32s$seed"
-    fulls=(runs/slot_w32s*/checkpoint) ;;
+    preset=small base=models/base3 prm=models/sapp-w32 np="runs/np_b3s$seed"
+    full="runs/slot_w32s$seed" fulls=(runs/slot_w32s*/checkpoint) ;;
   small128)
-    base=models/base4 prm=models/sapp128-w32 np="runs/np128_s$seed" full="runs/full128_s$seed"
-    fulls=(runs/full128_s*/checkpoint) ;;
-  *) echo "preset $preset: expected small or small128" >&2; exit 1 ;;
+    preset=small128 base=models/base4 prm=models/sapp128-w32 np="runs/np128_s$seed"
+    full="runs/full128_s$seed" fulls=(runs/full128_s*/checkpoint) ;;
+  base5)
+    preset=small base=models/base5 prm=models/sapp-b5-w32 np="runs/np_b5s$seed"
+    full="runs/full_b5s$seed" fulls=(runs/full_b5s*/checkpoint) ;;
+  *) echo "$which: expected small, small128 or base5" >&2; exit 1 ;;
 esac
 
 recipe_for "$preset" "$seed"
 
 # The PRM: stage 1 from the base (models/sapp-w32's recipe) where it is not committed.
 if [[ ! -d "$prm" ]]; then
-  sapp="runs/sapp_${preset}_w32"
+  sapp="runs/sapp_${which}_w32"
   run "$sapp" --preset "$preset" --variant full --base "$base" --time-prior 8.0 --prefix-progress \
     --set sapp.steps=3000 --set train_episodes=10000 --set train_houses=480 \
     --set eval_episodes=0 --set prm_window=32 --stages 1
@@ -49,11 +55,12 @@ if [[ ! -d "$prm" ]]; then
 fi
 
 # Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from:
-# any other run's, whichever of the two runs goes first.
-mapfile -t from < <(experts_from "$np" "${fulls[@]}" "$np/checkpoint")
+# any other run's, whichever of the two runs goes first; the expert data does not depend on
+# the base, so any run's on disk does (the trainer checks its fingerprint).
+mapfile -t from < <(experts_from "$np" "${fulls[@]}" "$np/checkpoint" runs/*/checkpoint)
 run "$np" --variant no-progress --base "$base" "${from[@]}" "${recipe[@]}"
-mapfile -t from < <(experts_from "$full" "${fulls[@]}" "$np/checkpoint")
+mapfile -t from < <(experts_from "$full" "${fulls[@]}" "$np/checkpoint" runs/*/checkpoint)
 run "$full" --variant full --init "$prm" --stages 2,3 --prefix-progress --time-prior 8.0 \
   --set prm_window=32 --set progress_slot=true "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \
-  --rxr-episodes 100 --alignment-episodes 30 --out "out/report_${preset}_s$seed"
+  --rxr-episodes 100 --alignment-episodes 30 --out "out/report_${which}_s$seed"
