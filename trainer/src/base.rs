@@ -504,7 +504,7 @@ fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
 
 /// `n` caption and `n` dynamics samples (`tag` separates steps and the evaluation set),
 /// rendered in parallel; deterministic in (seed, tag).
-/// `grid`: image tokens a side; `landmark_weight`: [`semantic_words`]'.
+/// `grid`: image tokens a side; `landmark_weight`: the semantic task's ([`semantic_words`]).
 fn samples(
     h: &Houses,
     (seed, tag): (u64, u64),
@@ -597,17 +597,17 @@ impl Weights {
 /// pass per task (their sequence lengths differ, and padding them to the longest costs more
 /// than the extra passes), the captions and the frame pairs each in two halves so that both
 /// cores get about the same work. Which parts there are does not depend on the threads, so a
-/// step gives the same bits on any number of them. `all`: the captions, then the frame pairs.
+/// step gives the same bits on any number of them. `all`: `captions` captions, then the frame
+/// pairs.
 fn step_parts(
     all: &[Sample],
     captions: usize,
     texts: &[(Vec<u32>, usize)],
     tok: &Tokenizer,
     model: &ModelConfig,
-    c: &BaseConfig,
+    w: Weights,
 ) -> Result<Vec<Built>> {
     let (caps, dyns) = all.split_at(captions);
-    let w = Weights::of(c);
     let (c0, c1) = caps.split_at(caps.len() / 2);
     let (d0, d1) = dyns.split_at(dyns.len() / 2);
     let mut parts = Vec::new();
@@ -1092,7 +1092,8 @@ impl Pretrainer {
             );
             let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
             let texts = self.texts(&self.train, &mut rng, c.texts)?;
-            let parts = step_parts(&all, c.captions, &texts, &self.tok, &self.model, c)?;
+            let w = Weights::of(c);
+            let parts = step_parts(&all, c.captions, &texts, &self.tok, &self.model, w)?;
             // Per sample, not per sequence: a caption's semantic sequence is part of its sample.
             let total = c.captions + c.dynamics + texts.len();
             let t_data = ts.elapsed().as_secs_f64();
@@ -1170,7 +1171,8 @@ mod tests {
         let mut rng = sample_rng(3, 0x7E47, 0);
         let texts = p.texts(&p.train, &mut rng, 3).unwrap();
         let total = 6 + 5 + texts.len();
-        let parts = step_parts(&all, 6, &texts, &p.tok, &p.model, &cfg).unwrap();
+        let w = Weights::of(&cfg);
+        let parts = step_parts(&all, 6, &texts, &p.tok, &p.model, w).unwrap();
         assert_eq!(parts.len(), 5);
         let (grads, loss, _) = crate::stages::grads_in_parallel(&parts, |b| {
             Ok((
@@ -1181,7 +1183,6 @@ mod tests {
         .unwrap();
         // One pass per task, one backward.
         let (caps, dyns) = all.split_at(6);
-        let w = Weights::of(&cfg);
         let mut terms = Vec::new();
         for b in [
             build(caps, &[], &p.tok, &p.model, w).unwrap(),
