@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# The whole chain behind a shipped `full` agent, from random weights to the exported model, each
+# stage timed (issue 16's pipeline-speed measure; run it alone on the machine):
+#
+#   bash scripts/pipeline.sh DIR [SEED]     # DIR/base, DIR/sapp, DIR/full, DIR/model; DIR/times.tsv
+#
+# Stage 0 (`pthink pretrain`, small's default: models/base5's recipe), stage 1 (SAPP,
+# models/sapp-w32's recipe), stages 2 and 3 (`full` at issue 16's budget, scripts/lib.sh), the
+# export (f16 + int8, with its int8-against-f32 check). A stage that is done is skipped and one
+# that was stopped continues (--resume), so the script can be started again; times.tsv gets one
+# line per stage this invocation ran (stage, seconds, whether it resumed), so the chain's time
+# alone is the sum of the lines of an uninterrupted invocation.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+dir="${1:?usage: scripts/pipeline.sh DIR [SEED]}"
+seed="${2:-0}"
+source scripts/lib.sh
+build
+recipe_for small "$seed"
+mkdir -p "$dir"
+times="$dir/times.tsv"
+[[ -f "$times" ]] || printf 'stage\tseconds\tresumed\tfinished_at\n' > "$times"
+
+# timed NAME RUN_DIR COMMAND...: runs COMMAND unless RUN_DIR/model exists, and logs its time.
+timed() {
+  local name="$1" out="$2" resumed=no start
+  shift 2
+  if [[ -d "$out/model" ]]; then
+    echo "$out: finished"
+    return
+  fi
+  [[ -f "$out/run.json" ]] && resumed=yes
+  start=$SECONDS
+  "$@"
+  printf '%s\t%d\t%s\t%s\n' "$name" $((SECONDS - start)) "$resumed" "$(date -u +%FT%TZ)" >> "$times"
+}
+
+base_run() {
+  if [[ -f "$dir/base/run.json" ]]; then
+    nice -n 5 "$pthink" pretrain --resume --out "$dir/base"
+  else
+    nice -n 5 "$pthink" pretrain --preset small --seed "$seed" --out "$dir/base"
+  fi
+}
+timed base "$dir/base" base_run
+timed sapp "$dir/sapp" run "$dir/sapp" --preset small --variant full --base "$dir/base" \
+  --time-prior 8.0 --prefix-progress --set sapp.steps=3000 --set train_episodes=10000 \
+  --set train_houses=480 --set eval_episodes=0 --set prm_window=32 --stages 1 --seed "$seed"
+timed full "$dir/full" run "$dir/full" --variant full --init "$dir/sapp/model" --stages 2,3 \
+  --prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true "${recipe[@]}"
+if [[ -f "$dir/model/config.json" ]]; then
+  echo "$dir/model: exported"
+else
+  start=$SECONDS
+  nice -n 5 "$pthink" export --run "$dir/full" --out "$dir/model"
+  printf 'export\t%d\tno\t%s\n' $((SECONDS - start)) "$(date -u +%FT%TZ)" >> "$times"
+fi
+echo "per-stage seconds: $times"
+column -t -s $'\t' "$times"
