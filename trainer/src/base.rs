@@ -1198,6 +1198,7 @@ mod tests {
             (loss - one).abs() < 1e-5 * one.abs().max(1.0),
             "{loss} vs {one}"
         );
+        let max_abs = |t: &Tensor| t.abs()?.max_all()?.to_scalar::<f32>();
         let mut checked = 0;
         for (name, v) in p.base.vars() {
             // (The tower's last layer feeds nothing: the projector reads the one before.)
@@ -1209,15 +1210,8 @@ mod tests {
                 );
                 continue;
             };
-            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let diff = diff.to_scalar::<f32>().unwrap();
+            let diff = max_abs(&(a - b).unwrap()).unwrap();
+            let scale = max_abs(b).unwrap();
             assert!(
                 diff <= 1e-4 * scale.max(1e-3),
                 "{name}: {diff} against {scale}"

@@ -2,7 +2,10 @@
 //! (dense or as trees) equals one pass per prompt, a killed and resumed base run ends where an uninterrupted one
 //! does, and the base's model directory starts a training run.
 
+mod common;
+
 use candle_core::Tensor;
+use common::max_abs;
 use pthink_runtime::{preset, Mode, Piece, Tokenizer};
 use pthink_sim::{House, Pose, World};
 use pthink_trainer::base::{
@@ -18,6 +21,29 @@ fn words(c: &pthink_trainer::base::Caption, a: Attribute) -> Vec<String> {
         .filter(|(_, x)| *x == a)
         .map(|(w, _)| w.clone())
         .collect()
+}
+
+/// Uniform draws in [0, 1) from a 64-bit LCG started at `seed` (the hand-run diagnostics').
+fn uniform(seed: u64) -> impl FnMut() -> f32 {
+    let mut rng = seed;
+    move || {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// A navigable pose in one of `worlds`, drawn with `next`: the world's index and the pose.
+fn random_pose(worlds: &[World], next: &mut impl FnMut() -> f32) -> (usize, Pose) {
+    loop {
+        let i = (next() * worlds.len() as f32) as usize % worlds.len();
+        let (wm, hm) = worlds[i].house.size_m();
+        let (x, y) = (next() * wm, next() * hm);
+        if worlds[i].is_navigable(x, y) {
+            return (i, Pose::new(x, y, next() * std::f32::consts::TAU));
+        }
+    }
 }
 
 /// A pose `gap` metres in front of one side of the landmark, in its room, looking at it: the
@@ -274,14 +300,7 @@ fn semantic_tokens_name_the_landmark_in_front() {
 /// Every variable of `a`'s base within 1e-6 of `b`'s.
 fn assert_same_weights(a: &Pretrainer, b: &Pretrainer, when: &str) {
     for ((n, x), (_, y)) in a.base.vars().iter().zip(b.base.vars().iter()) {
-        let d = (x.as_tensor() - y.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs(&(x.as_tensor() - y.as_tensor()).unwrap());
         assert!(d < 1e-6, "{n} differs by {d} {when}");
     }
 }
@@ -405,26 +424,15 @@ fn room_caption_ceiling() {
             room.kind.name().to_string(),
         ))
     };
-    let mut rng = 7u64;
-    let mut next = || {
-        rng = rng
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (rng >> 40) as f32 / (1u64 << 24) as f32
-    };
+    let mut next = uniform(7);
     let mut sample = |seeds: std::ops::Range<u64>, n: usize| -> Vec<(String, String)> {
         let mut out = Vec::new();
         let worlds: Vec<World> = seeds
             .map(|s| World::new(House::generate(s).unwrap()))
             .collect();
         while out.len() < n {
-            let w = &worlds[(next() * worlds.len() as f32) as usize % worlds.len()];
-            let (wm, hm) = w.house.size_m();
-            let (x, y) = (next() * wm, next() * hm);
-            if !w.is_navigable(x, y) {
-                continue;
-            }
-            if let Some(k) = key_of(w, &Pose::new(x, y, next() * std::f32::consts::TAU)) {
+            let (i, pose) = random_pose(&worlds, &mut next);
+            if let Some(k) = key_of(&worlds[i], &pose) {
                 out.push(k);
             }
         }
@@ -495,27 +503,15 @@ fn captioned_landmark_pixels() {
         .iter()
         .map(|w| Renderer::new(w, Camera::default()))
         .collect();
-    let mut rng = 11u64;
-    let mut next = || {
-        rng = rng
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (rng >> 40) as f32 / (1u64 << 24) as f32
-    };
+    let mut next = uniform(11);
     const WEIGHTS: [u32; 3] = [3, 8, 16];
     // band -> (landmarks, none, under 4, pixel counts, named by a token at each weight)
     type Band = (usize, usize, usize, Vec<usize>, [usize; 3]);
     let mut by_band: std::collections::BTreeMap<String, Band> = Default::default();
     let mut frames = 0;
     while frames < 4000 {
-        let i = (next() * worlds.len() as f32) as usize % worlds.len();
+        let (i, pose) = random_pose(&worlds, &mut next);
         let w = &worlds[i];
-        let (wm, hm) = w.house.size_m();
-        let (x, y) = (next() * wm, next() * hm);
-        if !w.is_navigable(x, y) {
-            continue;
-        }
-        let pose = Pose::new(x, y, next() * std::f32::consts::TAU);
         frames += 1;
         let c = caption(w, &pose);
         let dense = renderers[i].render_dense(w, &pose);

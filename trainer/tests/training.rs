@@ -3,8 +3,11 @@
 //! run ends with the same parameters as one that never stopped, and the offline layout
 //! round-trips.
 
+mod common;
+
 use candle_core::backprop::GradStore;
 use candle_core::Tensor;
+use common::max_abs;
 use pthink_runtime::decode::Sampler;
 use pthink_runtime::{preset, Mode, Tokenizer};
 use pthink_sim::{Dataset, DatasetConfig, Runner, Split};
@@ -696,16 +699,6 @@ fn assert_grads_match(m: &TrainModule, got: &GradStore, reference: &GradStore) {
         let scale = max_abs(y);
         assert!(d <= 1e-3 * scale.max(1e-6), "{name}: {d} (max {scale})");
     }
-}
-
-/// Largest absolute element.
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
