@@ -44,14 +44,13 @@ case "$which" in
 esac
 
 recipe_for "$preset" "$seed"
+sapp_for "$preset" "$base"
 
 # The PRM: stage 1 from the base (models/sapp-w32's recipe) where it is not committed.
 if [[ ! -d "$prm" ]]; then
-  sapp="runs/sapp_${which}_w32"
-  run "$sapp" --preset "$preset" --variant full --base "$base" --time-prior 8.0 --prefix-progress \
-    --set sapp.steps=3000 --set train_episodes=10000 --set train_houses=480 \
-    --set eval_episodes=0 --set prm_window=32 --stages 1
-  prm="$sapp/model"
+  sapp_run="runs/sapp_${which}_w32"
+  run "$sapp_run" --variant full "${sapp[@]}"
+  prm="$sapp_run/model"
 fi
 
 # Expert data (and, from another seed's `full`, stage-2 labels of the same PRM) to start from:
@@ -60,7 +59,6 @@ fi
 mapfile -t from < <(experts_from "$np" "${fulls[@]}" "$np/checkpoint" runs/*/checkpoint)
 run "$np" --variant no-progress --base "$base" "${from[@]}" "${recipe[@]}"
 mapfile -t from < <(experts_from "$full" "${fulls[@]}" "$np/checkpoint" runs/*/checkpoint)
-run "$full" --variant full --init "$prm" --stages 2,3 --prefix-progress --time-prior 8.0 \
-  --set prm_window=32 --set progress_slot=true "${from[@]}" "${recipe[@]}"
+run "$full" --variant full --init "$prm" --stages 2,3 "${policy[@]}" "${from[@]}" "${recipe[@]}"
 nice -n 5 "$pthink" report --run "np_s$seed=$np" --run "full_s$seed=$full" --episodes 100 \
   --rxr-episodes 100 --alignment-episodes 30 --out "out/report_${which}_s$seed"

@@ -12,6 +12,18 @@ recipe_for() {
     --set train_houses=2000)
 }
 
+# sapp_for PRESET BASE: `sapp`, the arguments of `full`'s stage 1 (models/sapp-w32's recipe:
+# SAPP from the base with the time prior, prefix decoding and a 32-frame PRM window, 3,000 steps
+# on 10,000 episodes of 480 houses); the caller adds the variant and the output.
+sapp_for() {
+  sapp=(--preset "$1" --base "$2" --time-prior 8.0 --prefix-progress --set sapp.steps=3000
+    --set train_episodes=10000 --set train_houses=480 --set eval_episodes=0 --set prm_window=32
+    --stages 1)
+}
+
+# `full`'s stage 2 and 3 settings (prefix progress from that PRM, in the policy's fixed slot).
+policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true)
+
 # run DIR ARGS...: create the run, continue it, or leave it when it is done. A run that
 # runs/ lacks but models/ckpt keeps (scripts/keep.sh) is restored first. `run DIR --refuse`
 # continues or restores a run but never creates one (it fails instead).

@@ -17,19 +17,21 @@ seed="${2:-0}"
 source scripts/lib.sh
 build
 recipe_for small "$seed"
+sapp_for small "$dir/base"
 mkdir -p "$dir"
 times="$dir/times.tsv"
 [[ -f "$times" ]] || printf 'stage\tseconds\tresumed\tfinished_at\n' > "$times"
 
-# timed NAME RUN_DIR COMMAND...: runs COMMAND unless RUN_DIR/model exists, and logs its time.
+# timed NAME DONE COMMAND...: runs COMMAND unless DONE (what it makes last) exists, and logs its
+# time; it resumed where DONE's directory already holds a run.json.
 timed() {
-  local name="$1" out="$2" resumed=no start
+  local name="$1" done="$2" resumed=no start
   shift 2
-  if [[ -d "$out/model" ]]; then
-    echo "$out: finished"
+  if [[ -e "$done" ]]; then
+    echo "$done: done"
     return
   fi
-  [[ -f "$out/run.json" ]] && resumed=yes
+  [[ -f "$(dirname "$done")/run.json" ]] && resumed=yes
   start=$SECONDS
   "$@"
   printf '%s\t%d\t%s\t%s\n' "$name" $((SECONDS - start)) "$resumed" "$(date -u +%FT%TZ)" >> "$times"
@@ -42,18 +44,10 @@ base_run() {
     nice -n 5 "$pthink" pretrain --preset small --seed "$seed" --out "$dir/base"
   fi
 }
-timed base "$dir/base" base_run
-timed sapp "$dir/sapp" run "$dir/sapp" --preset small --variant full --base "$dir/base" \
-  --time-prior 8.0 --prefix-progress --set sapp.steps=3000 --set train_episodes=10000 \
-  --set train_houses=480 --set eval_episodes=0 --set prm_window=32 --stages 1 --seed "$seed"
-timed full "$dir/full" run "$dir/full" --variant full --init "$dir/sapp/model" --stages 2,3 \
-  --prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true "${recipe[@]}"
-if [[ -f "$dir/model/config.json" ]]; then
-  echo "$dir/model: exported"
-else
-  start=$SECONDS
-  nice -n 5 "$pthink" export --run "$dir/full" --out "$dir/model"
-  printf 'export\t%d\tno\t%s\n' $((SECONDS - start)) "$(date -u +%FT%TZ)" >> "$times"
-fi
+timed base "$dir/base/model" base_run
+timed sapp "$dir/sapp/model" run "$dir/sapp" --variant full "${sapp[@]}" --seed "$seed"
+timed full "$dir/full/model" run "$dir/full" --variant full --init "$dir/sapp/model" --stages 2,3 \
+  "${policy[@]}" "${recipe[@]}"
+timed export "$dir/model/config.json" nice -n 5 "$pthink" export --run "$dir/full" --out "$dir/model"
 echo "per-stage seconds: $times"
 column -t -s $'\t' "$times"

@@ -30,13 +30,9 @@ recipe_for small "$seed"
 base=models/base3
 full="runs/slot_w32s$seed"
 others=(runs/slot_w32s*/checkpoint runs/np_b3s*/checkpoint runs/*_w32s*/checkpoint)
-# `full`'s PRM (models/sapp-w32): SAPP from the base with the time prior, prefix decoding and a
-# 32-frame window; a row's own stage 1 changes only what the row names.
-sapp=(--preset small --base "$base" --time-prior 8.0 --prefix-progress --set sapp.steps=3000
-  --set train_episodes=10000 --set train_houses=480 --set eval_episodes=0 --set prm_window=32
-  --stages 1)
-# `full`'s stage 2 and 3 settings (progress in the fixed slot).
-policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_slot=true)
+# `full`'s stage 1 (models/sapp-w32's recipe, scripts/lib.sh); a row's own stage 1 changes only
+# what the row names.
+sapp_for small "$base"
 
 # `full` of this seed (runs/slot_w32sSEED, or kept in models/ckpt), which two rows branch from.
 need_full() {
