@@ -371,8 +371,9 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         // (d=128/4 layers: ~3,000 tokens/s forward+backward): 64x64 frames, 16 tokens a frame,
         // ~200-token samples. `small128`: the same model on 128x128 frames with 16-pixel
         // patches, the same 8x8 patch grid and 16 tokens a frame, so only the patch embedding
-        // grows (docs/METHOD.md, "Frame resolution").
-        "small" | "small128" => VlmConfig {
+        // grows (docs/METHOD.md, "Frame resolution"). `small128w`: `small128` with a tower
+        // twice as wide (192, 6 heads of 32), for landmarks a few pixels wide.
+        "small" | "small128" | "small128w" => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
                 intermediate_size: 384,
@@ -427,9 +428,14 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         },
         other => return Err(RuntimeError::UnknownPreset(other.to_string())),
     };
-    if name == "small128" {
+    if name == "small128" || name == "small128w" {
         vlm.vision.patch_size = 16;
         vlm.vision.image_size = 128;
+    }
+    if name == "small128w" {
+        vlm.vision.hidden_size = 192;
+        vlm.vision.intermediate_size = 768;
+        vlm.vision.num_attention_heads = 6;
     }
     Ok(ModelConfig {
         preset: name.to_string(),
@@ -475,5 +481,28 @@ mod tests {
         assert!(!json.contains("prm_window"));
         let back: ModelConfig = serde_json::from_str(&json).unwrap();
         assert_eq!(back, c);
+    }
+
+    /// The 128-pixel presets keep small's 8 x 8 patch grid and 16 tokens a frame, so the
+    /// decoder and every sequence cost what they cost; `small128w` widens only the tower.
+    #[test]
+    fn the_128_pixel_presets_change_only_the_tower() {
+        let small = preset("small", 100).unwrap();
+        for name in ["small128", "small128w"] {
+            let c = preset(name, 100).unwrap();
+            c.validate().unwrap();
+            let v = &c.pgvla.vision;
+            assert_eq!((v.image_size, v.patch_size), (128, 16), "{name}");
+            assert_eq!(c.pgvla.tokens_per_frame(), small.pgvla.tokens_per_frame());
+            assert_eq!(c.pgvla.llm, small.pgvla.llm, "{name}");
+            assert_eq!(c.prm, c.pgvla, "{name}");
+            assert_eq!(v.hidden_size % v.num_attention_heads, 0, "{name}");
+        }
+        let wide = preset("small128w", 100).unwrap().pgvla.vision;
+        assert_eq!((wide.hidden_size, wide.intermediate_size), (192, 768));
+        assert_eq!(
+            preset("small128", 100).unwrap().pgvla.vision.hidden_size,
+            96
+        );
     }
 }

@@ -14,8 +14,8 @@ use std::sync::Arc;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// tiny (tests, seconds), small (this machine's default, 64-pixel frames) or small128
-    /// (the same model on 128-pixel frames).
+    /// tiny (tests, seconds), small (this machine's default, 64-pixel frames), small128 (the
+    /// same model on 128-pixel frames) or small128w (small128 with a 192-wide tower).
     #[arg(long, default_value = "small")]
     preset: String,
     /// no-progress, numeric-progress, instruction-reasoning, sapp-prefix, sapp-prefix-mono,
@@ -80,7 +80,8 @@ pub struct TrainArgs {
 
 #[derive(Args)]
 pub struct PretrainArgs {
-    /// tiny (tests, seconds), small or small128 (128-pixel frames, 16-pixel patches).
+    /// tiny (tests, seconds), small, small128 (128-pixel frames, 16-pixel patches) or
+    /// small128w (small128 with a 192-wide tower).
     #[arg(long, default_value = "small")]
     preset: String,
     /// Run directory (created; with --resume, continued).

@@ -93,7 +93,7 @@ impl BaseConfig {
             clip: 1.0,
         };
         match preset_name {
-            "small" | "small128" => Ok(BaseConfig {
+            "small" | "small128" | "small128w" => Ok(BaseConfig {
                 preset: preset_name.into(),
                 seed,
                 train_houses: 240,
@@ -129,7 +129,7 @@ impl BaseConfig {
                 checkpoint_every: 2,
             }),
             other => Err(TrainError::Config(format!(
-                "preset `{other}` has no base-model defaults (pretrain tiny, small or small128)"
+                "preset `{other}` has no base-model defaults (pretrain tiny, small, small128 or small128w)"
             ))),
         }
     }
