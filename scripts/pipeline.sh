@@ -17,6 +17,10 @@ seed="${2:-0}"
 source scripts/lib.sh
 build
 recipe_for small "$seed"
+# The tables' 7,700 stage-2 steps gave 986,532 to 999,382 decision points (DAgger states
+# included), just short of issue 16's million: a new shipped agent takes 7,800 (a later --set
+# wins).
+recipe+=(--set pgpp.steps=7800)
 sapp_for small "$dir/base"
 mkdir -p "$dir"
 times="$dir/times.tsv"
