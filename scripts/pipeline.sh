@@ -2,26 +2,28 @@
 # The whole chain behind a shipped `full` agent, from random weights to the exported model, each
 # stage timed (issue 16's pipeline-speed measure; run it alone on the machine):
 #
-#   bash scripts/pipeline.sh DIR [SEED]     # DIR/base, DIR/sapp, DIR/full, DIR/model; DIR/times.tsv
+#   bash scripts/pipeline.sh DIR [SEED] [PRESET]   # DIR/base, DIR/sapp, DIR/full, DIR/model;
+#                                                  # DIR/times.tsv
 #
-# Stage 0 (`pthink pretrain`, small's default: models/base5's recipe), stage 1 (SAPP,
-# models/sapp-w32's recipe), stages 2 and 3 (`full` at issue 16's budget, scripts/lib.sh), the
+# PRESET: small (the default), small128 or small128w. Stage 0 (`pthink pretrain`, the preset's
+# default: models/base5's recipe), stage 1 (SAPP, models/sapp-w32's recipe), stages 2 and 3 (`full` at issue 16's budget, scripts/lib.sh), the
 # export (f16 + int8, with its int8-against-f32 check). A stage that is done is skipped and one
 # that was stopped continues (--resume), so the script can be started again; times.tsv gets one
 # line per stage this invocation ran (stage, seconds, whether it resumed), so the chain's time
 # alone is the sum of the lines of an uninterrupted invocation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-dir="${1:?usage: scripts/pipeline.sh DIR [SEED]}"
+dir="${1:?usage: scripts/pipeline.sh DIR [SEED] [PRESET]}"
 seed="${2:-0}"
+preset="${3:-small}"
 source scripts/lib.sh
 build
-recipe_for small "$seed"
+recipe_for "$preset" "$seed"
 # The tables' 7,700 stage-2 steps gave 986,532 to 999,382 decision points (DAgger states
 # included), just short of issue 16's million: a new shipped agent takes 7,800 (a later --set
 # wins).
 recipe+=(--set pgpp.steps=7800)
-sapp_for small "$dir/base"
+sapp_for "$preset" "$dir/base"
 mkdir -p "$dir"
 times="$dir/times.tsv"
 [[ -f "$times" ]] || printf 'stage\tseconds\tresumed\tfinished_at\n' > "$times"
@@ -45,7 +47,7 @@ base_run() {
   if [[ -f "$dir/base/run.json" ]]; then
     nice -n 5 "$pthink" pretrain --resume --out "$dir/base"
   else
-    nice -n 5 "$pthink" pretrain --preset small --seed "$seed" --out "$dir/base"
+    nice -n 5 "$pthink" pretrain --preset "$preset" --seed "$seed" --out "$dir/base"
   fi
 }
 timed base "$dir/base/model" base_run
