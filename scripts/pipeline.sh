@@ -8,9 +8,10 @@
 # PRESET: small (the default), small128 or small128w. Stage 0 (`pthink pretrain`, the preset's
 # default: models/base5's recipe), stage 1 (SAPP, models/sapp-w32's recipe), stages 2 and 3
 # (`full` at issue 16's budget, scripts/lib.sh), the export (f16 + int8, with its
-# int8-against-f32 check). A stage that is done is skipped and one that was stopped continues (--resume), so the script can be started again; times.tsv gets one
-# line per stage this invocation ran (stage, seconds, whether it resumed), so the chain's time
-# alone is the sum of the lines of an uninterrupted invocation.
+# int8-against-f32 check). A stage that is done is skipped and one that was stopped continues
+# (--resume), so the script can be started again; times.tsv gets one line per stage this
+# invocation ran (stage, seconds, whether it resumed), so the chain's time alone is the sum of
+# the lines of an uninterrupted invocation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dir="${1:?usage: scripts/pipeline.sh DIR [SEED] [PRESET]}"
