@@ -4,10 +4,11 @@
 pthink="${PTHINK:-target/release/pthink}"
 build() { [[ -n "${PTHINK:-}" ]] || cargo build --release --bin pthink; }
 
-# The budget of issue 16's agents (the np2 recipe): 7,700 stage-2 steps, 8 DAgger rounds of
-# 1,000 episodes, 40,000 train episodes in 2,000 houses, 50 val_seen episodes checked per stage.
+# recipe_for PRESET SEED [STEPS]: `recipe`, the budget of issue 16's agents (the np2 recipe):
+# STEPS stage-2 steps (7,700 by default, the tables'), 8 DAgger rounds of 1,000 episodes,
+# 40,000 train episodes in 2,000 houses, 50 val_seen episodes checked per stage.
 recipe_for() {
-  recipe=(--preset "$1" --seed "$2" --set pgpp.steps=7700 --set dagger_rounds=8
+  recipe=(--preset "$1" --seed "$2" --set "pgpp.steps=${3:-7700}" --set dagger_rounds=8
     --set dagger_episodes=1000 --set eval_episodes=50 --set train_episodes=40000
     --set train_houses=2000)
 }

@@ -19,11 +19,9 @@ seed="${2:-0}"
 preset="${3:-small}"
 source scripts/lib.sh
 build
-recipe_for "$preset" "$seed"
 # The tables' 7,700 stage-2 steps gave 986,532 to 999,382 decision points (DAgger states
-# included), just short of issue 16's million: a new shipped agent takes 7,800 (a later --set
-# wins).
-recipe+=(--set pgpp.steps=7800)
+# included), just short of issue 16's million: a new shipped agent takes 7,800.
+recipe_for "$preset" "$seed" 7800
 sapp_for "$preset" "$dir/base"
 mkdir -p "$dir"
 times="$dir/times.tsv"
