@@ -93,6 +93,24 @@ pub struct Dense {
     /// Distance along the view axis of what each pixel shows, metres.
     pub depth: Vec<f32>,
     pub labels: Vec<Label>,
+    /// Which landmark each pixel shows: its index in `House::objects` plus one; 0 where the
+    /// pixel shows no landmark (two landmarks of one category stay apart, as `labels` cannot
+    /// keep them).
+    pub objects: Vec<u16>,
+}
+
+impl Dense {
+    /// How many pixels of the frame each landmark covers, by its index in `House::objects`
+    /// (`n` landmarks).
+    pub fn object_pixels(&self, n: usize) -> Vec<usize> {
+        let mut px = vec![0; n];
+        for &o in &self.objects {
+            if let Some(c) = (o as usize).checked_sub(1).and_then(|i| px.get_mut(i)) {
+                *c += 1;
+            }
+        }
+        px
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -102,6 +120,8 @@ struct Part {
     z1: f32,
     rgb: [f32; 3],
     label: Label,
+    /// The landmark's index in `House::objects` plus one.
+    object: u16,
     /// Bounding circle for culling.
     bx: f32,
     by: f32,
@@ -127,7 +147,18 @@ pub struct Renderer {
 
 impl Renderer {
     pub fn new(world: &World, camera: Camera) -> Renderer {
-        let parts = world.house.objects.iter().flat_map(object_parts).collect();
+        let parts = world
+            .house
+            .objects
+            .iter()
+            .enumerate()
+            .flat_map(|(i, o)| {
+                object_parts(o).into_iter().map(move |p| Part {
+                    object: u16::try_from(i + 1).unwrap_or(u16::MAX),
+                    ..p
+                })
+            })
+            .collect();
         let focal = camera.width as f32 * 0.5 / (camera.hfov_deg.to_radians() * 0.5).tan();
         let xcam = (0..camera.width)
             .map(|c| (c as f32 + 0.5 - camera.width as f32 * 0.5) / focal)
@@ -170,16 +201,18 @@ impl Renderer {
         let mut frame = Frame::black(self.camera.width, self.camera.height);
         let mut depth = vec![0f32; n];
         let mut labels = vec![Label::Ceiling; n];
+        let mut objects = vec![0u16; n];
         self.render_full(
             world,
             pose,
             &mut frame.data,
-            Some((&mut depth, &mut labels)),
+            Some((&mut depth, &mut labels, &mut objects)),
         );
         Dense {
             frame,
             depth,
             labels,
+            objects,
         }
     }
 
@@ -188,7 +221,7 @@ impl Renderer {
         world: &World,
         pose: &Pose,
         out: &mut [u8],
-        mut dense: Option<(&mut [f32], &mut [Label])>,
+        mut dense: Option<(&mut [f32], &mut [Label], &mut [u16])>,
     ) {
         let (w, h) = (self.camera.width as usize, self.camera.height as usize);
         debug_assert_eq!(out.len(), w * h * 3);
@@ -198,7 +231,7 @@ impl Renderer {
         let f = self.focal;
         let mut zbuf = vec![f32::INFINITY; h];
         let mut col = vec![[0f32; 3]; h];
-        let mut lab = vec![Label::Ceiling; h];
+        let mut lab = vec![(Label::Ceiling, 0u16); h];
         // Parts in front of the camera only.
         let visible: Vec<&Part> = self
             .parts
@@ -227,7 +260,7 @@ impl Renderer {
                 let z = CAMERA_HEIGHT - (r as f32 + 0.5 - half) * t / f;
                 col[r] = scale(wall_texel(world, &hit, z), shade);
                 zbuf[r] = t;
-                lab[r] = wall;
+                lab[r] = (wall, 0);
             }
             // Floor and ceiling outside the wall slice.
             for r in 0..h {
@@ -242,7 +275,7 @@ impl Renderer {
                         shade_dist(tf),
                     );
                     zbuf[r] = tf;
-                    lab[r] = Label::Floor;
+                    lab[r] = (Label::Floor, 0);
                 } else {
                     let tc = f * (CEILING_HEIGHT - CAMERA_HEIGHT) / -v;
                     col[r] = scale(
@@ -250,7 +283,7 @@ impl Renderer {
                         shade_dist(tc),
                     );
                     zbuf[r] = tc;
-                    lab[r] = Label::Ceiling;
+                    lab[r] = (Label::Ceiling, 0);
                 }
             }
             // Door lintels between the camera and the wall.
@@ -265,7 +298,7 @@ impl Renderer {
                     (a, b),
                     lt,
                     scale(FRAME_RGB, shade_dist(lt)),
-                    Label::Door,
+                    (Label::Door, 0),
                 );
             }
             // Objects.
@@ -280,7 +313,8 @@ impl Renderer {
                 let side = scale(p.rgb, shade_dist(tin) * lit);
                 let a = half - f * (p.z1 - CAMERA_HEIGHT) / tin;
                 let b = half - f * (p.z0 - CAMERA_HEIGHT) / tin;
-                paint((&mut col, &mut zbuf, &mut lab), (a, b), tin, side, p.label);
+                let label = (p.label, p.object);
+                paint((&mut col, &mut zbuf, &mut lab), (a, b), tin, side, label);
                 if CAMERA_HEIGHT > p.z1 {
                     // Top face: rows between the far and near edges, depth from the plane.
                     let a = half + f * (CAMERA_HEIGHT - p.z1) / tout.min(t);
@@ -292,7 +326,7 @@ impl Renderer {
                         (half, f),
                         CAMERA_HEIGHT - p.z1,
                         top,
-                        p.label,
+                        label,
                     );
                 } else if CAMERA_HEIGHT < p.z0 {
                     let a = half - f * (p.z0 - CAMERA_HEIGHT) / tin;
@@ -304,7 +338,7 @@ impl Renderer {
                         (half, f),
                         p.z0 - CAMERA_HEIGHT,
                         under,
-                        p.label,
+                        label,
                     );
                 }
             }
@@ -314,21 +348,28 @@ impl Renderer {
                     out[o + k] = rgb[k].clamp(0.0, 255.0) as u8;
                 }
             }
-            if let Some((d, l)) = dense.as_mut() {
+            if let Some((d, l, o)) = dense.as_mut() {
                 for r in 0..h {
                     d[r * w + c] = zbuf[r];
-                    l[r * w + c] = lab[r];
+                    (l[r * w + c], o[r * w + c]) = lab[r];
                 }
             }
         }
     }
 }
 
-/// One column's colour, depth and label buffers.
-type Column<'a> = (&'a mut [[f32; 3]], &'a mut [f32], &'a mut [Label]);
+/// One column's colour, depth and label buffers (each label with its landmark, as in
+/// [`Dense::objects`]).
+type Column<'a> = (&'a mut [[f32; 3]], &'a mut [f32], &'a mut [(Label, u16)]);
 
 /// Paints rows `a..b` at one depth where nothing nearer is.
-fn paint((col, zbuf, lab): Column, (a, b): (f32, f32), depth: f32, rgb: [f32; 3], label: Label) {
+fn paint(
+    (col, zbuf, lab): Column,
+    (a, b): (f32, f32),
+    depth: f32,
+    rgb: [f32; 3],
+    label: (Label, u16),
+) {
     let h = col.len();
     let r0 = a.max(0.0).ceil() as usize;
     let r1 = (b.min(h as f32).ceil().max(0.0) as usize).min(h);
@@ -348,7 +389,7 @@ fn paint_plane(
     (half, f): (f32, f32),
     dz: f32,
     rgb: [f32; 3],
-    label: Label,
+    label: (Label, u16),
 ) {
     let h = col.len();
     let r0 = a.max(0.0).ceil() as usize;
@@ -767,6 +808,7 @@ fn part(shape: Shape, z0: f32, z1: f32, rgb: [f32; 3], category: Category) -> Pa
         z1,
         rgb,
         label: Label::Object(category),
+        object: 0,
         bx,
         by,
         br,

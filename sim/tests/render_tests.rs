@@ -53,3 +53,46 @@ fn without_the_object_its_pixels_show_the_wall() {
         .all(|l| matches!(l, Label::Floor | Label::Ceiling | Label::Wall(Some(0)))));
     assert_eq!(d.labels[32 * 64 + 32], Label::Wall(Some(0)));
 }
+
+#[test]
+fn each_landmark_pixel_names_its_landmark_and_a_hidden_one_covers_none() {
+    let mut world = room_with_wardrobe();
+    let mut house = world.house.clone();
+    // A second wardrobe, behind the first along the view axis (hidden), and a third to the right.
+    for (x0, y0, x1, y1) in [(3.8, 1.8, 4.0, 2.2), (3.4, 0.2, 4.0, 1.0)] {
+        house.objects.push(Object {
+            category: Category::Wardrobe,
+            colour: Colour::Blue,
+            room: 0,
+            x0,
+            y0,
+            x1,
+            y1,
+            facing: 2,
+        });
+    }
+    world = World::new(house);
+    let r = Renderer::new(&world, Camera::square(64));
+    let d = r.render_dense(&world, &Pose::new(2.0, 2.0, 0.0));
+    // Labels and landmark indices agree pixel by pixel.
+    for (l, &o) in d.labels.iter().zip(&d.objects) {
+        match l {
+            Label::Object(c) => {
+                assert!(o >= 1, "a landmark pixel without its landmark");
+                assert_eq!(world.house.objects[o as usize - 1].category, *c);
+            }
+            _ => assert_eq!(o, 0, "{l:?} is no landmark"),
+        }
+    }
+    let n = world.house.objects.len();
+    let px = d.object_pixels(n);
+    assert_eq!(px.len(), n);
+    assert!(
+        px[n - 3] > 300,
+        "the wardrobe ahead fills the centre: {px:?}"
+    );
+    assert_eq!(px[n - 2], 0, "the one behind it is hidden: {px:?}");
+    assert!(px[n - 1] > 0, "the one to the right shows: {px:?}");
+    // The centre pixel shows the nearest wardrobe.
+    assert_eq!(d.objects[32 * 64 + 32] as usize, n - 2);
+}

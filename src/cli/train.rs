@@ -443,8 +443,12 @@ pub fn report(a: ReportArgs) -> Result<()> {
             .with_context(|| format!("opening the base run {}", b.display()))?;
         let unseen = p.evaluate(false)?;
         let seen = p.evaluate(true)?;
-        println!("{}", unseen.summary());
-        println!("{}", seen.summary());
+        for e in [&unseen, &seen] {
+            println!("{}", e.summary());
+            for band in ["near", "mid", "far"] {
+                println!("  {}", e.confusion_summary(band, 8));
+            }
+        }
         let path = a.out.join("base.json");
         std::fs::write(&path, serde_json::to_string_pretty(&[&unseen, &seen])?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -28,7 +28,7 @@ use pthink_runtime::agent::preprocess;
 use pthink_runtime::model_dir::{safetensors_name, Module};
 use pthink_runtime::{preset, Mode, ModelConfig, ModelDir, Precision, Tokenizer};
 use pthink_sim::world::Material;
-use pthink_sim::{Action, Dataset, DatasetConfig, Label, Pose, Renderer, Split, World};
+use pthink_sim::{Action, Dataset, DatasetConfig, Dense, Label, Pose, Renderer, Split, World};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -201,10 +201,17 @@ impl Caption {
     }
 }
 
-/// Landmarks and doorways visible at most this far, and at most this many of each.
+/// Doorways visible at most this far; at most this many landmarks and doorways.
 const MAX_RANGE: f32 = 8.0;
 const MAX_LANDMARKS: usize = 4;
 const MAX_DOORS: usize = 2;
+/// A landmark is visible, and captioned, where it covers at least one pixel in this many of
+/// the frame (8 at 64 x 64, 32 at 128 x 128).
+const VISIBLE_SHARE: usize = 512;
+/// A landmark is on the left (right) where the mean column of its pixels lies in this share of
+/// the frame's width from the left (right) edge: the ray 0.27 of the forward axis to the side
+/// at a 90-degree field of view, the doorways' rule.
+const SIDE_EDGE: f32 = 0.5 - 0.27 / 2.0;
 
 /// Every word a caption can use (the tokenizer must know them).
 pub fn caption_vocabulary() -> String {
@@ -228,6 +235,18 @@ const CATEGORY_BANDS: [&str; 3] = ["category_near", "category_mid", "category_fa
 /// predicted as that of any landmark the caption has not listed yet (`Built::unlisted`).
 const CATEGORY_ANY: &str = "category_unlisted";
 
+/// The key of the recognition diagnostic: the first token of a landmark's category predicted
+/// right among the categories' first tokens only (whether the caption lists one more landmark
+/// left out; the nearest-first order kept).
+const CATEGORY_AMONG: &str = "category_among";
+
+/// The recognition keys of [`CATEGORY_BANDS`], in the same order.
+const AMONG_BANDS: [&str; 3] = [
+    "category_near_among",
+    "category_mid_among",
+    "category_far_among",
+];
+
 /// The order-free keys of [`CATEGORY_BANDS`], in the same order.
 const UNLISTED_BANDS: [&str; 3] = [
     "category_near_unlisted",
@@ -239,6 +258,12 @@ const UNLISTED_BANDS: [&str; 3] = [
 fn any_key(band: &str) -> Option<&'static str> {
     let i = CATEGORY_BANDS.iter().position(|b| *b == band)?;
     Some(UNLISTED_BANDS[i])
+}
+
+/// The recognition key of a [`CATEGORY_BANDS`] key.
+fn among_key(band: &str) -> Option<&'static str> {
+    let i = CATEGORY_BANDS.iter().position(|b| *b == band)?;
+    Some(AMONG_BANDS[i])
 }
 
 /// The [`CATEGORY_BANDS`] key of a distance band word.
@@ -294,8 +319,12 @@ fn line_of_sight(world: &World, from: (f32, f32), p: (f32, f32)) -> bool {
     })
 }
 
-/// The caption of the view from `pose`, from the scene state.
-pub fn caption(world: &World, pose: &Pose) -> Caption {
+/// The caption of the view from `pose`, from the scene state and the frame's dense rendering
+/// `dense` (`Renderer::render_dense` at `pose`): the room; the landmarks the frame shows (at
+/// least one pixel in [`VISIBLE_SHARE`]), nearest first by the median depth of their pixels,
+/// each with its side (the mean column of its pixels) and that depth's band; the doorways
+/// whose centre is in view with a clear line of sight.
+pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
     let house = &world.house;
     let mut c = Caption::default();
     let push = |s: &str, a: Attribute, c: &mut Caption| {
@@ -308,15 +337,36 @@ pub fn caption(world: &World, pose: &Pose) -> Caption {
         .map(|r| house.rooms[r].kind.name())
         .unwrap_or("none");
     push(room, Attribute::Room, &mut c);
+    let width = dense.frame.width as usize;
+    let min_pixels = (dense.objects.len() / VISIBLE_SHARE).max(1);
+    // Per landmark: its pixels' columns summed, and their depths.
+    let mut shown: Vec<(usize, Vec<f32>)> = vec![(0, Vec::new()); house.objects.len()];
+    for (i, &o) in dense.objects.iter().enumerate() {
+        if let Some((cols, depths)) = (o as usize).checked_sub(1).and_then(|k| shown.get_mut(k)) {
+            *cols += i % width;
+            depths.push(dense.depth[i]);
+        }
+    }
     let mut seen: Vec<(f32, &pthink_sim::house::Object, &str, &str)> = house
         .objects
         .iter()
-        .filter_map(|o| {
-            let (cx, cy) = o.centre();
-            let (d, side, band) = side_and_band(pose, (cx, cy))?;
-            line_of_sight(world, (pose.x, pose.y), (cx, cy)).then_some((d, o, side, band))
+        .zip(&mut shown)
+        .filter(|(_, (_, depths))| depths.len() >= min_pixels)
+        .map(|(o, (cols, depths))| {
+            depths.sort_by(f32::total_cmp);
+            let d = depths[depths.len() / 2];
+            let u = (*cols as f32 / depths.len() as f32 + 0.5) / width as f32;
+            let side = if u < SIDE_EDGE {
+                "left"
+            } else if u > 1.0 - SIDE_EDGE {
+                "right"
+            } else {
+                "ahead"
+            };
+            (d, o, side, distance_band(d))
         })
         .collect();
+    // Nearest first; equal depths keep the house's order (a stable sort: deterministic).
     seen.sort_by(|a, b| a.0.total_cmp(&b.0));
     for (_, o, side, band) in seen.into_iter().take(MAX_LANDMARKS) {
         push(o.category.name(), Attribute::Category, &mut c);
@@ -415,9 +465,10 @@ fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize, landmark_weight
     let (w, r) = &h.worlds[i];
     let d = r.render_dense(w, &pose);
     let size = r.camera().width as usize;
+    let caption = caption(w, &pose, &d);
     Sample::Caption {
         frame: d.frame.data,
-        caption: caption(w, &pose),
+        caption,
         semantic: semantic_words(w, &d.labels, size, grid, landmark_weight),
         depth: depth_bands(&d.depth, size, grid),
     }
@@ -769,7 +820,10 @@ pub struct BaseEval {
     /// `category_near_unlisted`, `_mid_`, `_far_`): the share of landmarks whose first category
     /// token is predicted as that of any landmark the caption has not listed yet, which scores
     /// recognition without the nearest-first order (two far landmarks a few cm apart in depth
-    /// make the strict score a coin flip).
+    /// make the strict score a coin flip). Another, `category_among` (and `_near_among`, ...):
+    /// the first category token predicted right among the categories' first tokens only, which
+    /// leaves out whether the caption goes on to one more landmark (predicting the doorways or
+    /// the end instead is the commonest error on far landmarks).
     pub caption: std::collections::BTreeMap<String, f64>,
     pub caption_nll: f64,
     pub dynamics_accuracy: f64,
@@ -786,9 +840,70 @@ pub struct BaseEval {
     pub semantic_landmark_accuracy: f64,
     pub samples: usize,
     pub split: String,
+    /// What each landmark's category is taken for: the first category token of every listed
+    /// landmark against the token predicted there (teacher-forced), counted by distance band,
+    /// the most frequent first. Right predictions are kept too (`truth == predicted`), so each
+    /// category's accuracy per band can be read off.
+    #[serde(default)]
+    pub category_confusions: Vec<Confusion>,
+}
+
+/// One cell of [`BaseEval::category_confusions`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Confusion {
+    pub band: String,
+    pub truth: String,
+    pub predicted: String,
+    pub count: usize,
 }
 
 impl BaseEval {
+    /// The `n` most frequent wrong category predictions of `band` (`near`, `mid` or `far`),
+    /// as `truth -> predicted count` with the share of that band's errors they make up, and the
+    /// band's accuracy per true category (`category right/listed`), fewest right first.
+    pub fn confusion_summary(&self, band: &str, n: usize) -> String {
+        let cells: Vec<&Confusion> = self
+            .category_confusions
+            .iter()
+            .filter(|c| c.band == band)
+            .collect();
+        let errors: usize = cells
+            .iter()
+            .filter(|c| c.truth != c.predicted)
+            .map(|c| c.count)
+            .sum();
+        let top: Vec<String> = cells
+            .iter()
+            .filter(|c| c.truth != c.predicted)
+            .take(n)
+            .map(|c| format!("{} -> {} {}", c.truth, c.predicted, c.count))
+            .collect();
+        let mut per: std::collections::BTreeMap<&str, (usize, usize)> = Default::default();
+        for c in &cells {
+            let e = per.entry(c.truth.as_str()).or_default();
+            e.0 += (c.truth == c.predicted) as usize * c.count;
+            e.1 += c.count;
+        }
+        let mut per: Vec<(&str, (usize, usize))> = per.into_iter().collect();
+        per.sort_by(|a, b| {
+            let r = |x: &(usize, usize)| x.0 as f64 / x.1.max(1) as f64;
+            r(&a.1).total_cmp(&r(&b.1)).then(a.0.cmp(b.0))
+        });
+        let per: Vec<String> = per
+            .iter()
+            .map(|(t, (h, n))| format!("{t} {h}/{n}"))
+            .collect();
+        format!(
+            "{band} landmarks, {errors} wrong: {}; right per category: {}",
+            if top.is_empty() {
+                "-".to_string()
+            } else {
+                top.join(", ")
+            },
+            per.join(", ")
+        )
+    }
+
     pub fn summary(&self) -> String {
         // A share in percent, or `-` where the samples held no such word (a band no landmark
         // of a small measurement fell in).
@@ -798,7 +913,7 @@ impl BaseEval {
                 .map_or_else(|| "-".to_string(), |v| format!("{:.1}", v * 100.0))
         };
         format!(
-            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
@@ -811,6 +926,10 @@ impl BaseEval {
             c(UNLISTED_BANDS[0]),
             c(UNLISTED_BANDS[1]),
             c(UNLISTED_BANDS[2]),
+            c(CATEGORY_AMONG),
+            c(AMONG_BANDS[0]),
+            c(AMONG_BANDS[1]),
+            c(AMONG_BANDS[2]),
             c("colour"),
             c("side"),
             c("distance"),
@@ -968,6 +1087,15 @@ impl Pretrainer {
         let (mut depth_hit, mut depth_n) = (0.0, 0.0);
         // (hits, tokens) over all semantic tokens and over landmark tokens.
         let mut sem = [(0.0, 0.0); 2];
+        let mut confusions: std::collections::BTreeMap<(&str, u32, u32), usize> =
+            Default::default();
+        let categories: Vec<u32> = pthink_sim::house::Category::ALL
+            .iter()
+            .filter_map(|c| {
+                let first = c.name().split(' ').next().unwrap_or_default();
+                self.tok.token_to_id(first)
+            })
+            .collect();
         let chunk = 64;
         for (ci, part) in all.chunks(chunk).enumerate() {
             let tx = if ci == 0 { &texts[..] } else { &[][..] };
@@ -975,11 +1103,25 @@ impl Pretrainer {
             let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
             let stats = scored.target_stats(&[])?;
             let actions = scored.target_stats(&self.tok.special.action)?;
+            let among = scored.target_stats(&categories)?;
             let best: Vec<u32> = scored.rows.argmax(1)?.to_vec1()?;
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
                     Task::Caption(band) => {
                         if let Some(later) = built.unlisted.get(&i) {
+                            if let Some(b) = band {
+                                let truth = scored.targets[i].token;
+                                *confusions.entry((b, truth, best[i])).or_default() += 1;
+                            }
+                            let right = among[i].1 as u8 as f64;
+                            for k in [Some(CATEGORY_AMONG), band.and_then(among_key)]
+                                .into_iter()
+                                .flatten()
+                            {
+                                let e = hits.entry(k).or_default();
+                                e.0 += right;
+                                e.1 += 1.0;
+                            }
                             let any = later.contains(&best[i]) as u8 as f64;
                             for k in [Some(CATEGORY_ANY), band.and_then(any_key)]
                                 .into_iter()
@@ -1033,12 +1175,26 @@ impl Pretrainer {
             .chain(CATEGORY_BANDS)
             .chain([CATEGORY_ANY])
             .chain(UNLISTED_BANDS)
+            .chain([CATEGORY_AMONG])
+            .chain(AMONG_BANDS)
         {
             if let Some((h, n)) = hits.get(k) {
                 caption.insert(k.to_string(), h / n.max(1.0));
             }
         }
+        let word = |t: u32| self.tok.decode(&[t]).unwrap_or_else(|_| format!("#{t}"));
+        let mut category_confusions: Vec<Confusion> = confusions
+            .into_iter()
+            .map(|((band, truth, predicted), count)| Confusion {
+                band: band.trim_start_matches("category_").to_string(),
+                truth: word(truth),
+                predicted: word(predicted),
+                count,
+            })
+            .collect();
+        category_confusions.sort_by(|a, b| b.count.cmp(&a.count));
         Ok(BaseEval {
+            category_confusions,
             step: self.state.step,
             caption,
             caption_nll: cap_nll / f64::max(cap_n, 1.0),

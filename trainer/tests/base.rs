@@ -6,6 +6,8 @@ mod common;
 
 use candle_core::Tensor;
 use common::max_abs;
+#[path = "../../sim/tests/common/mod.rs"]
+mod sim_common;
 use pthink_runtime::{preset, Mode, Piece, Tokenizer};
 use pthink_sim::{House, Pose, World};
 use pthink_trainer::base::{
@@ -60,6 +62,42 @@ fn facing(world: &World, o: &pthink_sim::house::Object, gap: f32) -> Option<Pose
         })
 }
 
+/// The caption of the view from `pose` in a 64 x 64 frame.
+fn caption_at(world: &World, pose: &Pose) -> pthink_trainer::base::Caption {
+    let r = pthink_sim::Renderer::new(world, pthink_sim::Camera::square(64));
+    caption(world, pose, &r.render_dense(world, pose))
+}
+
+#[test]
+fn captions_list_the_landmarks_the_frame_shows_nearest_first() {
+    use pthink_sim::house::{Category, Colour, Object};
+    let mut house = sim_common::open_room(4.0, 4.0).house.clone();
+    let mut put = |category, x0, y0, x1, y1| {
+        house.objects.push(Object {
+            category,
+            colour: Colour::Red,
+            room: 0,
+            x0,
+            y0,
+            x1,
+            y1,
+            facing: 2,
+        })
+    };
+    // Facing +x from (1, 2): a wardrobe ahead 1.4 m away, a plant right behind it (its centre
+    // in view with no wall between: captions before listed it), a chair on the left (+y).
+    put(Category::Wardrobe, 2.4, 1.6, 3.0, 2.4);
+    put(Category::Plant, 3.4, 1.8, 3.9, 2.2);
+    put(Category::Chair, 2.5, 3.0, 3.0, 3.5);
+    let world = World::new(house);
+    let c = caption_at(&world, &Pose::new(1.0, 2.0, 0.0));
+    assert_eq!(
+        c.text(),
+        "office wardrobe red ahead near chair red left mid",
+        "the hidden plant is left out; the others nearest first by their pixels' depth"
+    );
+}
+
 #[test]
 fn captions_name_the_room_and_the_landmark_in_front() {
     let world = World::new(House::generate(3).unwrap());
@@ -68,7 +106,7 @@ fn captions_name_the_room_and_the_landmark_in_front() {
     for o in &house.objects {
         // Stand 1.1 m in front of the landmark, in its room, looking at it.
         if let Some(pose) = facing(&world, o, 1.1) {
-            let c = caption(&world, &pose);
+            let c = caption_at(&world, &pose);
             let room = house.rooms[o.room].kind.name();
             assert_eq!(words(&c, Attribute::Room).join(" "), room, "{}", c.text());
             let cats = words(&c, Attribute::Category);
@@ -100,7 +138,7 @@ fn captions_name_the_room_and_the_landmark_in_front() {
         let (x, y) = (cx + dx * (half + 1.1), cy + dy * (half + 1.1));
         if world.is_navigable(x, y) {
             // Facing away from the landmark.
-            let c = caption(&world, &Pose::new(x, y, dy.atan2(dx)));
+            let c = caption_at(&world, &Pose::new(x, y, dy.atan2(dx)));
             let t = c.text();
             let me = format!("{} {}", o.category.name(), o.colour.name());
             assert!(!t.contains(&me), "{me} is behind the camera: `{t}`");
@@ -390,9 +428,9 @@ fn dump_caption_samples() {
             continue;
         }
         let pose = Pose::new(x, y, (rng >> 20) as f32 * 0.001);
-        let f = r.render(&world, &pose);
-        std::fs::write(format!("/tmp/caps/{n}.png"), f.to_png().unwrap()).unwrap();
-        println!("{n}: {}", caption(&world, &pose).text());
+        let d = r.render_dense(&world, &pose);
+        std::fs::write(format!("/tmp/caps/{n}.png"), d.frame.to_png().unwrap()).unwrap();
+        println!("{n}: {}", caption(&world, &pose, &d).text());
         n += 1;
     }
 }
@@ -410,7 +448,7 @@ fn room_caption_ceiling() {
     let key_of = |world: &World, pose: &Pose| -> Option<(String, String)> {
         let r = world.room_at(pose.x, pose.y)?;
         let room = &world.house.rooms[r];
-        let c = caption(world, pose);
+        let c = caption_at(world, pose);
         let mut cats = words(&c, Attribute::Category);
         cats.sort();
         let w = room.wall_rgb.map(|c| c / 16);
@@ -487,8 +525,9 @@ fn time_oracle_alignment() {
 }
 
 /// How much of each landmark a caption names the frame shows: per distance band, the share of
-/// captioned landmarks with no pixel of their category in the rendered frame (hidden behind a
-/// nearer landmark: the caption checks walls only) and with fewer than 4, and the share that
+/// captioned landmarks with no pixel of their category in the rendered frame and with fewer
+/// than 4 (both none since captions list landmarks by their pixels; before, hidden ones
+/// behind a nearer landmark were listed: the caption checked walls only), and the share that
 /// some token of the dense semantic task names, at landmark weights 3, 8 and 16, on 4,000
 /// frames from unseen houses. Prints the shares; run by hand.
 #[test]
@@ -513,8 +552,8 @@ fn captioned_landmark_pixels() {
         let (i, pose) = random_pose(&worlds, &mut next);
         let w = &worlds[i];
         frames += 1;
-        let c = caption(w, &pose);
         let dense = renderers[i].render_dense(w, &pose);
+        let c = caption(w, &pose, &dense);
         let named = WEIGHTS.map(|k| semantic_words(w, &dense.labels, 64, 4, k));
         // Group the caption's words into landmarks: category words, then colour, side, band.
         let mut cat = String::new();
