@@ -128,6 +128,10 @@ pub struct ReportArgs {
     /// accuracy of its last checkpoint, on val_unseen houses and on train houses.
     #[arg(long)]
     base: Option<PathBuf>,
+    /// Samples a task the base is measured on (default: the run's own `eval_samples`, 200 at
+    /// `small`); more make the per-band and per-class figures less noisy.
+    #[arg(long)]
+    base_samples: Option<usize>,
     /// The split the closed-loop episodes, the alignment and the probe come from: val_unseen
     /// (what results report) or val_seen (what choices are made on).
     #[arg(long, default_value = "val_unseen")]
@@ -441,12 +445,16 @@ pub fn report(a: ReportArgs) -> Result<()> {
     if let Some(b) = &a.base {
         let p = pthink_trainer::base::Pretrainer::resume(b)
             .with_context(|| format!("opening the base run {}", b.display()))?;
-        let unseen = p.evaluate(false)?;
-        let seen = p.evaluate(true)?;
+        let n = a.base_samples.unwrap_or(p.cfg.eval_samples);
+        if n == 0 {
+            anyhow::bail!("--base-samples 0: the base needs at least one sample a task");
+        }
+        let unseen = p.evaluate_on(false, n)?;
+        let seen = p.evaluate_on(true, n)?;
         for e in [&unseen, &seen] {
             println!("{}", e.summary());
-            for band in ["near", "mid", "far"] {
-                println!("  {}", e.confusion_summary(band, 8));
+            for task in ["near", "mid", "far", "dynamics"] {
+                println!("  {}", e.confusion_summary(task, 8));
             }
         }
         let path = a.out.join("base.json");

@@ -840,33 +840,30 @@ pub struct BaseEval {
     pub semantic_landmark_accuracy: f64,
     pub samples: usize,
     pub split: String,
-    /// What each landmark's category is taken for: the first category token of every listed
-    /// landmark against the token predicted there (teacher-forced), counted by distance band,
-    /// the most frequent first. Right predictions are kept too (`truth == predicted`), so each
-    /// category's accuracy per band can be read off.
+    /// What the model takes things for (teacher-forced, the most frequent cells first, right
+    /// predictions kept too so that each class's accuracy can be read off): every listed
+    /// landmark's first category token against the best token over the whole vocabulary, per
+    /// distance band (`task` `near`, `mid`, `far`), and each frame pair's action against the
+    /// best of the action tokens (`task` `dynamics`).
     #[serde(default)]
-    pub category_confusions: Vec<Confusion>,
+    pub confusions: Vec<Confusion>,
 }
 
-/// One cell of [`BaseEval::category_confusions`].
+/// One cell of [`BaseEval::confusions`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Confusion {
-    pub band: String,
+    pub task: String,
     pub truth: String,
     pub predicted: String,
     pub count: usize,
 }
 
 impl BaseEval {
-    /// The `n` most frequent wrong category predictions of `band` (`near`, `mid` or `far`),
-    /// as `truth -> predicted count` with the share of that band's errors they make up, and the
-    /// band's accuracy per true category (`category right/listed`), fewest right first.
-    pub fn confusion_summary(&self, band: &str, n: usize) -> String {
-        let cells: Vec<&Confusion> = self
-            .category_confusions
-            .iter()
-            .filter(|c| c.band == band)
-            .collect();
+    /// The `n` most frequent wrong predictions of `task` (`near`, `mid`, `far` or `dynamics`,
+    /// as in [`BaseEval::confusions`]) as `truth -> predicted count`, and the accuracy per true
+    /// class (`class right/all`), fewest right first.
+    pub fn confusion_summary(&self, task: &str, n: usize) -> String {
+        let cells: Vec<&Confusion> = self.confusions.iter().filter(|c| c.task == task).collect();
         let errors: usize = cells
             .iter()
             .filter(|c| c.truth != c.predicted)
@@ -894,7 +891,7 @@ impl BaseEval {
             .map(|(t, (h, n))| format!("{t} {h}/{n}"))
             .collect();
         format!(
-            "{band} landmarks, {errors} wrong: {}; right per category: {}",
+            "{task}: {errors} wrong: {}; right per class: {}",
             if top.is_empty() {
                 "-".to_string()
             } else {
@@ -1071,10 +1068,16 @@ impl Pretrainer {
         Ok((loss, scored))
     }
 
-    /// Measures the base on val_unseen houses (or train houses with `seen`).
+    /// Measures the base on val_unseen houses (or train houses with `seen`), on the run's
+    /// `eval_samples` samples a task.
     pub fn evaluate(&self, seen: bool) -> Result<BaseEval> {
+        self.evaluate_on(seen, self.cfg.eval_samples)
+    }
+
+    /// [`Pretrainer::evaluate`] on `n` samples a task (the first `eval_samples` of them are the
+    /// run's own).
+    pub fn evaluate_on(&self, seen: bool, n: usize) -> Result<BaseEval> {
         let houses = if seen { &self.train } else { &self.unseen };
-        let n = self.cfg.eval_samples;
         let tag = 0xE7A1_0000 + seen as u64;
         let dense = (grid(&self.model), self.cfg.semantic_landmark_weight);
         let all = samples(houses, (self.cfg.seed, tag), n, n, dense);
@@ -1104,6 +1107,7 @@ impl Pretrainer {
             let stats = scored.target_stats(&[])?;
             let actions = scored.target_stats(&self.tok.special.action)?;
             let among = scored.target_stats(&categories)?;
+            let best_action = scored.best_among(&self.tok.special.action)?;
             let best: Vec<u32> = scored.rows.argmax(1)?.to_vec1()?;
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
@@ -1111,6 +1115,7 @@ impl Pretrainer {
                         if let Some(later) = built.unlisted.get(&i) {
                             if let Some(b) = band {
                                 let truth = scored.targets[i].token;
+                                let b = b.trim_start_matches("category_");
                                 *confusions.entry((b, truth, best[i])).or_default() += 1;
                             }
                             let right = among[i].1 as u8 as f64;
@@ -1146,6 +1151,10 @@ impl Pretrainer {
                         }
                     }
                     Task::Dynamics => {
+                        let truth = scored.targets[i].token;
+                        *confusions
+                            .entry(("dynamics", truth, best_action[i]))
+                            .or_default() += 1;
                         dyn_hit += actions[i].1 as u8 as f64;
                         dyn_nll += nll;
                         dyn_n += 1.0;
@@ -1182,19 +1191,29 @@ impl Pretrainer {
                 caption.insert(k.to_string(), h / n.max(1.0));
             }
         }
-        let word = |t: u32| self.tok.decode(&[t]).unwrap_or_else(|_| format!("#{t}"));
-        let mut category_confusions: Vec<Confusion> = confusions
+        // Special tokens (the end, the actions) decode to nothing: name them.
+        let sp = &self.tok.special;
+        let word = |t: u32| match self.tok.decode(&[t]) {
+            Ok(w) if !w.is_empty() => w,
+            _ if t == sp.eos => "<eos>".to_string(),
+            _ => match sp.action.iter().position(|&a| a == t) {
+                Some(k) => Action::from_index(k).map_or(format!("#{t}"), |a| a.to_string()),
+                None => format!("#{t}"),
+            },
+        };
+        let mut confusions: Vec<Confusion> = confusions
             .into_iter()
-            .map(|((band, truth, predicted), count)| Confusion {
-                band: band.trim_start_matches("category_").to_string(),
+            .map(|((task, truth, predicted), count)| Confusion {
+                task: task.to_string(),
                 truth: word(truth),
                 predicted: word(predicted),
                 count,
             })
             .collect();
-        category_confusions.sort_by(|a, b| b.count.cmp(&a.count));
+        // Most frequent first; the map's order breaks ties (deterministic).
+        confusions.sort_by(|a, b| b.count.cmp(&a.count));
         Ok(BaseEval {
-            category_confusions,
+            confusions,
             step: self.state.step,
             caption,
             caption_nll: cap_nll / f64::max(cap_n, 1.0),
@@ -1314,6 +1333,38 @@ impl Pretrainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_confusion_summary_lists_the_errors_and_each_class_right() {
+        let cell = |task: &str, truth: &str, predicted: &str, count| Confusion {
+            task: task.into(),
+            truth: truth.into(),
+            predicted: predicted.into(),
+            count,
+        };
+        let e = BaseEval {
+            confusions: vec![
+                cell("far", "lamp", "door", 5),
+                cell("far", "lamp", "lamp", 3),
+                cell("far", "plant", "plant", 4),
+                cell("far", "plant", "lamp", 1),
+                cell("near", "sofa", "bed", 7),
+            ],
+            ..BaseEval::default()
+        };
+        assert_eq!(
+            e.confusion_summary("far", 8),
+            "far: 6 wrong: lamp -> door 5, plant -> lamp 1; right per class: lamp 3/8, plant 4/5"
+        );
+        assert_eq!(
+            e.confusion_summary("far", 1),
+            "far: 6 wrong: lamp -> door 5; right per class: lamp 3/8, plant 4/5"
+        );
+        assert_eq!(
+            e.confusion_summary("mid", 8),
+            "mid: 0 wrong: -; right per class: "
+        );
+    }
 
     /// A step's parts (the captions and frame pairs in halves, on the pool at once) give the
     /// loss and gradients of one pass per task, within float rounding.

@@ -496,14 +496,24 @@ impl Scored {
     /// vocabulary when empty), e.g. the first action's accuracy over the 10 action tokens.
     pub fn target_stats(&self, candidates: &[u32]) -> Result<Vec<(f64, bool)>> {
         let lp: Vec<f32> = self.logprob.to_vec1()?;
-        let rows: Vec<Vec<f32>> = self.rows.to_vec2()?;
+        let best = self.best_among(candidates)?;
         Ok(self
             .targets
             .iter()
-            .enumerate()
-            .map(|(i, t)| {
-                let row = &rows[i];
-                let best = if candidates.is_empty() {
+            .zip(best)
+            .zip(lp)
+            .map(|((t, b), lp)| (-lp as f64, b == t.token))
+            .collect())
+    }
+
+    /// Per target: the token of `candidates` (the whole vocabulary when empty) with the
+    /// highest score in its row (of equal scores, the last: `Iterator::max_by`).
+    pub fn best_among(&self, candidates: &[u32]) -> Result<Vec<u32>> {
+        let rows: Vec<Vec<f32>> = self.rows.to_vec2()?;
+        Ok(rows
+            .iter()
+            .map(|row| {
+                if candidates.is_empty() {
                     (0..row.len())
                         .max_by(|&a, &b| row[a].total_cmp(&row[b]))
                         .unwrap_or(0) as u32
@@ -512,8 +522,7 @@ impl Scored {
                         .iter()
                         .max_by(|&&a, &&b| row[a as usize].total_cmp(&row[b as usize]))
                         .unwrap_or(&0)
-                };
-                (-lp[i] as f64, best == t.token)
+                }
             })
             .collect())
     }
