@@ -1211,7 +1211,7 @@ impl Pretrainer {
             })
             .collect();
         // Most frequent first; the map's order breaks ties (deterministic).
-        confusions.sort_by(|a, b| b.count.cmp(&a.count));
+        confusions.sort_by_key(|c| std::cmp::Reverse(c.count));
         Ok(BaseEval {
             confusions,
             step: self.state.step,
