@@ -1,6 +1,6 @@
 mod common;
 
-use pthink_sim::house::{Category, Colour, Object};
+use pthink_sim::house::{Category, Colour};
 use pthink_sim::{Camera, House, Label, Pose, Renderer, World};
 
 /// The open test room with one wardrobe (2 m tall) against the +x wall, ahead of a camera at
@@ -8,16 +8,10 @@ use pthink_sim::{Camera, House, Label, Pose, Renderer, World};
 fn room_with_wardrobe() -> World {
     let base = common::open_room(4.0, 4.0);
     let mut house: House = base.house.clone();
-    house.objects.push(Object {
-        category: Category::Wardrobe,
-        colour: Colour::Red,
-        room: 0,
-        x0: 3.4,
-        y0: 1.6,
-        x1: 4.0,
-        y1: 2.4,
-        facing: 2,
-    });
+    let wardrobe = (3.4, 1.6, 4.0, 2.4);
+    house
+        .objects
+        .push(common::landmark(Category::Wardrobe, Colour::Red, wardrobe));
     World::new(house)
 }
 
@@ -59,17 +53,9 @@ fn each_landmark_pixel_names_its_landmark_and_a_hidden_one_covers_none() {
     let mut world = room_with_wardrobe();
     let mut house = world.house.clone();
     // A second wardrobe, behind the first along the view axis (hidden), and a third to the right.
-    for (x0, y0, x1, y1) in [(3.8, 1.8, 4.0, 2.2), (3.4, 0.2, 4.0, 1.0)] {
-        house.objects.push(Object {
-            category: Category::Wardrobe,
-            colour: Colour::Blue,
-            room: 0,
-            x0,
-            y0,
-            x1,
-            y1,
-            facing: 2,
-        });
+    for at in [(3.8, 1.8, 4.0, 2.2), (3.4, 0.2, 4.0, 1.0)] {
+        let o = common::landmark(Category::Wardrobe, Colour::Blue, at);
+        house.objects.push(o);
     }
     world = World::new(house);
     let r = Renderer::new(&world, Camera::square(64));

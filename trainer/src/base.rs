@@ -266,6 +266,19 @@ fn among_key(band: &str) -> Option<&'static str> {
     Some(AMONG_BANDS[i])
 }
 
+/// Counts one scored word under each key of `keys` that is there: (hits, words).
+fn tally<'a>(
+    hits: &mut std::collections::BTreeMap<&'a str, (f64, f64)>,
+    keys: [Option<&'a str>; 2],
+    hit: bool,
+) {
+    for k in keys.into_iter().flatten() {
+        let e = hits.entry(k).or_default();
+        e.0 += hit as u8 as f64;
+        e.1 += 1.0;
+    }
+}
+
 /// The [`CATEGORY_BANDS`] key of a distance band word.
 fn band_key(band: &str) -> Option<&'static str> {
     match band {
@@ -1118,37 +1131,18 @@ impl Pretrainer {
                                 let b = b.trim_start_matches("category_");
                                 *confusions.entry((b, truth, best[i])).or_default() += 1;
                             }
-                            let right = among[i].1 as u8 as f64;
-                            for k in [Some(CATEGORY_AMONG), band.and_then(among_key)]
-                                .into_iter()
-                                .flatten()
-                            {
-                                let e = hits.entry(k).or_default();
-                                e.0 += right;
-                                e.1 += 1.0;
-                            }
-                            let any = later.contains(&best[i]) as u8 as f64;
-                            for k in [Some(CATEGORY_ANY), band.and_then(any_key)]
-                                .into_iter()
-                                .flatten()
-                            {
-                                let e = hits.entry(k).or_default();
-                                e.0 += any;
-                                e.1 += 1.0;
-                            }
+                            let right = among[i].1;
+                            tally(
+                                &mut hits,
+                                [Some(CATEGORY_AMONG), band.and_then(among_key)],
+                                right,
+                            );
+                            let any = later.contains(&best[i]);
+                            tally(&mut hits, [Some(CATEGORY_ANY), band.and_then(any_key)], any);
                         }
                         cap_nll += nll;
                         cap_n += 1.0;
-                        if let Some(a) = attr {
-                            let e = hits.entry(a.name()).or_default();
-                            e.0 += *ok as u8 as f64;
-                            e.1 += 1.0;
-                        }
-                        if let Some(b) = band {
-                            let e = hits.entry(b).or_default();
-                            e.0 += *ok as u8 as f64;
-                            e.1 += 1.0;
-                        }
+                        tally(&mut hits, [attr.map(|a| a.name()), *band], *ok);
                     }
                     Task::Dynamics => {
                         let truth = scored.targets[i].token;

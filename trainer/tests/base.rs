@@ -70,19 +70,11 @@ fn caption_at(world: &World, pose: &Pose) -> pthink_trainer::base::Caption {
 
 #[test]
 fn captions_list_the_landmarks_the_frame_shows_nearest_first() {
-    use pthink_sim::house::{Category, Colour, Object};
+    use pthink_sim::house::{Category, Colour};
     let mut house = sim_common::open_room(4.0, 4.0).house.clone();
     let mut put = |category, x0, y0, x1, y1| {
-        house.objects.push(Object {
-            category,
-            colour: Colour::Red,
-            room: 0,
-            x0,
-            y0,
-            x1,
-            y1,
-            facing: 2,
-        })
+        let o = sim_common::landmark(category, Colour::Red, (x0, y0, x1, y1));
+        house.objects.push(o)
     };
     // Facing +x from (1, 2): a wardrobe ahead 1.4 m away, a plant right behind it (its centre
     // in view with no wall between: captions before listed it), a chair on the left (+y).

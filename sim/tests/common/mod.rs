@@ -26,3 +26,22 @@ pub fn open_room(w: f32, h: f32) -> World {
         objects: vec![],
     })
 }
+
+/// A landmark of `category` in room 0 over `x0, y0, x1, y1` (metres), `facing` 2 (as the
+/// wardrobe against the +x wall of the render tests).
+pub fn landmark(
+    category: pthink_sim::house::Category,
+    colour: pthink_sim::house::Colour,
+    (x0, y0, x1, y1): (f32, f32, f32, f32),
+) -> pthink_sim::house::Object {
+    pthink_sim::house::Object {
+        category,
+        colour,
+        room: 0,
+        x0,
+        y0,
+        x1,
+        y1,
+        facing: 2,
+    }
+}
