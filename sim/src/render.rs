@@ -99,20 +99,6 @@ pub struct Dense {
     pub objects: Vec<u16>,
 }
 
-impl Dense {
-    /// How many pixels of the frame each landmark covers, by its index in `House::objects`
-    /// (`n` landmarks).
-    pub fn object_pixels(&self, n: usize) -> Vec<usize> {
-        let mut px = vec![0; n];
-        for &o in &self.objects {
-            if let Some(c) = (o as usize).checked_sub(1).and_then(|i| px.get_mut(i)) {
-                *c += 1;
-            }
-        }
-        px
-    }
-}
-
 #[derive(Clone, Copy, Debug)]
 struct Part {
     shape: Shape,

@@ -71,7 +71,10 @@ fn each_landmark_pixel_names_its_landmark_and_a_hidden_one_covers_none() {
         }
     }
     let n = world.house.objects.len();
-    let px = d.object_pixels(n);
+    // Pixels per landmark, by its index in `House::objects`.
+    let px: Vec<usize> = (1..=n as u16)
+        .map(|k| d.objects.iter().filter(|&&o| o == k).count())
+        .collect();
     assert_eq!(px.len(), n);
     assert!(
         px[n - 3] > 300,

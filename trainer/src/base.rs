@@ -1118,9 +1118,8 @@ impl Pretrainer {
             let built = build(part, tx, &self.tok, &self.model, Weights::of(&self.cfg))?;
             let (_, scored) = self.pass(&built, Mode::Infer, built.seqs.len())?;
             let stats = scored.target_stats(&[])?;
-            let actions = scored.target_stats(&self.tok.special.action)?;
-            let among = scored.target_stats(&categories)?;
             let best_action = scored.best_among(&self.tok.special.action)?;
+            let best_category = scored.best_among(&categories)?;
             let best: Vec<u32> = scored.rows.argmax(1)?.to_vec1()?;
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
@@ -1131,7 +1130,7 @@ impl Pretrainer {
                                 let b = b.trim_start_matches("category_");
                                 *confusions.entry((b, truth, best[i])).or_default() += 1;
                             }
-                            let right = among[i].1;
+                            let right = best_category[i] == scored.targets[i].token;
                             tally(
                                 &mut hits,
                                 [Some(CATEGORY_AMONG), band.and_then(among_key)],
@@ -1149,7 +1148,7 @@ impl Pretrainer {
                         *confusions
                             .entry(("dynamics", truth, best_action[i]))
                             .or_default() += 1;
-                        dyn_hit += actions[i].1 as u8 as f64;
+                        dyn_hit += (best_action[i] == truth) as u8 as f64;
                         dyn_nll += nll;
                         dyn_n += 1.0;
                     }
