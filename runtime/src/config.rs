@@ -73,13 +73,24 @@ pub struct VlmConfig {
     /// `numeric-progress` variant's PRM, which regresses the completed fraction of the path.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub progress_head: bool,
+    /// The projector's patch merge: 2 (NVILA's 2x2 merge, one token per 2 x 2 patches) or 1
+    /// (each patch its own token: four times the image tokens). Absent from config.json: 2.
+    #[serde(default = "default_merge", skip_serializing_if = "is_default_merge")]
+    pub merge: usize,
+}
+
+fn default_merge() -> usize {
+    2
+}
+fn is_default_merge(m: &usize) -> bool {
+    *m == 2
 }
 
 impl VlmConfig {
-    /// Image tokens per frame after the 2x2 merge.
+    /// Image tokens per frame after the projector's merge.
     pub fn tokens_per_frame(&self) -> usize {
         let g = self.vision.image_size / self.vision.patch_size;
-        g.div_ceil(2) * g.div_ceil(2)
+        g.div_ceil(self.merge) * g.div_ceil(self.merge)
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -96,6 +107,11 @@ impl VlmConfig {
                     "{} is not divisible by {} heads",
                     v.hidden_size, v.num_attention_heads
                 ),
+            ),
+            (
+                self.merge == 1 || self.merge == 2,
+                "merge",
+                format!("{} is not 1 or 2", self.merge),
             ),
             (
                 v.patch_size > 0 && v.image_size.is_multiple_of(v.patch_size),
@@ -366,14 +382,17 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 qkv_bias: true,
             },
             progress_head: false,
+            merge: 2,
         },
         // Our trainable default, sized from the measured 2-core training throughput
         // (d=128/4 layers: ~3,000 tokens/s forward+backward): 64x64 frames, 16 tokens a frame,
         // ~200-token samples. `small128`: the same model on 128x128 frames with 16-pixel
         // patches, the same 8x8 patch grid and 16 tokens a frame, so only the patch embedding
         // grows (docs/METHOD.md, "Frame resolution"). `small128w`: `small128` with a tower
-        // twice as wide (192, 6 heads of 32), for landmarks a few pixels wide.
-        "small" | "small128" | "small128w" => VlmConfig {
+        // twice as wide (192, 6 heads of 32), for landmarks a few pixels wide. `small64t`:
+        // `small` with each 8-pixel patch its own image token (no 2x2 merge): 64 tokens a
+        // frame, each an 8 x 8-pixel region, for landmarks a fifth of a merged token's region.
+        "small" | "small128" | "small128w" | "small64t" => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
                 intermediate_size: 384,
@@ -398,6 +417,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 qkv_bias: true,
             },
             progress_head: false,
+            merge: 2,
         },
         // NVILA-2B: SigLIP-so400m at 448 px and Qwen2-1.5B.
         "nvila-2b" => VlmConfig {
@@ -425,12 +445,16 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
                 qkv_bias: true,
             },
             progress_head: false,
+            merge: 2,
         },
         other => return Err(RuntimeError::UnknownPreset(other.to_string())),
     };
     if name == "small128" || name == "small128w" {
         vlm.vision.patch_size = 16;
         vlm.vision.image_size = 128;
+    }
+    if name == "small64t" {
+        vlm.merge = 1;
     }
     if name == "small128w" {
         vlm.vision.hidden_size = 192;
@@ -499,10 +523,34 @@ mod tests {
             assert_eq!(v.hidden_size % v.num_attention_heads, 0, "{name}");
         }
         let wide = preset("small128w", 100).unwrap().pgvla.vision;
+        assert_eq!(small.pgvla.tokens_per_frame(), 16);
         assert_eq!((wide.hidden_size, wide.intermediate_size), (192, 768));
         assert_eq!(
             preset("small128", 100).unwrap().pgvla.vision.hidden_size,
             96
         );
+    }
+
+    /// `small64t` is `small` without the 2x2 merge: four times the tokens a frame, the same
+    /// tower and decoder; `merge` is written only where it is not NVILA's 2, and is 1 or 2.
+    #[test]
+    fn the_unmerged_preset_has_four_times_the_tokens() {
+        let small = preset("small", 100).unwrap();
+        let c = preset("small64t", 100).unwrap();
+        c.validate().unwrap();
+        assert_eq!(
+            c.pgvla.tokens_per_frame(),
+            4 * small.pgvla.tokens_per_frame()
+        );
+        assert_eq!(c.pgvla.vision, small.pgvla.vision);
+        assert_eq!(c.pgvla.llm, small.pgvla.llm);
+        assert!(!serde_json::to_string(&small).unwrap().contains("merge"));
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(json.contains("\"merge\":1"), "{json}");
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), c);
+        let mut bad = c.clone();
+        bad.prm.merge = 3;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("merge") && e.contains('3'), "{e}");
     }
 }

@@ -13,7 +13,9 @@ pub enum RuntimeError {
     },
     #[error("config: field `{field}`: {message}")]
     Config { field: String, message: String },
-    #[error("unknown preset `{0}` (expected tiny, small, small128, small128w or nvila-2b)")]
+    #[error(
+        "unknown preset `{0}` (expected tiny, small, small128, small128w, small64t or nvila-2b)"
+    )]
     UnknownPreset(String),
     #[error("unknown precision `{0}` (expected f32, f16 or int8)")]
     UnknownPrecision(String),

@@ -93,6 +93,61 @@ fn every_parameter_receives_a_gradient_in_training_mode() {
     }
 }
 
+/// Merge 1 (`small64t`): one token per patch, four times the merged count, and the
+/// projector's weights (a quarter as wide) still learn.
+#[test]
+fn an_unmerged_projector_gives_each_patch_a_token_and_learns() {
+    let tok = common::tokenizer();
+    let mut cfg = common::config(&tok);
+    let merged = cfg.prm.tokens_per_frame();
+    cfg.prm.merge = 1;
+    cfg.pgvla.merge = 1;
+    assert_eq!(cfg.prm.tokens_per_frame(), 4 * merged);
+    let store = common::vars(&cfg, 4);
+    let vlm = common::vlm(&cfg, &store);
+    let frames = vlm
+        .encode_frames(&pixels(1, cfg.prm.vision.image_size, 6), Mode::Train)
+        .unwrap();
+    assert_eq!(
+        frames.dims(),
+        &[1, 4 * merged, cfg.prm.llm.hidden_size],
+        "one token per patch"
+    );
+    let ids = tok.encode(common::TEXTS[1]).unwrap();
+    let f0 = frames.get(0).unwrap();
+    let h = vlm
+        .forward(
+            &[Piece::Tokens(&ids[..4]), Piece::Frame(&f0)],
+            None,
+            Mode::Train,
+        )
+        .unwrap();
+    let grads = vlm
+        .logits(&h)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    for (name, v) in store.variables() {
+        if name.starts_with("mm_projector.") {
+            let g = grads
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: {norm}");
+        }
+    }
+}
+
 #[test]
 fn cached_logits_match_uncached_over_steps_and_truncations() {
     let tok = common::tokenizer();

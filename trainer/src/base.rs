@@ -93,7 +93,7 @@ impl BaseConfig {
             clip: 1.0,
         };
         match preset_name {
-            "small" | "small128" | "small128w" => Ok(BaseConfig {
+            "small" | "small128" | "small128w" | "small64t" => Ok(BaseConfig {
                 preset: preset_name.into(),
                 seed,
                 train_houses: 240,
@@ -129,7 +129,7 @@ impl BaseConfig {
                 checkpoint_every: 2,
             }),
             other => Err(TrainError::Config(format!(
-                "preset `{other}` has no base-model defaults (pretrain tiny, small, small128 or small128w)"
+                "preset `{other}` has no base-model defaults (pretrain tiny, small, small128, small128w or small64t)"
             ))),
         }
     }
@@ -189,6 +189,8 @@ impl Attribute {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Caption {
     pub words: Vec<(String, Attribute)>,
+    /// Per listed landmark, in order: the share of the frame's pixels it covers.
+    pub shares: Vec<f32>,
 }
 
 impl Caption {
@@ -239,6 +241,22 @@ const CATEGORY_ANY: &str = "category_unlisted";
 /// right among the categories' first tokens only (whether the caption lists one more landmark
 /// left out; the nearest-first order kept).
 const CATEGORY_AMONG: &str = "category_among";
+
+/// The keys of the category accuracy by the share of the frame a landmark covers: under 1/64
+/// (less than one 8-pixel patch of a 64-pixel frame), 1/64 to 1/16 (under one 2x2-merged
+/// token's region), 1/16 or more.
+const SIZE_BANDS: [&str; 3] = ["category_tiny", "category_small", "category_large"];
+
+/// The [`SIZE_BANDS`] key of a landmark covering `share` of the frame.
+fn size_key(share: f32) -> &'static str {
+    if share < 1.0 / 64.0 {
+        SIZE_BANDS[0]
+    } else if share < 1.0 / 16.0 {
+        SIZE_BANDS[1]
+    } else {
+        SIZE_BANDS[2]
+    }
+}
 
 /// The recognition keys of [`CATEGORY_BANDS`], in the same order.
 const AMONG_BANDS: [&str; 3] = [
@@ -360,7 +378,7 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
             depths.push(dense.depth[i]);
         }
     }
-    let mut seen: Vec<(f32, &pthink_sim::house::Object, &str, &str)> = house
+    let mut seen: Vec<(f32, &pthink_sim::house::Object, &str, &str, usize)> = house
         .objects
         .iter()
         .zip(&mut shown)
@@ -376,12 +394,13 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
             } else {
                 "ahead"
             };
-            (d, o, side, distance_band(d))
+            (d, o, side, distance_band(d), depths.len())
         })
         .collect();
     // Nearest first; equal depths keep the house's order (a stable sort: deterministic).
     seen.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for (_, o, side, band) in seen.into_iter().take(MAX_LANDMARKS) {
+    for (_, o, side, band, pixels) in seen.into_iter().take(MAX_LANDMARKS) {
+        c.shares.push(pixels as f32 / dense.objects.len() as f32);
         push(o.category.name(), Attribute::Category, &mut c);
         push(o.colour.name(), Attribute::Colour, &mut c);
         push(side, Attribute::Side, &mut c);
@@ -603,6 +622,8 @@ struct Built {
     /// the visible ones is nearest; a prediction in this set names a visible landmark that the
     /// caption has not listed yet (the order-free diagnostic of [`BaseEval::caption`]).
     unlisted: std::collections::HashMap<usize, Vec<u32>>,
+    /// The [`SIZE_BANDS`] key of each landmark's first category token (by target index).
+    sizes: std::collections::HashMap<usize, &'static str>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -710,6 +731,7 @@ fn build(
         pixels: Vec::new(),
         kinds: Vec::new(),
         unlisted: Default::default(),
+        sizes: Default::default(),
     };
     let frame = |b: &mut Built, rgb: &[u8]| -> Result<usize> {
         b.pixels.push(preprocess(rgb, size, size, size)?);
@@ -776,6 +798,9 @@ fn build(
                 for (l, &(at, _)) in landmarks.iter().enumerate() {
                     let later = landmarks[l..].iter().map(|&(_, id)| id).collect();
                     b.unlisted.insert(b.kinds.len() + at, later);
+                    if let Some(&share) = caption.shares.get(l) {
+                        b.sizes.insert(b.kinds.len() + at, size_key(share));
+                    }
                 }
                 let mut input = caption_marker.clone();
                 input.extend_from_slice(&words);
@@ -836,8 +861,13 @@ pub struct BaseEval {
     /// make the strict score a coin flip). Another, `category_among` (and `_near_among`, ...):
     /// the first category token predicted right among the categories' first tokens only, which
     /// leaves out whether the caption goes on to one more landmark (predicting the doorways or
-    /// the end instead is the commonest error on far landmarks).
+    /// the end instead is the commonest error on far landmarks). And the first category token's
+    /// accuracy by the share of the frame the landmark covers (`category_tiny`, `_small`,
+    /// `_large`: under 1/64, to 1/16, more).
     pub caption: std::collections::BTreeMap<String, f64>,
+    /// How many words each key of `caption` scored (landmarks, for the per-landmark keys).
+    #[serde(default)]
+    pub caption_words: std::collections::BTreeMap<String, usize>,
     pub caption_nll: f64,
     pub dynamics_accuracy: f64,
     pub dynamics_nll: f64,
@@ -922,8 +952,9 @@ impl BaseEval {
                 .get(k)
                 .map_or_else(|| "-".to_string(), |v| format!("{:.1}", v * 100.0))
         };
+        let n = |k: &str| self.caption_words.get(k).copied().unwrap_or(0);
         format!(
-            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%; landmarks under 1/64, 1/64 to 1/16, over 1/16 of the frame {} / {} / {}% of {} / {} / {}) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
@@ -940,6 +971,12 @@ impl BaseEval {
             c(AMONG_BANDS[0]),
             c(AMONG_BANDS[1]),
             c(AMONG_BANDS[2]),
+            c(SIZE_BANDS[0]),
+            c(SIZE_BANDS[1]),
+            c(SIZE_BANDS[2]),
+            n(SIZE_BANDS[0]),
+            n(SIZE_BANDS[1]),
+            n(SIZE_BANDS[2]),
             c("colour"),
             c("side"),
             c("distance"),
@@ -1138,6 +1175,7 @@ impl Pretrainer {
                             );
                             let any = later.contains(&best[i]);
                             tally(&mut hits, [Some(CATEGORY_ANY), band.and_then(any_key)], any);
+                            tally(&mut hits, [built.sizes.get(&i).copied(), None], *ok);
                         }
                         cap_nll += nll;
                         cap_n += 1.0;
@@ -1171,6 +1209,7 @@ impl Pretrainer {
             }
         }
         let mut caption = std::collections::BTreeMap::new();
+        let mut caption_words = std::collections::BTreeMap::new();
         for k in Attribute::ALL
             .iter()
             .map(|a| a.name())
@@ -1179,9 +1218,11 @@ impl Pretrainer {
             .chain(UNLISTED_BANDS)
             .chain([CATEGORY_AMONG])
             .chain(AMONG_BANDS)
+            .chain(SIZE_BANDS)
         {
             if let Some((h, n)) = hits.get(k) {
                 caption.insert(k.to_string(), h / n.max(1.0));
+                caption_words.insert(k.to_string(), *n as usize);
             }
         }
         // Special tokens (the end, the actions) decode to nothing: name them.
@@ -1209,6 +1250,7 @@ impl Pretrainer {
             confusions,
             step: self.state.step,
             caption,
+            caption_words,
             caption_nll: cap_nll / f64::max(cap_n, 1.0),
             dynamics_accuracy: dyn_hit / f64::max(dyn_n, 1.0),
             dynamics_nll: dyn_nll / f64::max(dyn_n, 1.0),

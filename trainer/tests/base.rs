@@ -81,12 +81,31 @@ fn captions_list_the_landmarks_the_frame_shows_nearest_first() {
     put(Category::Wardrobe, 2.4, 1.6, 3.0, 2.4);
     put(Category::Plant, 3.4, 1.8, 3.9, 2.2);
     put(Category::Chair, 2.5, 3.0, 3.0, 3.5);
+    let first = house.objects.len() - 3;
     let world = World::new(house);
-    let c = caption_at(&world, &Pose::new(1.0, 2.0, 0.0));
+    let pose = Pose::new(1.0, 2.0, 0.0);
+    let dense = pthink_sim::Renderer::new(&world, pthink_sim::Camera::square(64))
+        .render_dense(&world, &pose);
+    let c = caption(&world, &pose, &dense);
     assert_eq!(
         c.text(),
         "office wardrobe red ahead near chair red left mid",
         "the hidden plant is left out; the others nearest first by their pixels' depth"
+    );
+    // Each listed landmark's share of the frame: its pixels (index + 1 in `objects`) over all.
+    let share = |k: usize| {
+        let n = dense
+            .objects
+            .iter()
+            .filter(|&&o| o as usize == k + 1)
+            .count();
+        n as f32 / dense.objects.len() as f32
+    };
+    assert_eq!(c.shares, vec![share(first), share(first + 2)]);
+    assert!(
+        c.shares[0] > c.shares[1] && c.shares[1] > 0.0,
+        "{:?}",
+        c.shares
     );
 }
 
@@ -393,6 +412,16 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
             e.caption
         );
     }
+    // And by the share of the frame each landmark covers: every landmark falls in one band.
+    let sizes: Vec<f64> = ["category_tiny", "category_small", "category_large"]
+        .iter()
+        .filter_map(|k| e.caption.get(*k).copied())
+        .collect();
+    assert!(
+        !sizes.is_empty() && sizes.iter().all(|v| (0.0..=1.0).contains(v)),
+        "{:?}",
+        e.caption
+    );
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!((0.0..=1.0).contains(&e.semantic_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());

@@ -1,5 +1,6 @@
 //! NVILA's `mlp_downsample` projector: 2x2 patch merge (VILA's `flat_square`, same order) ->
 //! LayerNorm -> Linear -> GELU -> Linear. HF names `layers.1`, `layers.2`, `layers.4`.
+//! With `merge` 1 (the `small64t` preset) each patch is its own token and the merge is skipped.
 
 use super::layers::{gelu, LayerNorm, Linear, Mode};
 use crate::weights::Loader;
@@ -7,23 +8,32 @@ use candle_core::{Result, Tensor};
 
 #[derive(Clone, Debug)]
 pub struct Projector {
+    merge: usize,
     ln: LayerNorm,
     fc1: Linear,
     fc2: Linear,
 }
 
 impl Projector {
-    pub fn load(lw: &Loader, vision: usize, llm: usize) -> crate::Result<Projector> {
+    /// `merge`: 2 (NVILA's 2x2 merge) or 1 (none).
+    pub fn load(lw: &Loader, vision: usize, llm: usize, merge: usize) -> crate::Result<Projector> {
+        let width = merge * merge * vision;
         Ok(Projector {
-            ln: LayerNorm::load(lw, "layers.1", 4 * vision, 1e-5)?,
-            fc1: Linear::load(lw, "layers.2", llm, 4 * vision, true)?,
+            merge,
+            ln: LayerNorm::load(lw, "layers.1", width, 1e-5)?,
+            fc1: Linear::load(lw, "layers.2", llm, width, true)?,
             fc2: Linear::load(lw, "layers.4", llm, llm, true)?,
         })
     }
 
-    /// `x`: `[n, g*g, c]` ViT features. Returns `[n, ceil(g/2)^2, llm_hidden]`.
+    /// `x`: `[n, g*g, c]` ViT features. Returns `[n, ceil(g/2)^2, llm_hidden]` (merge 2) or
+    /// `[n, g*g, llm_hidden]` (merge 1).
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let merged = flat_square(x)?;
+        let merged = if self.merge == 1 {
+            x.clone()
+        } else {
+            flat_square(x)?
+        };
         let h = self.ln.forward(&merged, mode)?;
         self.fc2.forward(&gelu(&self.fc1.forward(&h)?)?)
     }

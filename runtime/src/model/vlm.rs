@@ -42,6 +42,7 @@ impl Vlm {
                 &lw.push("mm_projector"),
                 cfg.vision.hidden_size,
                 cfg.llm.hidden_size,
+                cfg.merge,
             )?,
             llm: Decoder::load(&cfg.llm, &lw.push("llm"), max_positions)?,
             head: if cfg.progress_head {

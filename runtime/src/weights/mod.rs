@@ -183,15 +183,20 @@ pub fn specs(cfg: &VlmConfig) -> Vec<Spec> {
     }
     let l = &cfg.llm;
     let h = l.hidden_size;
+    let merged = cfg.merge * cfg.merge * w;
     add(
         "mm_projector.layers.1.weight".into(),
-        vec![4 * w],
+        vec![merged],
         Kind::Scale,
     );
-    add("mm_projector.layers.1.bias".into(), vec![4 * w], Kind::Bias);
+    add(
+        "mm_projector.layers.1.bias".into(),
+        vec![merged],
+        Kind::Bias,
+    );
     add(
         "mm_projector.layers.2.weight".into(),
-        vec![h, 4 * w],
+        vec![h, merged],
         Kind::Matmul,
     );
     add("mm_projector.layers.2.bias".into(), vec![h], Kind::Bias);

@@ -78,6 +78,7 @@ pub fn import(dir: &Path) -> Result<Imported> {
         vision,
         llm,
         progress_head: false,
+        merge: 2,
     };
     config.validate()?;
     let mut tensors: BTreeMap<String, Stored> = BTreeMap::new();
