@@ -14,6 +14,24 @@ fn pixels(n: usize, size: usize, seed: u64) -> Tensor {
     Tensor::from_vec(data, (n, 3, size, size), &Device::Cpu).unwrap()
 }
 
+/// `v` (named `name`) received a gradient, nonzero and finite.
+fn assert_gradient(grads: &candle_core::backprop::GradStore, name: &str, v: &candle_core::Var) {
+    let g = grads
+        .get(v.as_tensor())
+        .unwrap_or_else(|| panic!("no gradient for {name}"));
+    let norm = g
+        .sqr()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        norm > 0.0 && norm.is_finite(),
+        "zero or bad gradient for {name}: {norm}"
+    );
+}
+
 #[test]
 fn training_and_inference_modes_give_the_same_logits() {
     let tok = common::tokenizer();
@@ -76,20 +94,7 @@ fn every_parameter_receives_a_gradient_in_training_mode() {
     let vars = store.variables();
     assert!(vars.len() > 30);
     for (name, v) in vars {
-        let g = grads
-            .get(v.as_tensor())
-            .unwrap_or_else(|| panic!("no gradient for {name}"));
-        let norm = g
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(
-            norm > 0.0 && norm.is_finite(),
-            "zero or bad gradient for {name}: {norm}"
-        );
+        assert_gradient(&grads, &name, &v);
     }
 }
 
@@ -133,17 +138,7 @@ fn an_unmerged_projector_gives_each_patch_a_token_and_learns() {
         .unwrap();
     for (name, v) in store.variables() {
         if name.starts_with("mm_projector.") {
-            let g = grads
-                .get(v.as_tensor())
-                .unwrap_or_else(|| panic!("no gradient for {name}"));
-            let norm = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(norm > 0.0 && norm.is_finite(), "{name}: {norm}");
+            assert_gradient(&grads, &name, &v);
         }
     }
 }
