@@ -83,7 +83,7 @@ enum Command {
     Demo(DemoArgs),
     /// Writes a model directory with seeded random weights (for tests and benchmarks).
     Init {
-        /// tiny, small, small128, small128w, small64t or nvila-2b.
+        /// tiny, small, small128, small128w, small64t, small128p8 or nvila-2b.
         #[arg(long)]
         preset: String,
         #[arg(long, default_value = "int8")]
@@ -116,7 +116,7 @@ enum Command {
     Info {
         #[arg(long, required_unless_present = "preset", conflicts_with = "preset")]
         model: Option<PathBuf>,
-        /// A preset instead of a directory: tiny, small, small128, small128w, small64t, nvila-2b (sim vocabulary).
+        /// A preset instead of a directory: tiny, small, small128, small128w, small64t, small128p8, nvila-2b (sim vocabulary).
         #[arg(long)]
         preset: Option<String>,
     },

@@ -73,8 +73,9 @@ pub struct VlmConfig {
     /// `numeric-progress` variant's PRM, which regresses the completed fraction of the path.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub progress_head: bool,
-    /// The projector's patch merge: 2 (NVILA's 2x2 merge, one token per 2 x 2 patches) or 1
-    /// (each patch its own token: four times the image tokens). Absent from config.json: 2.
+    /// The projector's patch merge: one image token per m x m patches. 2 is NVILA's 2x2
+    /// merge, 1 gives each patch its own token, 4 folds `small128p8`'s 16 x 16 patch grid into
+    /// 16 tokens; from 1 to the patch grid's side. Absent from config.json: 2.
     #[serde(default = "default_merge", skip_serializing_if = "is_default_merge")]
     pub merge: usize,
 }
@@ -109,16 +110,20 @@ impl VlmConfig {
                 ),
             ),
             (
-                self.merge == 1 || self.merge == 2,
-                "merge",
-                format!("{} is not 1 or 2", self.merge),
-            ),
-            (
                 v.patch_size > 0 && v.image_size.is_multiple_of(v.patch_size),
                 "vision.image_size",
                 format!(
                     "{} is not a multiple of patch_size {}",
                     v.image_size, v.patch_size
+                ),
+            ),
+            (
+                self.merge >= 1 && self.merge <= v.image_size / v.patch_size.max(1),
+                "merge",
+                format!(
+                    "{} is not from 1 to the patch grid's side {}",
+                    self.merge,
+                    v.image_size / v.patch_size.max(1)
                 ),
             ),
             (
@@ -353,6 +358,10 @@ impl ModelConfig {
     }
 }
 
+/// The presets this machine trains (`pthink pretrain` and `pthink train`): `small` and its
+/// variants, which share the trainer's defaults.
+pub const SMALL_PRESETS: [&str; 5] = ["small", "small128", "small128w", "small64t", "small128p8"];
+
 /// Presets. `vocab_size` is set from the tokenizer at `pthink init`.
 pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
     let mut vlm = match name {
@@ -392,7 +401,9 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         // twice as wide (192, 6 heads of 32), for landmarks a few pixels wide. `small64t`:
         // `small` with each 8-pixel patch its own image token (no 2x2 merge): 64 tokens a
         // frame, each an 8 x 8-pixel region, for landmarks a fifth of a merged token's region.
-        "small" | "small128" | "small128w" | "small64t" => VlmConfig {
+        // `small128p8`: 128x128 frames with `small`'s 8-pixel patches (a 16 x 16 grid, four
+        // times the tower's tokens) merged 4 x 4 into `small`'s 16 tokens a frame.
+        "small" | "small128" | "small128w" | "small64t" | "small128p8" => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
                 intermediate_size: 384,
@@ -455,6 +466,10 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
     }
     if name == "small64t" {
         vlm.merge = 1;
+    }
+    if name == "small128p8" {
+        vlm.vision.image_size = 128;
+        vlm.merge = 4;
     }
     if name == "small128w" {
         vlm.vision.hidden_size = 192;
@@ -532,7 +547,8 @@ mod tests {
     }
 
     /// `small64t` is `small` without the 2x2 merge: four times the tokens a frame, the same
-    /// tower and decoder; `merge` is written only where it is not NVILA's 2, and is 1 or 2.
+    /// tower and decoder; `merge` is written only where it is not NVILA's 2, and runs from 1 to
+    /// the patch grid's side.
     #[test]
     fn the_unmerged_preset_has_four_times_the_tokens() {
         let small = preset("small", 100).unwrap();
@@ -548,9 +564,30 @@ mod tests {
         let json = serde_json::to_string(&c).unwrap();
         assert!(json.contains("\"merge\":1"), "{json}");
         assert_eq!(serde_json::from_str::<ModelConfig>(&json).unwrap(), c);
-        let mut bad = c.clone();
-        bad.prm.merge = 3;
-        let e = bad.validate().unwrap_err().to_string();
-        assert!(e.contains("merge") && e.contains('3'), "{e}");
+        for m in [0, 9] {
+            let mut bad = c.clone();
+            bad.prm.merge = m;
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains("merge") && e.contains(&m.to_string()), "{e}");
+        }
+    }
+
+    /// `small128p8`: 128-pixel frames at `small`'s 8-pixel patches (256 a frame, four times
+    /// `small`'s), merged 4 x 4 into `small`'s 16 tokens; the projector reads 16 patches' channels.
+    #[test]
+    fn the_fine_patch_preset_merges_sixteen_patches_a_token() {
+        let small = preset("small", 100).unwrap();
+        let c = preset("small128p8", 100).unwrap();
+        c.validate().unwrap();
+        let v = &c.pgvla.vision;
+        assert_eq!((v.image_size, v.patch_size), (128, 8));
+        assert_eq!((v.image_size / v.patch_size).pow(2), 256);
+        assert_eq!(c.pgvla.tokens_per_frame(), small.pgvla.tokens_per_frame());
+        assert_eq!(c.pgvla.llm, small.pgvla.llm);
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(json.contains("\"merge\":4"), "{json}");
+        for name in SMALL_PRESETS {
+            preset(name, 100).unwrap().validate().unwrap();
+        }
     }
 }

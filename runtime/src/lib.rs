@@ -21,7 +21,7 @@ pub mod weights;
 pub use agent::{Agent, AgentOptions, ChosenAction, Episode, Progress, StepOutput, Timings};
 pub use config::{
     numeric_progress_text, preset, HistoryMode, ModelConfig, ProgressDecode, ProgressKind,
-    VlmConfig,
+    VlmConfig, SMALL_PRESETS,
 };
 pub use error::{Result, RuntimeError};
 pub use model::{Mode, Piece, Vlm};

@@ -98,47 +98,54 @@ fn every_parameter_receives_a_gradient_in_training_mode() {
     }
 }
 
-/// Merge 1 (`small64t`): one token per patch, four times the merged count, and the
-/// projector's weights (a quarter as wide) still learn.
+/// Merge 1 (`small64t`: one token per patch, four times the 2x2-merged count) and merge 4
+/// (`small128p8`'s: a quarter of it, here one token for tiny's 4 x 4 patches): the frame has
+/// that many tokens and the projector's weights (merge^2 patches wide) still learn.
 #[test]
-fn an_unmerged_projector_gives_each_patch_a_token_and_learns() {
+fn each_merge_gives_its_token_count_and_its_projector_learns() {
     let tok = common::tokenizer();
-    let mut cfg = common::config(&tok);
-    let merged = cfg.prm.tokens_per_frame();
-    cfg.prm.merge = 1;
-    cfg.pgvla.merge = 1;
-    assert_eq!(cfg.prm.tokens_per_frame(), 4 * merged);
-    let store = common::vars(&cfg, 4);
-    let vlm = common::vlm(&cfg, &store);
-    let frames = vlm
-        .encode_frames(&pixels(1, cfg.prm.vision.image_size, 6), Mode::Train)
-        .unwrap();
-    assert_eq!(
-        frames.dims(),
-        &[1, 4 * merged, cfg.prm.llm.hidden_size],
-        "one token per patch"
-    );
-    let ids = tok.encode(common::TEXTS[1]).unwrap();
-    let f0 = frames.get(0).unwrap();
-    let h = vlm
-        .forward(
-            &[Piece::Tokens(&ids[..4]), Piece::Frame(&f0)],
-            None,
-            Mode::Train,
-        )
-        .unwrap();
-    let grads = vlm
-        .logits(&h)
-        .unwrap()
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    for (name, v) in store.variables() {
-        if name.starts_with("mm_projector.") {
-            assert_gradient(&grads, &name, &v);
+    for (merge, times_four) in [(1, 16), (4, 1)] {
+        let mut cfg = common::config(&tok);
+        let merged = cfg.prm.tokens_per_frame();
+        cfg.prm.merge = merge;
+        cfg.pgvla.merge = merge;
+        assert_eq!(
+            4 * cfg.prm.tokens_per_frame(),
+            times_four * merged,
+            "merge {merge}"
+        );
+        let store = common::vars(&cfg, 4);
+        let vlm = common::vlm(&cfg, &store);
+        let frames = vlm
+            .encode_frames(&pixels(1, cfg.prm.vision.image_size, 6), Mode::Train)
+            .unwrap();
+        assert_eq!(
+            frames.dims(),
+            &[1, times_four * merged / 4, cfg.prm.llm.hidden_size],
+            "merge {merge}"
+        );
+        let ids = tok.encode(common::TEXTS[1]).unwrap();
+        let f0 = frames.get(0).unwrap();
+        let h = vlm
+            .forward(
+                &[Piece::Tokens(&ids[..4]), Piece::Frame(&f0)],
+                None,
+                Mode::Train,
+            )
+            .unwrap();
+        let grads = vlm
+            .logits(&h)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (name, v) in store.variables() {
+            if name.starts_with("mm_projector.") {
+                assert_gradient(&grads, &name, &v);
+            }
         }
     }
 }

@@ -93,7 +93,7 @@ impl BaseConfig {
             clip: 1.0,
         };
         match preset_name {
-            "small" | "small128" | "small128w" | "small64t" => Ok(BaseConfig {
+            p if pthink_runtime::SMALL_PRESETS.contains(&p) => Ok(BaseConfig {
                 preset: preset_name.into(),
                 seed,
                 train_houses: 240,
@@ -129,7 +129,8 @@ impl BaseConfig {
                 checkpoint_every: 2,
             }),
             other => Err(TrainError::Config(format!(
-                "preset `{other}` has no base-model defaults (pretrain tiny, small, small128, small128w or small64t)"
+                "preset `{other}` has no base-model defaults (pretrain tiny or {})",
+                pthink_runtime::SMALL_PRESETS.join(", ")
             ))),
         }
     }

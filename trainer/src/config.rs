@@ -348,7 +348,7 @@ impl TrainConfig {
             expert_cache: true,
         };
         match preset {
-            "small" | "small128" | "small128w" | "small64t" => {}
+            p if pthink_runtime::SMALL_PRESETS.contains(&p) => {}
             "tiny" => {
                 c.train_episodes = 40;
                 c.sapp = sched(6, 3e-3, 2);
@@ -365,8 +365,9 @@ impl TrainConfig {
             }
             other => {
                 return Err(TrainError::Config(format!(
-                    "preset `{other}` has no training defaults (train tiny, small, small128, small128w or small64t; \
-                     nvila-2b needs a GPU and pretrained weights)"
+                    "preset `{other}` has no training defaults (train tiny or {}; nvila-2b \
+                     needs a GPU and pretrained weights)",
+                    pthink_runtime::SMALL_PRESETS.join(", ")
                 )))
             }
         }
