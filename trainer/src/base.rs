@@ -235,7 +235,7 @@ pub fn caption_vocabulary() -> String {
 const CATEGORY_BANDS: [&str; 3] = ["category_near", "category_mid", "category_far"];
 
 /// The key of the order-free category diagnostic: the first token of a landmark's category
-/// predicted as that of any landmark the caption has not listed yet (`Built::unlisted`).
+/// predicted as that of any landmark the caption has not listed yet (`LandmarkTarget::unlisted`).
 const CATEGORY_ANY: &str = "category_unlisted";
 
 /// The key of the recognition diagnostic: the first token of a landmark's category predicted
@@ -617,14 +617,20 @@ struct Built {
     pixels: Vec<Tensor>,
     /// Per target: the task and attribute it scores.
     kinds: Vec<(Task, Option<Attribute>)>,
-    /// For the target of each landmark's first category token (by target index): the first
-    /// category tokens of that landmark and of every landmark listed after it. A caption lists
-    /// landmarks nearest first, so naming the next one's category also means knowing which of
-    /// the visible ones is nearest; a prediction in this set names a visible landmark that the
-    /// caption has not listed yet (the order-free diagnostic of [`BaseEval::caption`]).
-    unlisted: std::collections::HashMap<usize, Vec<u32>>,
-    /// The [`SIZE_BANDS`] key of each landmark's first category token (by target index).
-    sizes: std::collections::HashMap<usize, &'static str>,
+    /// Each landmark's first category token, by target index.
+    landmarks: std::collections::HashMap<usize, LandmarkTarget>,
+}
+
+/// What the base eval scores a landmark's first category token by, beside the token itself.
+struct LandmarkTarget {
+    /// The first category tokens of this landmark and of every landmark listed after it. A
+    /// caption lists landmarks nearest first, so naming the next one's category also means
+    /// knowing which of the visible ones is nearest; a prediction in this set names a visible
+    /// landmark that the caption has not listed yet (the order-free diagnostic of
+    /// [`BaseEval::caption`]).
+    unlisted: Vec<u32>,
+    /// The [`SIZE_BANDS`] key of the share of the frame the landmark covers.
+    size: Option<&'static str>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -731,8 +737,7 @@ fn build(
         seqs: Vec::new(),
         pixels: Vec::new(),
         kinds: Vec::new(),
-        unlisted: Default::default(),
-        sizes: Default::default(),
+        landmarks: Default::default(),
     };
     let frame = |b: &mut Built, rgb: &[u8]| -> Result<usize> {
         b.pixels.push(preprocess(rgb, size, size, size)?);
@@ -797,11 +802,11 @@ fn build(
                 }
                 // The caption's targets start after the kinds pushed so far.
                 for (l, &(at, _)) in landmarks.iter().enumerate() {
-                    let later = landmarks[l..].iter().map(|&(_, id)| id).collect();
-                    b.unlisted.insert(b.kinds.len() + at, later);
-                    if let Some(&share) = caption.shares.get(l) {
-                        b.sizes.insert(b.kinds.len() + at, size_key(share));
-                    }
+                    let target = LandmarkTarget {
+                        unlisted: landmarks[l..].iter().map(|&(_, id)| id).collect(),
+                        size: caption.shares.get(l).map(|&share| size_key(share)),
+                    };
+                    b.landmarks.insert(b.kinds.len() + at, target);
                 }
                 let mut input = caption_marker.clone();
                 input.extend_from_slice(&words);
@@ -1162,7 +1167,7 @@ impl Pretrainer {
             for (i, ((nll, ok), (task, attr))) in stats.iter().zip(&built.kinds).enumerate() {
                 match task {
                     Task::Caption(band) => {
-                        if let Some(later) = built.unlisted.get(&i) {
+                        if let Some(landmark) = built.landmarks.get(&i) {
                             if let Some(b) = band {
                                 let truth = scored.targets[i].token;
                                 let b = b.trim_start_matches("category_");
@@ -1174,9 +1179,9 @@ impl Pretrainer {
                                 [Some(CATEGORY_AMONG), band.and_then(among_key)],
                                 right,
                             );
-                            let any = later.contains(&best[i]);
+                            let any = landmark.unlisted.contains(&best[i]);
                             tally(&mut hits, [Some(CATEGORY_ANY), band.and_then(any_key)], any);
-                            tally(&mut hits, [built.sizes.get(&i).copied(), None], *ok);
+                            tally(&mut hits, [landmark.size, None], *ok);
                         }
                         cap_nll += nll;
                         cap_n += 1.0;
@@ -1522,10 +1527,12 @@ mod tests {
             })
             .sum();
         assert!(landmarks > 10, "{landmarks}");
-        assert_eq!(built.unlisted.len(), landmarks);
+        assert_eq!(built.landmarks.len(), landmarks);
         let mut sizes = Vec::new();
-        for (&i, later) in &built.unlisted {
+        for (&i, landmark) in &built.landmarks {
+            let later = &landmark.unlisted;
             assert_eq!(later[0], targets[i], "target {i}");
+            assert!(landmark.size.is_some(), "target {i} has no size band");
             assert!(matches!(
                 built.kinds[i],
                 (Task::Caption(Some(_)), Some(Attribute::Category))
