@@ -1000,6 +1000,10 @@ impl BaseEval {
 struct BaseState {
     step: usize,
     seconds: f64,
+    /// The length of `log.jsonl` when this checkpoint was written: a resumed run cuts the log
+    /// back to it, so that the steps it redoes are logged once (absent in older checkpoints).
+    #[serde(default)]
+    log_bytes: Option<u64>,
 }
 
 /// A stage-0 run.
@@ -1049,6 +1053,9 @@ impl Pretrainer {
         let ck = dir.join("checkpoint");
         if ck.join("state.json").exists() {
             p.state = read_json(&ck.join("state.json"))?;
+            if let Some(n) = p.state.log_bytes {
+                run::cut_log(dir, n)?;
+            }
             p.base.load(&ck.join(safetensors_name("base")))?;
         } else if let Ok(model) = ModelDir::open(dir.join("model")) {
             // A finished run kept without its checkpoint (the committed bases): its model, not
@@ -1355,7 +1362,12 @@ impl Pretrainer {
         std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
         self.base.save(&ck.join(safetensors_name("base")))?;
         opt.save(&ck.join(safetensors_name("adam")))?;
-        write_json(&ck.join("state.json"), &self.state)
+        let log = self.dir.join("log.jsonl");
+        let state = BaseState {
+            log_bytes: std::fs::metadata(&log).ok().map(|m| m.len()),
+            ..self.state.clone()
+        };
+        write_json(&ck.join("state.json"), &state)
     }
 
     /// A runtime model directory whose two modules are the base (f32).

@@ -231,7 +231,7 @@ pub(crate) fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
 
 /// Cuts a run directory's `log.jsonl` back to its first `len` bytes (the lines written after
 /// the checkpoint a resumed run starts from); a shorter log is left as it is.
-fn cut_log(dir: &Path, len: u64) -> Result<()> {
+pub(crate) fn cut_log(dir: &Path, len: u64) -> Result<()> {
     let p = dir.join("log.jsonl");
     let f = match std::fs::OpenOptions::new().write(true).open(&p) {
         Ok(f) => f,

@@ -374,6 +374,18 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     let mut resumed = Pretrainer::resume(&dir.path().join("killed")).unwrap();
     resumed.run(&mut Quiet).unwrap();
     assert_same_weights(&full, &resumed, "after resume");
+    // The steps redone after the checkpoint are logged once: the two logs list the same steps.
+    let steps = |run: &str| -> Vec<u64> {
+        std::fs::read_to_string(dir.path().join(run).join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v.get("loss").is_some())
+            .map(|v| v["step"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(steps("killed"), steps("full"));
+    assert_eq!(steps("full"), (0..6).collect::<Vec<u64>>());
     // A finished run kept without its checkpoint (as models/base3 is) opens with its model's
     // weights, not its start's.
     drop(full);
