@@ -403,7 +403,7 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         // frame, each an 8 x 8-pixel region, for landmarks a fifth of a merged token's region.
         // `small128p8`: 128x128 frames with `small`'s 8-pixel patches (a 16 x 16 grid, four
         // times the tower's tokens) merged 4 x 4 into `small`'s 16 tokens a frame.
-        "small" | "small128" | "small128w" | "small64t" | "small128p8" => VlmConfig {
+        small if SMALL_PRESETS.contains(&small) => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
                 intermediate_size: 384,

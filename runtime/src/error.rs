@@ -14,7 +14,8 @@ pub enum RuntimeError {
     #[error("config: field `{field}`: {message}")]
     Config { field: String, message: String },
     #[error(
-        "unknown preset `{0}` (expected tiny, small, small128, small128w, small64t, small128p8 or nvila-2b)"
+        "unknown preset `{0}` (expected tiny, {small} or nvila-2b)",
+        small = crate::config::SMALL_PRESETS.join(", ")
     )]
     UnknownPreset(String),
     #[error("unknown precision `{0}` (expected f32, f16 or int8)")]

@@ -1362,9 +1362,8 @@ impl Pretrainer {
         std::fs::create_dir_all(&ck).map_err(|e| file_err(&ck, e))?;
         self.base.save(&ck.join(safetensors_name("base")))?;
         opt.save(&ck.join(safetensors_name("adam")))?;
-        let log = self.dir.join("log.jsonl");
         let state = BaseState {
-            log_bytes: std::fs::metadata(&log).ok().map(|m| m.len()),
+            log_bytes: run::log_len(&self.dir),
             ..self.state.clone()
         };
         write_json(&ck.join("state.json"), &state)

@@ -229,6 +229,14 @@ pub(crate) fn write_json<T: Serialize>(p: &Path, v: &T) -> Result<()> {
     write_atomic(p, s.as_bytes())
 }
 
+/// The length of a run directory's `log.jsonl` (none before its first line), which a
+/// checkpoint records so that a resume can [`cut_log`] back to it.
+pub(crate) fn log_len(dir: &Path) -> Option<u64> {
+    std::fs::metadata(dir.join("log.jsonl"))
+        .ok()
+        .map(|m| m.len())
+}
+
 /// Cuts a run directory's `log.jsonl` back to its first `len` bytes (the lines written after
 /// the checkpoint a resumed run starts from); a shorter log is left as it is.
 pub(crate) fn cut_log(dir: &Path, len: u64) -> Result<()> {
@@ -563,9 +571,8 @@ impl Trainer {
             o.save(&ck.join(safetensors_name("adam_pgvla")))?;
         }
         // The state last: a checkpoint counts only once its weights are written.
-        let log = self.dir.join("log.jsonl");
         let state = RunState {
-            log_bytes: std::fs::metadata(&log).ok().map(|m| m.len()),
+            log_bytes: log_len(&self.dir),
             ..self.state.clone()
         };
         write_json(&ck.join("state.json"), &state)
