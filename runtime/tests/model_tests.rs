@@ -98,22 +98,23 @@ fn every_parameter_receives_a_gradient_in_training_mode() {
     }
 }
 
-/// Merge 1 (`small64t`: one token per patch, four times the 2x2-merged count) and merge 4
-/// (`small128p8`'s: a quarter of it, here one token for tiny's 4 x 4 patches): the frame has
-/// that many tokens and the projector's weights (merge^2 patches wide) still learn.
+/// Merge 1 (`small64t`: one token per patch) and merge 4 (`small128p8`'s; here one token for
+/// the tiny config's 4 x 4 patch grid): the frame has that many tokens and the projector's
+/// weights (merge^2 patches wide) still learn.
 #[test]
 fn each_merge_gives_its_token_count_and_its_projector_learns() {
     let tok = common::tokenizer();
-    for (merge, times_four) in [(1, 16), (4, 1)] {
+    for (merge, tokens) in [(1, 16), (4, 1)] {
         let mut cfg = common::config(&tok);
-        let merged = cfg.prm.tokens_per_frame();
+        let v = &cfg.prm.vision;
+        assert_eq!(
+            v.image_size / v.patch_size,
+            4,
+            "the tiny config's patch grid"
+        );
         cfg.prm.merge = merge;
         cfg.pgvla.merge = merge;
-        assert_eq!(
-            4 * cfg.prm.tokens_per_frame(),
-            times_four * merged,
-            "merge {merge}"
-        );
+        assert_eq!(cfg.prm.tokens_per_frame(), tokens, "merge {merge}");
         let store = common::vars(&cfg, 4);
         let vlm = common::vlm(&cfg, &store);
         let frames = vlm
@@ -121,7 +122,7 @@ fn each_merge_gives_its_token_count_and_its_projector_learns() {
             .unwrap();
         assert_eq!(
             frames.dims(),
-            &[1, times_four * merged / 4, cfg.prm.llm.hidden_size],
+            &[1, tokens, cfg.prm.llm.hidden_size],
             "merge {merge}"
         );
         let ids = tok.encode(common::TEXTS[1]).unwrap();
