@@ -14,6 +14,10 @@
 #   bash scripts/agents.sh SEED base5      # 64-pixel frames from the one-run base models/base5,
 #                                          # then its PRM (models/sapp-b5-w32, else SAPP into
 #                                          # runs/sapp_base5_w32); runs/np_b5sSEED, runs/full_b5sSEED
+#   bash scripts/agents.sh SEED base8      # 64-pixel frames from models/base8 (base7's recipe at
+#                                          # 8,000 steps), then its PRM (models/sapp-b8-w32, else
+#                                          # SAPP into runs/sapp_base8_w32); runs/np_b8sSEED,
+#                                          # runs/full_b8sSEED
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
@@ -25,7 +29,7 @@
 # restores a kept run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5]}"
+seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5|base8]}"
 which="${2:-small}"
 source scripts/lib.sh
 build
@@ -40,7 +44,10 @@ case "$which" in
   base5)
     preset=small base=models/base5 prm=models/sapp-b5-w32 np="runs/np_b5s$seed"
     full="runs/full_b5s$seed" fulls=(runs/full_b5s*/checkpoint) ;;
-  *) echo "$which: expected small, small128 or base5" >&2; exit 1 ;;
+  base8)
+    preset=small base=models/base8 prm=models/sapp-b8-w32 np="runs/np_b8s$seed"
+    full="runs/full_b8s$seed" fulls=(runs/full_b8s*/checkpoint) ;;
+  *) echo "$which: expected small, small128, base5 or base8" >&2; exit 1 ;;
 esac
 
 recipe_for "$preset" "$seed"
