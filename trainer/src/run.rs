@@ -98,12 +98,30 @@ struct RunState {
     stage: Option<Stage>,
     step: usize,
     opt_steps: [usize; 2],
+    #[serde(serialize_with = "one_record_a_line")]
     pool: Vec<TrajectoryRecord>,
     seconds: HashMap<String, f64>,
     /// The length of `log.jsonl` when this checkpoint was written: a resumed run cuts the log
     /// back to it, so that the steps it redoes are logged once (absent in older checkpoints).
     #[serde(default)]
     log_bytes: Option<u64>,
+}
+
+/// The DAgger pool inside the pretty-printed `state.json`: each record compact on its own line
+/// (pretty-printing put every action, decision and label on a line of its own: four times the
+/// bytes, 19.7 MB for a pool of 4,000 trajectories).
+fn one_record_a_line<S: serde::Serializer>(
+    pool: &[TrajectoryRecord],
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    use serde::ser::{Error, SerializeSeq};
+    let mut seq = s.serialize_seq(Some(pool.len()))?;
+    for r in pool {
+        let line = serde_json::to_string(r).map_err(S::Error::custom)?;
+        let raw = serde_json::value::RawValue::from_string(line).map_err(S::Error::custom)?;
+        seq.serialize_element(&raw)?;
+    }
+    seq.end()
 }
 
 pub struct Trainer {
@@ -1585,4 +1603,52 @@ fn with_info(mut m: Metrics, loss: f64, info: crate::optim::StepInfo) -> Metrics
         m.insert("vars_without_grad".into(), info.missing as f64);
     }
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `state.json` keeps its pretty layout, with each DAgger record on one line, and reads
+    /// back as the same state.
+    #[test]
+    fn the_pool_is_written_one_record_a_line_and_reads_back() {
+        let record = |i: usize| TrajectoryRecord {
+            episode_index: i,
+            actions: vec!["forward_25".into(), "left_15".into(), "stop".into()],
+            decisions: vec![0, 3],
+            labels: vec![vec![1, 2, 3], vec![4, 5, 0]],
+            progress: vec![Some(vec![7, 9]), None],
+        };
+        let state = RunState {
+            step: 12,
+            pool: vec![record(3), record(8)],
+            log_bytes: Some(99),
+            ..RunState::default()
+        };
+        let dir = std::env::temp_dir().join(format!("pthink-state-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("state.json");
+        write_json(&path, &state).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        let whole_records = lines
+            .iter()
+            .filter(|l| l.contains("episode_index") && l.contains("progress"))
+            .count();
+        assert_eq!(whole_records, 2, "{text}");
+        assert!(lines.iter().any(|l| l.trim() == "\"step\": 12,"), "{text}");
+        assert!(
+            text.contains(r#"{"episode_index":8,"actions":["forward_25","left_15","stop"]"#),
+            "{text}"
+        );
+        let back: RunState = read_json(&path).unwrap();
+        assert_eq!(
+            serde_json::to_value(&back).unwrap(),
+            serde_json::to_value(&state).unwrap()
+        );
+        assert_eq!(back.pool.len(), 2);
+        assert_eq!(back.pool[1].progress, vec![Some(vec![7, 9]), None]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
