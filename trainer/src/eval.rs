@@ -34,8 +34,9 @@ pub struct Alignment {
     /// Decision points scored.
     pub samples: usize,
     /// Mean |k_hat - k_true|, tokens (k_hat: the length of the progress's agreement with the
-    /// instruction; k_true: the ground-truth completed prefix, interpolated inside the
-    /// sub-instruction being carried out).
+    /// instruction, or for a numeric PRM its fraction of the instruction's L tokens, rounded;
+    /// k_true: the ground-truth completed prefix, interpolated inside the sub-instruction
+    /// being carried out).
     pub mean_abs_error_tokens: f64,
     /// Share of decision points whose predicted prefix ends inside the sub-instruction being
     /// carried out (its token span, ends included), percent.
@@ -222,6 +223,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let mut a = Alignment::default();
     let (mut err, mut inside, mut prefix, mut kh, mut kt) = (0.0, 0usize, 0usize, 0.0, 0.0);
     let w = agent.config.window;
+    let numeric = agent.config.progress == ProgressKind::Numeric;
     let mut inside_late = 0usize;
     let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
@@ -239,8 +241,13 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
         let mut curve = Vec::new();
         for (t, p) in traj.progress.iter().enumerate() {
             let p = p.clone().unwrap_or_default();
-            let agree = p.iter().zip(&ids).take_while(|(x, y)| x == y).count();
-            prefix += (agree == p.len()) as usize;
+            let agree = if numeric {
+                numeric_k_hat(&agent.tokenizer.decode(&p)?, l)?
+            } else {
+                let agree = p.iter().zip(&ids).take_while(|(x, y)| x == y).count();
+                prefix += (agree == p.len()) as usize;
+                agree
+            };
             let Some((sub, k_true)) = true_progress(&gt.sub_instructions, traj.decisions[t]) else {
                 continue;
             };
@@ -274,6 +281,22 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     a.correlation = pearson(&pairs);
     a.spearman = spearman(&ranks);
     Ok(a)
+}
+
+/// A numeric PRM's k_hat: its progress text ([`pthink_runtime::numeric_progress_text`], "40
+/// %") as that fraction of the instruction's `l` tokens, rounded: the completed fraction of the
+/// path read as the completed fraction of the instruction.
+fn numeric_k_hat(text: &str, l: usize) -> Result<usize> {
+    let percent: Option<u32> = text
+        .strip_suffix('%')
+        .and_then(|n| n.trim().parse().ok())
+        .filter(|&n| n <= 100);
+    let percent = percent.ok_or_else(|| {
+        crate::error::TrainError::Invalid(format!(
+            "numeric progress {text:?}: expected a percentage from 0 to 100, as \"40 %\""
+        ))
+    })?;
+    Ok((percent as f64 / 100.0 * l as f64).round() as usize)
 }
 
 /// The expert's chunks at the decision points of `n` train episodes, with each decision
@@ -530,6 +553,26 @@ mod tests {
         let want = pearson(&rx.into_iter().zip(ry).collect::<Vec<_>>());
         assert!((spearman(&tied) - want).abs() < 1e-12);
         assert!((want - 0.8660254037844386).abs() < 1e-9);
+    }
+
+    /// The numeric PRM's text, as the runtime writes it and as the tokenizer gives it back,
+    /// read as that share of the instruction's tokens; anything else is an error naming it.
+    #[test]
+    fn numeric_progress_reads_as_that_share_of_the_instruction() {
+        let tok = crate::run::sim_tokenizer().unwrap();
+        for (fraction, l, want) in [(0.4, 20, 8), (0.0, 5, 0), (1.0, 7, 7), (0.26, 11, 3)] {
+            let text = pthink_runtime::numeric_progress_text(fraction);
+            let decoded = tok.decode(&tok.encode(&text).unwrap()).unwrap();
+            assert_eq!(
+                numeric_k_hat(&decoded, l).unwrap(),
+                want,
+                "{text} -> {decoded}"
+            );
+        }
+        for bad in ["", "walk forward", "120 %", "-10 %"] {
+            let e = numeric_k_hat(bad, 10).unwrap_err().to_string();
+            assert!(e.contains(&format!("{bad:?}")), "{e}");
+        }
     }
 
     #[test]
