@@ -607,6 +607,17 @@ pub fn report(a: ReportArgs) -> Result<()> {
             v.seconds_per_episode
         );
     }
+    for (n, v, _) in &rows {
+        if let Some(al) = &v.alignment {
+            let (si, c) = (&al.step_index, &al.clock);
+            println!(
+                "{n}: PRM {:.1}% inside, Spearman {:.2}, on {} expert decision points; frame-blind: \
+                 step index {:.1}% ({:.2}), clock that knows the path's length {:.1}% ({:.2})",
+                al.inside_share, al.spearman, al.samples, si.inside_share, si.spearman,
+                c.inside_share, c.spearman
+            );
+        }
+    }
     println!("reports and plots: {}", a.out.display());
     Ok(())
 }

@@ -61,11 +61,67 @@ pub struct Alignment {
     /// Spearman's rank correlation of k_hat with k_true (over all points).
     #[serde(default)]
     pub spearman: f64,
+    /// Frame-blind references on the same points (`scripts/progress_baselines.py` computes
+    /// them from a split's files): a step index that knows only the step and the scored
+    /// episodes' mean path length, and a clock that knows the path's length (in tenths, as a
+    /// perfect numeric PRM's text reads). A PRM that follows the instruction should beat the
+    /// step index; in the sim's instructions the clock comes close to the truth.
+    #[serde(default)]
+    pub step_index: Reference,
+    #[serde(default)]
+    pub clock: Reference,
     /// Episodes skipped because the simulator's and the tokenizer's token counts differ.
     pub skipped: usize,
     /// The first episodes' curves ((decision point, k_hat, k_true) per point), for the plot.
     #[serde(default)]
     pub examples: Vec<Vec<(usize, usize, f64)>>,
+}
+
+/// A frame-blind reference's alignment ([`Alignment::step_index`], [`Alignment::clock`]).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct Reference {
+    /// Percent of the points whose k_hat ends inside the sub-instruction being carried out.
+    pub inside_share: f64,
+    pub spearman: f64,
+}
+
+/// A scored decision point: its action step, the expert path's length, the instruction's
+/// length, the sub-instruction's token span and k_true.
+struct Point {
+    step: usize,
+    path: usize,
+    l: usize,
+    span: (usize, usize),
+    k_true: f64,
+}
+
+impl Reference {
+    /// The reference whose k_hat at each point is `k_hat(point)`.
+    fn of(points: &[Point], k_hat: impl Fn(&Point) -> usize) -> Reference {
+        let ks: Vec<(f64, f64)> = points.iter().map(|p| (k_hat(p) as f64, p.k_true)).collect();
+        let inside = points
+            .iter()
+            .zip(&ks)
+            .filter(|(p, (k, _))| *k >= p.span.0 as f64 && *k <= p.span.1 as f64)
+            .count();
+        Reference {
+            inside_share: 100.0 * inside as f64 / points.len().max(1) as f64,
+            spearman: spearman(&ks),
+        }
+    }
+}
+
+/// The frame-blind references of `points` (see [`Alignment::step_index`]).
+fn references(points: &[Point], mean_path: f64) -> (Reference, Reference) {
+    let tokens = |share: f64, l: usize| (share.clamp(0.0, 1.0) * l as f64).round() as usize;
+    let step_index = Reference::of(points, |p| {
+        tokens(p.step as f64 / (mean_path - 1.0).max(1.0), p.l)
+    });
+    let clock = Reference::of(points, |p| {
+        let share = p.step as f64 / (p.path.max(2) - 1) as f64;
+        tokens((share * 10.0).round() / 10.0, p.l)
+    });
+    (step_index, clock)
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -226,6 +282,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let numeric = agent.config.progress == ProgressKind::Numeric;
     let mut inside_late = 0usize;
     let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
+    let (mut points, mut paths) = (Vec::new(), Vec::new());
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
         let Some(gt) = ds.ground_truth.get(&ep.episode_id) else {
@@ -263,8 +320,16 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             pairs.push((agree as f64 / l as f64, k_true / l as f64));
             ranks.push((agree as f64, k_true));
             curve.push((t, agree, k_true));
+            points.push(Point {
+                step: traj.decisions[t],
+                path: traj.actions.len(),
+                l,
+                span: sub.tokens,
+                k_true,
+            });
             a.samples += 1;
         }
+        paths.push(traj.actions.len());
         if a.examples.len() < PLOTTED_EPISODES && !curve.is_empty() {
             a.examples.push(curve);
         }
@@ -280,6 +345,8 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     a.mean_ktrue_frac = kt / n;
     a.correlation = pearson(&pairs);
     a.spearman = spearman(&ranks);
+    let mean_path = paths.iter().sum::<usize>() as f64 / paths.len().max(1) as f64;
+    (a.step_index, a.clock) = references(&points, mean_path);
     Ok(a)
 }
 
@@ -573,6 +640,41 @@ mod tests {
             let e = numeric_k_hat(bad, 10).unwrap_err().to_string();
             assert!(e.contains(&format!("{bad:?}")), "{e}");
         }
+    }
+
+    /// One 11-action path, 10 tokens in two sub-instructions ((0, 5) over steps 0-4, (5, 10)
+    /// over steps 5-10): the clock's k_hat is the step itself, always inside; a step index
+    /// that expects 31-action paths says a third of the step, rounded (0, 0, 1, 1, 1 | 2, 2,
+    /// 2, 3, 3, 3), inside at the first five points only.
+    #[test]
+    fn frame_blind_references_match_hand_counts() {
+        let points: Vec<Point> = (0..=10)
+            .map(|step| {
+                let (span, k_true) = if step < 5 {
+                    ((0, 5), step as f64)
+                } else {
+                    ((5, 10), 5.0 + 5.0 * (step - 5) as f64 / 6.0)
+                };
+                Point {
+                    step,
+                    path: 11,
+                    l: 10,
+                    span,
+                    k_true,
+                }
+            })
+            .collect();
+        let (step_index, clock) = references(&points, 31.0);
+        assert!((clock.inside_share - 100.0).abs() < 1e-9, "{clock:?}");
+        assert!((clock.spearman - 1.0).abs() < 1e-12, "{clock:?}");
+        assert!(
+            (step_index.inside_share - 500.0 / 11.0).abs() < 1e-9,
+            "{step_index:?}"
+        );
+        assert!(
+            step_index.spearman > 0.9 && step_index.spearman < 1.0,
+            "{step_index:?}"
+        );
     }
 
     #[test]
