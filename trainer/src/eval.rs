@@ -95,6 +95,13 @@ struct Point {
     k_true: f64,
 }
 
+impl Point {
+    /// Whether `k` ends inside the sub-instruction being carried out (its span, ends included).
+    fn inside(&self, k: usize) -> bool {
+        k >= self.span.0 && k <= self.span.1
+    }
+}
+
 impl Reference {
     /// The reference whose k_hat at each point is `k_hat(point)`.
     fn of(points: &[Point], k_hat: impl Fn(&Point) -> usize) -> Reference {
@@ -102,7 +109,7 @@ impl Reference {
         let inside = points
             .iter()
             .zip(&ks)
-            .filter(|(p, (k, _))| *k >= p.span.0 as f64 && *k <= p.span.1 as f64)
+            .filter(|(p, &(k, _))| p.inside(k as usize))
             .count();
         Reference {
             inside_share: 100.0 * inside as f64 / points.len().max(1) as f64,
@@ -308,8 +315,15 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             let Some((sub, k_true)) = true_progress(&gt.sub_instructions, traj.decisions[t]) else {
                 continue;
             };
+            let point = Point {
+                step: traj.decisions[t],
+                path: traj.actions.len(),
+                l,
+                span: sub.tokens,
+                k_true,
+            };
             err += (agree as f64 - k_true).abs();
-            let hit = (agree >= sub.tokens.0 && agree <= sub.tokens.1) as usize;
+            let hit = point.inside(agree) as usize;
             inside += hit;
             if t >= w {
                 inside_late += hit;
@@ -320,13 +334,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             pairs.push((agree as f64 / l as f64, k_true / l as f64));
             ranks.push((agree as f64, k_true));
             curve.push((t, agree, k_true));
-            points.push(Point {
-                step: traj.decisions[t],
-                path: traj.actions.len(),
-                l,
-                span: sub.tokens,
-                k_true,
-            });
+            points.push(point);
             a.samples += 1;
         }
         paths.push(traj.actions.len());

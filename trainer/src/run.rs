@@ -1626,9 +1626,8 @@ mod tests {
             log_bytes: Some(99),
             ..RunState::default()
         };
-        let dir = std::env::temp_dir().join(format!("pthink-state-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("state.json");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state.json");
         write_json(&path, &state).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         let lines: Vec<&str> = text.lines().collect();
@@ -1649,6 +1648,5 @@ mod tests {
         );
         assert_eq!(back.pool.len(), 2);
         assert_eq!(back.pool[1].progress, vec![Some(vec![7, 9]), None]);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
