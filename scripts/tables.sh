@@ -29,7 +29,7 @@ build
 recipe_for small "$seed"
 base=models/base3
 full="runs/slot_w32s$seed"
-others=(runs/slot_w32s*/checkpoint runs/np_b3s*/checkpoint runs/*_w32s*/checkpoint)
+others=(runs/slot_w32s*/checkpoint runs/np_b3s*/checkpoint runs/*_w32s*/checkpoint runs/numeric_s*/checkpoint)
 # `full`'s stage 1 (models/sapp-w32's recipe, scripts/lib.sh); a row's own stage 1 changes only
 # what the row names.
 sapp_for small "$base"

@@ -609,12 +609,15 @@ pub fn report(a: ReportArgs) -> Result<()> {
     }
     for (n, v, _) in &rows {
         if let Some(al) = &v.alignment {
-            let (si, c) = (&al.step_index, &al.clock);
+            let (si, c, o) = (&al.step_index, &al.clock, &al.off_clock);
             println!(
                 "{n}: PRM {:.1}% inside, Spearman {:.2}, on {} expert decision points; frame-blind: \
-                 step index {:.1}% ({:.2}), clock that knows the path's length {:.1}% ({:.2})",
+                 step index {:.1}% ({:.2}), clock that knows the path's length {:.1}% ({:.2}); \
+                 at the {} points where the clock misses: PRM {:.1}% inside (error {:.2} tokens \
+                 against the clock's {:.2}), step index {:.1}%",
                 al.inside_share, al.spearman, al.samples, si.inside_share, si.spearman,
-                c.inside_share, c.spearman
+                c.inside_share, c.spearman, o.samples, o.inside_share, o.mean_abs_error_tokens,
+                o.clock_mean_abs_error_tokens, o.step_index_inside_share
             );
         }
     }

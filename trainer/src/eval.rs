@@ -70,6 +70,12 @@ pub struct Alignment {
     pub step_index: Reference,
     #[serde(default)]
     pub clock: Reference,
+    /// The points where the path's length does not tell the sub-instruction: those at which
+    /// the clock ends outside the sub-instruction being carried out. There a PRM that only
+    /// estimates the elapsed share of the path is wrong too; one that reads the instruction
+    /// against the frames need not be.
+    #[serde(default)]
+    pub off_clock: OffClock,
     /// Episodes skipped because the simulator's and the tokenizer's token counts differ.
     pub skipped: usize,
     /// The first episodes' curves ((decision point, k_hat, k_true) per point), for the plot.
@@ -83,6 +89,20 @@ pub struct Reference {
     /// Percent of the points whose k_hat ends inside the sub-instruction being carried out.
     pub inside_share: f64,
     pub spearman: f64,
+}
+
+/// The alignment at the points where the clock misses ([`Alignment::off_clock`]).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct OffClock {
+    /// Decision points at which the clock ends outside the sub-instruction being carried out.
+    pub samples: usize,
+    /// Percent of them at which the PRM's k_hat ends inside it (the clock's is 0 by definition).
+    pub inside_share: f64,
+    /// The same for the step index.
+    pub step_index_inside_share: f64,
+    /// The PRM's and the clock's mean |k_hat - k_true| there, tokens.
+    pub mean_abs_error_tokens: f64,
+    pub clock_mean_abs_error_tokens: f64,
 }
 
 /// A scored decision point: its action step, the expert path's length, the instruction's
@@ -99,6 +119,22 @@ impl Point {
     /// Whether `k` ends inside the sub-instruction being carried out (its span, ends included).
     fn inside(&self, k: usize) -> bool {
         k >= self.span.0 && k <= self.span.1
+    }
+
+    /// `share` of the instruction's tokens, rounded.
+    fn tokens(&self, share: f64) -> usize {
+        (share.clamp(0.0, 1.0) * self.l as f64).round() as usize
+    }
+
+    /// The step index's k_hat: the step over the scored episodes' mean path length.
+    fn step_index_k(&self, mean_path: f64) -> usize {
+        self.tokens(self.step as f64 / (mean_path - 1.0).max(1.0))
+    }
+
+    /// The clock's k_hat: the elapsed share of this path, in tenths.
+    fn clock_k(&self) -> usize {
+        let share = self.step as f64 / (self.path.max(2) - 1) as f64;
+        self.tokens((share * 10.0).round() / 10.0)
     }
 }
 
@@ -120,15 +156,35 @@ impl Reference {
 
 /// The frame-blind references of `points` (see [`Alignment::step_index`]).
 fn references(points: &[Point], mean_path: f64) -> (Reference, Reference) {
-    let tokens = |share: f64, l: usize| (share.clamp(0.0, 1.0) * l as f64).round() as usize;
-    let step_index = Reference::of(points, |p| {
-        tokens(p.step as f64 / (mean_path - 1.0).max(1.0), p.l)
-    });
-    let clock = Reference::of(points, |p| {
-        let share = p.step as f64 / (p.path.max(2) - 1) as f64;
-        tokens((share * 10.0).round() / 10.0, p.l)
-    });
+    let step_index = Reference::of(points, |p| p.step_index_k(mean_path));
+    let clock = Reference::of(points, Point::clock_k);
     (step_index, clock)
+}
+
+impl OffClock {
+    /// The PRM's alignment (its k_hat at each point, `prm`) at the points of `points` where
+    /// the clock ends outside the sub-instruction.
+    fn of(points: &[Point], prm: &[usize], mean_path: f64) -> OffClock {
+        let (mut o, mut err, mut clock_err, mut index) = (OffClock::default(), 0.0, 0.0, 0usize);
+        let mut inside = 0usize;
+        for (p, &k) in points.iter().zip(prm) {
+            let c = p.clock_k();
+            if p.inside(c) {
+                continue;
+            }
+            o.samples += 1;
+            inside += p.inside(k) as usize;
+            index += p.inside(p.step_index_k(mean_path)) as usize;
+            err += (k as f64 - p.k_true).abs();
+            clock_err += (c as f64 - p.k_true).abs();
+        }
+        let n = o.samples.max(1) as f64;
+        o.inside_share = 100.0 * inside as f64 / n;
+        o.step_index_inside_share = 100.0 * index as f64 / n;
+        o.mean_abs_error_tokens = err / n;
+        o.clock_mean_abs_error_tokens = clock_err / n;
+        o
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -289,7 +345,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let numeric = agent.config.progress == ProgressKind::Numeric;
     let mut inside_late = 0usize;
     let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
-    let (mut points, mut paths) = (Vec::new(), Vec::new());
+    let (mut points, mut paths, mut k_hats) = (Vec::new(), Vec::new(), Vec::new());
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
         let Some(gt) = ds.ground_truth.get(&ep.episode_id) else {
@@ -335,6 +391,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
             ranks.push((agree as f64, k_true));
             curve.push((t, agree, k_true));
             points.push(point);
+            k_hats.push(agree);
             a.samples += 1;
         }
         paths.push(traj.actions.len());
@@ -355,6 +412,7 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     a.spearman = spearman(&ranks);
     let mean_path = paths.iter().sum::<usize>() as f64 / paths.len().max(1) as f64;
     (a.step_index, a.clock) = references(&points, mean_path);
+    a.off_clock = OffClock::of(&points, &k_hats, mean_path);
     Ok(a)
 }
 
@@ -683,6 +741,41 @@ mod tests {
             step_index.spearman > 0.9 && step_index.spearman < 1.0,
             "{step_index:?}"
         );
+    }
+
+    /// One 11-action path whose first sub-instruction is short for its segment: tokens (0, 2)
+    /// over steps 0-7 (k_true = step / 4), (2, 10) over steps 8-10. The clock says the step
+    /// itself, outside at steps 3-7; there a PRM that says 2 is inside at all five (mean error
+    /// 0.75 tokens against the clock's 3.75), and a step index that expects 11-action paths is
+    /// the clock without its tenths, outside too.
+    #[test]
+    fn off_clock_points_are_where_the_clock_misses() {
+        let points: Vec<Point> = (0..=10)
+            .map(|step| {
+                let (span, k_true) = if step < 8 {
+                    ((0, 2), step as f64 / 4.0)
+                } else {
+                    ((2, 10), 2.0 + 8.0 * (step - 8) as f64 / 3.0)
+                };
+                Point {
+                    step,
+                    path: 11,
+                    l: 10,
+                    span,
+                    k_true,
+                }
+            })
+            .collect();
+        let prm: Vec<usize> = (0..=10).map(|s| if s < 8 { s.min(2) } else { s }).collect();
+        let o = OffClock::of(&points, &prm, 11.0);
+        assert_eq!(o.samples, 5, "{o:?}");
+        assert!((o.inside_share - 100.0).abs() < 1e-9, "{o:?}");
+        assert!(o.step_index_inside_share.abs() < 1e-9, "{o:?}");
+        assert!((o.mean_abs_error_tokens - 0.75).abs() < 1e-9, "{o:?}");
+        assert!((o.clock_mean_abs_error_tokens - 3.75).abs() < 1e-9, "{o:?}");
+        // A PRM that copies the clock is outside wherever the clock is.
+        let copy: Vec<usize> = points.iter().map(Point::clock_k).collect();
+        assert!(OffClock::of(&points, &copy, 11.0).inside_share.abs() < 1e-9);
     }
 
     #[test]
