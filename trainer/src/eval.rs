@@ -106,13 +106,17 @@ pub struct OffClock {
 }
 
 /// A scored decision point: its action step, the expert path's length, the instruction's
-/// length, the sub-instruction's token span and k_true.
+/// length, the sub-instruction's token span, k_true, the PRM's k_hat, and whether the policy's
+/// window has dropped a frame by then (t >= W).
+#[derive(Clone, Copy)]
 struct Point {
     step: usize,
     path: usize,
     l: usize,
     span: (usize, usize),
     k_true: f64,
+    k_hat: usize,
+    late: bool,
 }
 
 impl Point {
@@ -138,17 +142,18 @@ impl Point {
     }
 }
 
+/// `n` of `of`, percent (0 of none).
+fn percent(n: usize, of: usize) -> f64 {
+    100.0 * n as f64 / of.max(1) as f64
+}
+
 impl Reference {
-    /// The reference whose k_hat at each point is `k_hat(point)`.
+    /// The inside share and Spearman of a k_hat at each point, `k_hat(point)`.
     fn of(points: &[Point], k_hat: impl Fn(&Point) -> usize) -> Reference {
         let ks: Vec<(f64, f64)> = points.iter().map(|p| (k_hat(p) as f64, p.k_true)).collect();
-        let inside = points
-            .iter()
-            .zip(&ks)
-            .filter(|(p, &(k, _))| p.inside(k as usize))
-            .count();
+        let inside = points.iter().filter(|p| p.inside(k_hat(p))).count();
         Reference {
-            inside_share: 100.0 * inside as f64 / points.len().max(1) as f64,
+            inside_share: percent(inside, points.len()),
             spearman: spearman(&ks),
         }
     }
@@ -162,28 +167,25 @@ fn references(points: &[Point], mean_path: f64) -> (Reference, Reference) {
 }
 
 impl OffClock {
-    /// The PRM's alignment (its k_hat at each point, `prm`) at the points of `points` where
-    /// the clock ends outside the sub-instruction.
-    fn of(points: &[Point], prm: &[usize], mean_path: f64) -> OffClock {
-        let (mut o, mut err, mut clock_err, mut index) = (OffClock::default(), 0.0, 0.0, 0usize);
-        let mut inside = 0usize;
-        for (p, &k) in points.iter().zip(prm) {
-            let c = p.clock_k();
-            if p.inside(c) {
-                continue;
-            }
-            o.samples += 1;
-            inside += p.inside(k) as usize;
-            index += p.inside(p.step_index_k(mean_path)) as usize;
-            err += (k as f64 - p.k_true).abs();
-            clock_err += (c as f64 - p.k_true).abs();
+    /// The PRM's alignment at the points of `points` where the clock ends outside the
+    /// sub-instruction.
+    fn of(points: &[Point], mean_path: f64) -> OffClock {
+        let off: Vec<&Point> = points.iter().filter(|p| !p.inside(p.clock_k())).collect();
+        let n = off.len().max(1) as f64;
+        let error = |k: fn(&Point) -> usize| {
+            off.iter()
+                .map(|p| (k(p) as f64 - p.k_true).abs())
+                .sum::<f64>()
+                / n
+        };
+        let inside = |k: &dyn Fn(&Point) -> usize| off.iter().filter(|p| p.inside(k(p))).count();
+        OffClock {
+            samples: off.len(),
+            inside_share: percent(inside(&|p| p.k_hat), off.len()),
+            step_index_inside_share: percent(inside(&|p| p.step_index_k(mean_path)), off.len()),
+            mean_abs_error_tokens: error(|p| p.k_hat),
+            clock_mean_abs_error_tokens: error(Point::clock_k),
         }
-        let n = o.samples.max(1) as f64;
-        o.inside_share = 100.0 * inside as f64 / n;
-        o.step_index_inside_share = 100.0 * index as f64 / n;
-        o.mean_abs_error_tokens = err / n;
-        o.clock_mean_abs_error_tokens = clock_err / n;
-        o
     }
 }
 
@@ -340,12 +342,9 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
     let ds = dataset(split, n)?;
     let mut runner = Runner::new(&ds, data::camera(agent.image_size()));
     let mut a = Alignment::default();
-    let (mut err, mut inside, mut prefix, mut kh, mut kt) = (0.0, 0usize, 0usize, 0.0, 0.0);
     let w = agent.config.window;
     let numeric = agent.config.progress == ProgressKind::Numeric;
-    let mut inside_late = 0usize;
-    let (mut pairs, mut ranks) = (Vec::new(), Vec::new());
-    let (mut points, mut paths, mut k_hats) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut points, mut paths, mut prefix) = (Vec::new(), Vec::new(), 0usize);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     for ep in ds.episodes.iter().take(n) {
         let Some(gt) = ds.ground_truth.get(&ep.episode_id) else {
@@ -360,59 +359,54 @@ pub fn alignment(agent: &Arc<Agent>, split: Split, n: usize) -> Result<Alignment
         let l = ids.len();
         let mut curve = Vec::new();
         for (t, p) in traj.progress.iter().enumerate() {
+            let Some((sub, k_true)) = true_progress(&gt.sub_instructions, traj.decisions[t]) else {
+                continue;
+            };
             let p = p.clone().unwrap_or_default();
-            let agree = if numeric {
+            let k_hat = if numeric {
                 numeric_k_hat(&agent.tokenizer.decode(&p)?, l)?
             } else {
                 let agree = p.iter().zip(&ids).take_while(|(x, y)| x == y).count();
                 prefix += (agree == p.len()) as usize;
                 agree
             };
-            let Some((sub, k_true)) = true_progress(&gt.sub_instructions, traj.decisions[t]) else {
-                continue;
-            };
-            let point = Point {
+            curve.push((t, k_hat, k_true));
+            points.push(Point {
                 step: traj.decisions[t],
                 path: traj.actions.len(),
                 l,
                 span: sub.tokens,
                 k_true,
-            };
-            err += (agree as f64 - k_true).abs();
-            let hit = point.inside(agree) as usize;
-            inside += hit;
-            if t >= w {
-                inside_late += hit;
-                a.samples_late += 1;
-            }
-            kh += agree as f64 / l as f64;
-            kt += k_true / l as f64;
-            pairs.push((agree as f64 / l as f64, k_true / l as f64));
-            ranks.push((agree as f64, k_true));
-            curve.push((t, agree, k_true));
-            points.push(point);
-            k_hats.push(agree);
-            a.samples += 1;
+                k_hat,
+                late: t >= w,
+            });
         }
         paths.push(traj.actions.len());
         if a.examples.len() < PLOTTED_EPISODES && !curve.is_empty() {
             a.examples.push(curve);
         }
     }
+    a.samples = points.len();
     let n = a.samples.max(1) as f64;
-    a.mean_abs_error_tokens = err / n;
-    a.inside_share = 100.0 * inside as f64 / n;
-    let early = a.samples - a.samples_late;
-    a.inside_share_early = 100.0 * (inside - inside_late) as f64 / early.max(1) as f64;
-    a.inside_share_late = 100.0 * inside_late as f64 / a.samples_late.max(1) as f64;
-    a.prefix_share = 100.0 * prefix as f64 / n;
-    a.mean_khat_frac = kh / n;
-    a.mean_ktrue_frac = kt / n;
-    a.correlation = pearson(&pairs);
-    a.spearman = spearman(&ranks);
+    let mean = |f: &dyn Fn(&Point) -> f64| points.iter().map(f).sum::<f64>() / n;
+    a.mean_abs_error_tokens = mean(&|p| (p.k_hat as f64 - p.k_true).abs());
+    let prm = Reference::of(&points, |p| p.k_hat);
+    (a.inside_share, a.spearman) = (prm.inside_share, prm.spearman);
+    let (early, late): (Vec<Point>, Vec<Point>) = points.iter().copied().partition(|p| !p.late);
+    a.samples_late = late.len();
+    a.inside_share_early = Reference::of(&early, |p| p.k_hat).inside_share;
+    a.inside_share_late = Reference::of(&late, |p| p.k_hat).inside_share;
+    a.prefix_share = percent(prefix, a.samples);
+    a.mean_khat_frac = mean(&|p| p.k_hat as f64 / p.l as f64);
+    a.mean_ktrue_frac = mean(&|p| p.k_true / p.l as f64);
+    let fracs: Vec<(f64, f64)> = points
+        .iter()
+        .map(|p| (p.k_hat as f64 / p.l as f64, p.k_true / p.l as f64))
+        .collect();
+    a.correlation = pearson(&fracs);
     let mean_path = paths.iter().sum::<usize>() as f64 / paths.len().max(1) as f64;
     (a.step_index, a.clock) = references(&points, mean_path);
-    a.off_clock = OffClock::of(&points, &k_hats, mean_path);
+    a.off_clock = OffClock::of(&points, mean_path);
     Ok(a)
 }
 
@@ -727,6 +721,8 @@ mod tests {
                     l: 10,
                     span,
                     k_true,
+                    k_hat: 0,
+                    late: false,
                 }
             })
             .collect();
@@ -763,19 +759,26 @@ mod tests {
                     l: 10,
                     span,
                     k_true,
+                    k_hat: if step < 8 { step.min(2) } else { step },
+                    late: false,
                 }
             })
             .collect();
-        let prm: Vec<usize> = (0..=10).map(|s| if s < 8 { s.min(2) } else { s }).collect();
-        let o = OffClock::of(&points, &prm, 11.0);
+        let o = OffClock::of(&points, 11.0);
         assert_eq!(o.samples, 5, "{o:?}");
         assert!((o.inside_share - 100.0).abs() < 1e-9, "{o:?}");
         assert!(o.step_index_inside_share.abs() < 1e-9, "{o:?}");
         assert!((o.mean_abs_error_tokens - 0.75).abs() < 1e-9, "{o:?}");
         assert!((o.clock_mean_abs_error_tokens - 3.75).abs() < 1e-9, "{o:?}");
         // A PRM that copies the clock is outside wherever the clock is.
-        let copy: Vec<usize> = points.iter().map(Point::clock_k).collect();
-        assert!(OffClock::of(&points, &copy, 11.0).inside_share.abs() < 1e-9);
+        let copy: Vec<Point> = points
+            .iter()
+            .map(|p| Point {
+                k_hat: p.clock_k(),
+                ..*p
+            })
+            .collect();
+        assert!(OffClock::of(&copy, 11.0).inside_share.abs() < 1e-9);
     }
 
     #[test]
