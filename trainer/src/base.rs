@@ -1422,10 +1422,9 @@ mod tests {
     /// loss and gradients of one pass per task, within float rounding.
     #[test]
     fn step_parts_equal_one_pass_per_task() {
-        let dir = std::env::temp_dir().join(format!("pthink-base-parts-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = tempfile::tempdir().unwrap();
         let cfg = BaseConfig::new("tiny", 3).unwrap();
-        let p = Pretrainer::create(&dir, cfg.clone()).unwrap();
+        let p = Pretrainer::create(dir.path(), cfg.clone()).unwrap();
         let all = samples(&p.train, (3, 1), 6, 5, (grid(&p.model), 3));
         let mut rng = sample_rng(3, 0x7E47, 0);
         let texts = p.texts(&p.train, &mut rng, 3).unwrap();
@@ -1478,8 +1477,6 @@ mod tests {
             checked += 1;
         }
         assert!(checked > 10);
-        drop(p);
-        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// A base run made before the landmark weight was a setting reads as the weight it used.
