@@ -706,14 +706,17 @@ mod tests {
     /// over steps 5-10): the clock's k_hat is the step itself, always inside; a step index
     /// that expects 31-action paths says a third of the step, rounded (0, 0, 1, 1, 1 | 2, 2,
     /// 2, 3, 3, 3), inside at the first five points only.
-    #[test]
-    fn frame_blind_references_match_hand_counts() {
-        let points: Vec<Point> = (0..=10)
+    /// The decision points of one 11-action path, 10 tokens in two sub-instructions: tokens
+    /// (0, `end`) over steps 0 to `split` - 1, (`end`, 10) over the rest, k_true interpolated
+    /// over each; the PRM says `k_hat(step)`.
+    fn two_part_path(split: usize, end: usize, k_hat: impl Fn(usize) -> usize) -> Vec<Point> {
+        (0..=10)
             .map(|step| {
-                let (span, k_true) = if step < 5 {
-                    ((0, 5), step as f64)
+                let (span, k_true) = if step < split {
+                    ((0, end), (end * step) as f64 / split as f64)
                 } else {
-                    ((5, 10), 5.0 + 5.0 * (step - 5) as f64 / 6.0)
+                    let done = (step - split) as f64 / (11 - split) as f64;
+                    ((end, 10), end as f64 + (10 - end) as f64 * done)
                 };
                 Point {
                     step,
@@ -721,11 +724,16 @@ mod tests {
                     l: 10,
                     span,
                     k_true,
-                    k_hat: 0,
+                    k_hat: k_hat(step),
                     late: false,
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn frame_blind_references_match_hand_counts() {
+        let points = two_part_path(5, 5, |_| 0);
         let (step_index, clock) = references(&points, 31.0);
         assert!((clock.inside_share - 100.0).abs() < 1e-9, "{clock:?}");
         assert!((clock.spearman - 1.0).abs() < 1e-12, "{clock:?}");
@@ -746,24 +754,7 @@ mod tests {
     /// the clock without its tenths, outside too.
     #[test]
     fn off_clock_points_are_where_the_clock_misses() {
-        let points: Vec<Point> = (0..=10)
-            .map(|step| {
-                let (span, k_true) = if step < 8 {
-                    ((0, 2), step as f64 / 4.0)
-                } else {
-                    ((2, 10), 2.0 + 8.0 * (step - 8) as f64 / 3.0)
-                };
-                Point {
-                    step,
-                    path: 11,
-                    l: 10,
-                    span,
-                    k_true,
-                    k_hat: if step < 8 { step.min(2) } else { step },
-                    late: false,
-                }
-            })
-            .collect();
+        let points = two_part_path(8, 2, |step| if step < 8 { step.min(2) } else { step });
         let o = OffClock::of(&points, 11.0);
         assert_eq!(o.samples, 5, "{o:?}");
         assert!((o.inside_share - 100.0).abs() < 1e-9, "{o:?}");
