@@ -104,8 +104,9 @@ pub(crate) fn demo_model(args: &DemoArgs, dir: &Path) -> Result<()> {
                     Err(e) => format!("<p>(no plot: {})</p>", html_escape(&e.to_string())),
                 };
             html.push_str(&format!(
-                "<h2>Progress against the truth</h2><p>The PRM's progress k_hat (instruction tokens done) and the simulator's k_true along the expert paths of the first {n} episodes: the prefix ends inside the sub-instruction being carried out at {:.1}% of {} decision points, Spearman {:.2}, mean |k_hat - k_true| {:.1} tokens.</p>{img}",
-                al.inside_share, al.samples, al.spearman, al.mean_abs_error_tokens
+                "<h2>Progress against the truth</h2><p>The PRM's progress k_hat (instruction tokens done) and the simulator's k_true along the expert paths of the first {n} episodes: the prefix ends inside the sub-instruction being carried out at {:.1}% of {} decision points, Spearman {:.2}, mean |k_hat - k_true| {:.1} tokens. On the same points, guesses that see no frame: a step counter (the step over the mean path length) {:.1}%, a clock that knows the path's length {:.1}%.</p>{img}",
+                al.inside_share, al.samples, al.spearman, al.mean_abs_error_tokens,
+                al.step_index.inside_share, al.clock.inside_share
             ));
         }
     }
