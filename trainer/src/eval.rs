@@ -127,7 +127,7 @@ impl Point {
 
     /// `share` of the instruction's tokens, rounded.
     fn tokens(&self, share: f64) -> usize {
-        (share.clamp(0.0, 1.0) * self.l as f64).round() as usize
+        share_tokens(share, self.l)
     }
 
     /// The step index's k_hat: the step over the scored episodes' mean path length.
@@ -140,6 +140,12 @@ impl Point {
         let share = self.step as f64 / (self.path.max(2) - 1) as f64;
         self.tokens((share * 10.0).round() / 10.0)
     }
+}
+
+/// `share` (clamped to 0..=1) of `l` tokens, rounded: how a share of the path or a numeric
+/// PRM's percentage reads as an instruction prefix.
+fn share_tokens(share: f64, l: usize) -> usize {
+    (share.clamp(0.0, 1.0) * l as f64).round() as usize
 }
 
 /// `n` of `of`, percent (0 of none).
@@ -423,7 +429,7 @@ fn numeric_k_hat(text: &str, l: usize) -> Result<usize> {
             "numeric progress {text:?}: expected a percentage from 0 to 100, as \"40 %\""
         ))
     })?;
-    Ok((percent as f64 / 100.0 * l as f64).round() as usize)
+    Ok(share_tokens(percent as f64 / 100.0, l))
 }
 
 /// The expert's chunks at the decision points of `n` train episodes, with each decision
@@ -702,10 +708,6 @@ mod tests {
         }
     }
 
-    /// One 11-action path, 10 tokens in two sub-instructions ((0, 5) over steps 0-4, (5, 10)
-    /// over steps 5-10): the clock's k_hat is the step itself, always inside; a step index
-    /// that expects 31-action paths says a third of the step, rounded (0, 0, 1, 1, 1 | 2, 2,
-    /// 2, 3, 3, 3), inside at the first five points only.
     /// The decision points of one 11-action path, 10 tokens in two sub-instructions: tokens
     /// (0, `end`) over steps 0 to `split` - 1, (`end`, 10) over the rest, k_true interpolated
     /// over each; the PRM says `k_hat(step)`.
@@ -731,6 +733,10 @@ mod tests {
             .collect()
     }
 
+    /// One 11-action path, 10 tokens in two sub-instructions ((0, 5) over steps 0-4, (5, 10)
+    /// over steps 5-10): the clock's k_hat is the step itself, always inside; a step index
+    /// that expects 31-action paths says a third of the step, rounded (0, 0, 1, 1, 1 | 2, 2,
+    /// 2, 3, 3, 3), inside at the first five points only.
     #[test]
     fn frame_blind_references_match_hand_counts() {
         let points = two_part_path(5, 5, |_| 0);
