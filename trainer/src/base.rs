@@ -68,6 +68,10 @@ pub struct BaseConfig {
     /// it, at 8 (small's default since models/base5) one covering an eighth.
     #[serde(default = "default_semantic_landmark_weight")]
     pub semantic_landmark_weight: u32,
+    /// The order in which a caption lists the landmarks it keeps ([`LandmarkOrder`]; runs
+    /// made before it was a setting list them nearest first).
+    #[serde(default)]
+    pub landmark_order: LandmarkOrder,
     /// Continue pretraining from this base (a base run or a model directory) rather than from
     /// random weights; the schedule (warm-up included) starts again.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -81,6 +85,20 @@ pub struct BaseConfig {
 
 fn default_semantic_landmark_weight() -> u32 {
     3
+}
+
+/// The order of a caption's landmarks. Either way a caption keeps the [`MAX_LANDMARKS`]
+/// nearest of those the frame shows; the order only decides which of them the caption names
+/// next, so that naming the next landmark's category asks for a depth ranking (`nearest`) or
+/// a position in the frame (`left_to_right`, by the mean column of its pixels).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LandmarkOrder {
+    /// Nearest first, by the median depth of its pixels.
+    #[default]
+    Nearest,
+    /// Leftmost first, by the mean column of its pixels.
+    LeftToRight,
 }
 
 impl BaseConfig {
@@ -106,6 +124,7 @@ impl BaseConfig {
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
                 semantic_landmark_weight: 8,
+                landmark_order: LandmarkOrder::Nearest,
                 init: None,
                 eval_every: 250,
                 eval_samples: 200,
@@ -123,6 +142,7 @@ impl BaseConfig {
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
                 semantic_landmark_weight: 3,
+                landmark_order: LandmarkOrder::Nearest,
                 init: None,
                 eval_every: 3,
                 eval_samples: 8,
@@ -352,11 +372,11 @@ fn line_of_sight(world: &World, from: (f32, f32), p: (f32, f32)) -> bool {
 }
 
 /// The caption of the view from `pose`, from the scene state and the frame's dense rendering
-/// `dense` (`Renderer::render_dense` at `pose`): the room; the landmarks the frame shows (at
-/// least one pixel in [`VISIBLE_SHARE`]), nearest first by the median depth of their pixels,
-/// each with its side (the mean column of its pixels) and that depth's band; the doorways
-/// whose centre is in view with a clear line of sight.
-pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
+/// `dense` (`Renderer::render_dense` at `pose`): the room; the [`MAX_LANDMARKS`] nearest
+/// landmarks the frame shows (at least one pixel in [`VISIBLE_SHARE`]; near by the median
+/// depth of their pixels), in `order`, each with its side (the mean column of its pixels) and
+/// that depth's band; the doorways whose centre is in view with a clear line of sight.
+pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) -> Caption {
     let house = &world.house;
     let mut c = Caption::default();
     let push = |s: &str, a: Attribute, c: &mut Caption| {
@@ -379,7 +399,7 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
             depths.push(dense.depth[i]);
         }
     }
-    let mut seen: Vec<(f32, &pthink_sim::house::Object, &str, &str, usize)> = house
+    let mut seen: Vec<(f32, f32, &pthink_sim::house::Object, &str, &str, usize)> = house
         .objects
         .iter()
         .zip(&mut shown)
@@ -395,12 +415,16 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense) -> Caption {
             } else {
                 "ahead"
             };
-            (d, o, side, distance_band(d), depths.len())
+            (d, u, o, side, distance_band(d), depths.len())
         })
         .collect();
-    // Nearest first; equal depths keep the house's order (a stable sort: deterministic).
+    // Nearest first; equal depths keep the house's order (stable sorts: deterministic).
     seen.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for (_, o, side, band, pixels) in seen.into_iter().take(MAX_LANDMARKS) {
+    seen.truncate(MAX_LANDMARKS);
+    if order == LandmarkOrder::LeftToRight {
+        seen.sort_by(|a, b| a.1.total_cmp(&b.1));
+    }
+    for (_, _, o, side, band, pixels) in seen {
         c.shares.push(pixels as f32 / dense.objects.len() as f32);
         push(o.category.name(), Attribute::Category, &mut c);
         push(o.colour.name(), Attribute::Colour, &mut c);
@@ -493,12 +517,13 @@ pub enum Sample {
     },
 }
 
-fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, grid: usize, landmark_weight: u32) -> Sample {
+fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, task: CaptionTask) -> Sample {
     let (i, pose) = h.pose(rng);
     let (w, r) = &h.worlds[i];
     let d = r.render_dense(w, &pose);
     let size = r.camera().width as usize;
-    let caption = caption(w, &pose, &d);
+    let (grid, landmark_weight) = (task.grid, task.landmark_weight);
+    let caption = caption(w, &pose, &d, task.order);
     Sample::Caption {
         frame: d.frame.data,
         caption,
@@ -586,15 +611,33 @@ fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(x ^ (x >> 32))
 }
 
+/// How a caption sample is made: `grid`, image tokens a side; `landmark_weight`, the
+/// semantic task's ([`semantic_words`]); `order`, the caption's ([`LandmarkOrder`]).
+#[derive(Clone, Copy)]
+struct CaptionTask {
+    grid: usize,
+    landmark_weight: u32,
+    order: LandmarkOrder,
+}
+
+impl CaptionTask {
+    fn of(cfg: &BaseConfig, model: &ModelConfig) -> CaptionTask {
+        CaptionTask {
+            grid: grid(model),
+            landmark_weight: cfg.semantic_landmark_weight,
+            order: cfg.landmark_order,
+        }
+    }
+}
+
 /// `n` caption and `n` dynamics samples (`tag` separates steps and the evaluation set),
 /// rendered in parallel; deterministic in (seed, tag).
-/// `grid`: image tokens a side; `landmark_weight`: the semantic task's ([`semantic_words`]).
 fn samples(
     h: &Houses,
     (seed, tag): (u64, u64),
     captions: usize,
     dynamics: usize,
-    (grid, landmark_weight): (usize, u32),
+    task: CaptionTask,
 ) -> Vec<Sample> {
     crate::parallel::install(|| {
         (0..captions + dynamics)
@@ -602,7 +645,7 @@ fn samples(
             .map(|i| {
                 let mut rng = sample_rng(seed, tag, i as u64);
                 if i < captions {
-                    caption_sample(h, &mut rng, grid, landmark_weight)
+                    caption_sample(h, &mut rng, task)
                 } else {
                     dynamics_sample(h, &mut rng)
                 }
@@ -624,8 +667,8 @@ struct Built {
 /// What the base eval scores a landmark's first category token by, beside the token itself.
 struct LandmarkTarget {
     /// The first category tokens of this landmark and of every landmark listed after it. A
-    /// caption lists landmarks nearest first, so naming the next one's category also means
-    /// knowing which of the visible ones is nearest; a prediction in this set names a visible
+    /// caption lists landmarks in its [`LandmarkOrder`], so naming the next one's category also
+    /// means knowing which of the visible ones comes next; a prediction in this set names a visible
     /// landmark that the caption has not listed yet (the order-free diagnostic of
     /// [`BaseEval::caption`]).
     unlisted: Vec<u32>,
@@ -1142,8 +1185,8 @@ impl Pretrainer {
     pub fn evaluate_on(&self, seen: bool, n: usize) -> Result<BaseEval> {
         let houses = if seen { &self.train } else { &self.unseen };
         let tag = 0xE7A1_0000 + seen as u64;
-        let dense = (grid(&self.model), self.cfg.semantic_landmark_weight);
-        let all = samples(houses, (self.cfg.seed, tag), n, n, dense);
+        let task = CaptionTask::of(&self.cfg, &self.model);
+        let all = samples(houses, (self.cfg.seed, tag), n, n, task);
         let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
         let texts = self.texts(houses, &mut rng, n.min(100))?;
         let mut hits: std::collections::BTreeMap<&str, (f64, f64)> = Default::default();
@@ -1311,7 +1354,7 @@ impl Pretrainer {
                 (c.seed, step as u64 + 1),
                 c.captions,
                 c.dynamics,
-                (grid(&self.model), c.semantic_landmark_weight),
+                CaptionTask::of(c, &self.model),
             );
             let mut rng = sample_rng(c.seed, 0x7E47, step as u64);
             let texts = self.texts(&self.train, &mut rng, c.texts)?;
@@ -1425,7 +1468,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let cfg = BaseConfig::new("tiny", 3).unwrap();
         let p = Pretrainer::create(dir.path(), cfg.clone()).unwrap();
-        let all = samples(&p.train, (3, 1), 6, 5, (grid(&p.model), 3));
+        let all = samples(&p.train, (3, 1), 6, 5, CaptionTask::of(&p.cfg, &p.model));
         let mut rng = sample_rng(3, 0x7E47, 0);
         let texts = p.texts(&p.train, &mut rng, 3).unwrap();
         let total = 6 + 5 + texts.len();
@@ -1479,7 +1522,8 @@ mod tests {
         assert!(checked > 10);
     }
 
-    /// A base run made before the landmark weight was a setting reads as the weight it used.
+    /// A base run made before the landmark weight and the landmark order were settings reads
+    /// as the weight and the order it used.
     #[test]
     fn old_base_runs_read_the_landmark_weight_they_used() {
         let cfg = BaseConfig::new("small", 0).unwrap();
@@ -1487,6 +1531,7 @@ mod tests {
         json.as_object_mut()
             .unwrap()
             .remove("semantic_landmark_weight");
+        json.as_object_mut().unwrap().remove("landmark_order");
         let old: BaseConfig = serde_json::from_value(json).unwrap();
         assert_eq!(old.semantic_landmark_weight, 3);
         assert_ne!(
@@ -1511,7 +1556,7 @@ mod tests {
         let size = model.pgvla.vision.image_size;
         let houses = Houses::new(Split::ValUnseen, 4, size, 0).unwrap();
         let cfg = BaseConfig::new("tiny", 0).unwrap();
-        let all = samples(&houses, (0, 1), 24, 0, (grid(&model), 3));
+        let all = samples(&houses, (0, 1), 24, 0, CaptionTask::of(&cfg, &model));
         let built = build(&all, &[], &tok, &model, Weights::of(&cfg)).unwrap();
         let targets: Vec<u32> = built
             .seqs

@@ -11,7 +11,7 @@ mod sim_common;
 use pthink_runtime::{preset, Mode, Piece, Tokenizer};
 use pthink_sim::{House, Pose, World};
 use pthink_trainer::base::{
-    caption, semantic_word, semantic_words, Attribute, BaseConfig, Pretrainer,
+    caption, semantic_word, semantic_words, Attribute, BaseConfig, LandmarkOrder, Pretrainer,
 };
 use pthink_trainer::batch::{self, Seq};
 use pthink_trainer::module::TrainModule;
@@ -65,11 +65,16 @@ fn facing(world: &World, o: &pthink_sim::house::Object, gap: f32) -> Option<Pose
 /// The caption of the view from `pose` in a 64 x 64 frame.
 fn caption_at(world: &World, pose: &Pose) -> pthink_trainer::base::Caption {
     let r = pthink_sim::Renderer::new(world, pthink_sim::Camera::square(64));
-    caption(world, pose, &r.render_dense(world, pose))
+    caption(
+        world,
+        pose,
+        &r.render_dense(world, pose),
+        LandmarkOrder::Nearest,
+    )
 }
 
 #[test]
-fn captions_list_the_landmarks_the_frame_shows_nearest_first() {
+fn captions_list_the_landmarks_the_frame_shows_nearest_or_leftmost_first() {
     use pthink_sim::house::{Category, Colour};
     let mut house = sim_common::open_room(4.0, 4.0).house.clone();
     let mut put = |category, x0, y0, x1, y1| {
@@ -86,12 +91,19 @@ fn captions_list_the_landmarks_the_frame_shows_nearest_first() {
     let pose = Pose::new(1.0, 2.0, 0.0);
     let dense = pthink_sim::Renderer::new(&world, pthink_sim::Camera::square(64))
         .render_dense(&world, &pose);
-    let c = caption(&world, &pose, &dense);
+    let c = caption(&world, &pose, &dense, LandmarkOrder::Nearest);
     assert_eq!(
         c.text(),
         "office wardrobe red ahead near chair red left mid",
         "the hidden plant is left out; the others nearest first by their pixels' depth"
     );
+    let across = caption(&world, &pose, &dense, LandmarkOrder::LeftToRight);
+    assert_eq!(
+        across.text(),
+        "office chair red left mid wardrobe red ahead near",
+        "the same landmarks, leftmost first by their pixels' mean column"
+    );
+    assert_eq!(across.shares, vec![c.shares[1], c.shares[0]]);
     // Each listed landmark's share of the frame: its pixels (index + 1 in `objects`) over all.
     let share = |k: usize| {
         let n = dense
@@ -463,7 +475,10 @@ fn dump_caption_samples() {
         let pose = Pose::new(x, y, (rng >> 20) as f32 * 0.001);
         let d = r.render_dense(&world, &pose);
         std::fs::write(format!("/tmp/caps/{n}.png"), d.frame.to_png().unwrap()).unwrap();
-        println!("{n}: {}", caption(&world, &pose, &d).text());
+        println!(
+            "{n}: {}",
+            caption(&world, &pose, &d, LandmarkOrder::Nearest).text()
+        );
         n += 1;
     }
 }
@@ -586,7 +601,7 @@ fn captioned_landmark_pixels() {
         let w = &worlds[i];
         frames += 1;
         let dense = renderers[i].render_dense(w, &pose);
-        let c = caption(w, &pose, &dense);
+        let c = caption(w, &pose, &dense, LandmarkOrder::Nearest);
         let named = WEIGHTS.map(|k| semantic_words(w, &dense.labels, 64, 4, k));
         // Group the caption's words into landmarks: category words, then colour, side, band.
         let mut cat = String::new();
