@@ -18,6 +18,10 @@
 #                                          # 8,000 steps), then its PRM (models/sapp-b8-w32, else
 #                                          # SAPP into runs/sapp_base8_w32); runs/np_b8sSEED,
 #                                          # runs/full_b8sSEED
+#   bash scripts/agents.sh SEED base9      # 64-pixel frames from models/base9 (base8 continued
+#                                          # 5,000 steps), then its PRM (models/sapp-b9-w32, else
+#                                          # SAPP into runs/sapp_base9_w32); runs/np_b9sSEED,
+#                                          # runs/full_b9sSEED
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
@@ -29,7 +33,7 @@
 # restores a kept run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5|base8]}"
+seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5|base8|base9]}"
 which="${2:-small}"
 source scripts/lib.sh
 build
@@ -47,7 +51,10 @@ case "$which" in
   base8)
     preset=small base=models/base8 prm=models/sapp-b8-w32 np="runs/np_b8s$seed"
     full="runs/full_b8s$seed" fulls=(runs/full_b8s*/checkpoint) ;;
-  *) echo "$which: expected small, small128, base5 or base8" >&2; exit 1 ;;
+  base9)
+    preset=small base=models/base9 prm=models/sapp-b9-w32 np="runs/np_b9s$seed"
+    full="runs/full_b9s$seed" fulls=(runs/full_b9s*/checkpoint) ;;
+  *) echo "$which: expected small, small128, base5, base8 or base9" >&2; exit 1 ;;
 esac
 
 recipe_for "$preset" "$seed"
