@@ -3,7 +3,8 @@
 //! data the simulator makes for free and that holds no progress labels and no sub-instruction
 //! boundaries:
 //! - frame captions from the scene state: the room the camera is in, each visible landmark
-//!   (category, colour, side, distance band) nearest first, and the visible doorways;
+//!   (category, colour, side, distance band) nearest first (`landmark_order`), and the visible
+//!   doorways;
 //! - dense targets at every image token of a captioned frame: the depth band of its region,
 //!   and what its region shows (a landmark's category, `door`, `floor`, the room whose wall it
 //!   is, or `none`), both from the renderer's scene state;
@@ -522,13 +523,12 @@ fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, task: CaptionTask) -> Sample
     let (w, r) = &h.worlds[i];
     let d = r.render_dense(w, &pose);
     let size = r.camera().width as usize;
-    let (grid, landmark_weight) = (task.grid, task.landmark_weight);
     let caption = caption(w, &pose, &d, task.order);
     Sample::Caption {
         frame: d.frame.data,
         caption,
-        semantic: semantic_words(w, &d.labels, size, grid, landmark_weight),
-        depth: depth_bands(&d.depth, size, grid),
+        semantic: semantic_words(w, &d.labels, size, task.grid, task.landmark_weight),
+        depth: depth_bands(&d.depth, size, task.grid),
     }
 }
 
