@@ -360,7 +360,14 @@ impl ModelConfig {
 
 /// The presets this machine trains (`pthink pretrain` and `pthink train`): `small` and its
 /// variants, which share the trainer's defaults.
-pub const SMALL_PRESETS: [&str; 5] = ["small", "small128", "small128w", "small64t", "small128p8"];
+pub const SMALL_PRESETS: [&str; 6] = [
+    "small",
+    "small128",
+    "small128w",
+    "small64t",
+    "small128p8",
+    "small256",
+];
 
 /// Presets. `vocab_size` is set from the tokenizer at `pthink init`.
 pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
@@ -402,7 +409,9 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
         // `small` with each 8-pixel patch its own image token (no 2x2 merge): 64 tokens a
         // frame, each an 8 x 8-pixel region, for landmarks a fifth of a merged token's region.
         // `small128p8`: 128x128 frames with `small`'s 8-pixel patches (a 16 x 16 grid, four
-        // times the tower's tokens) merged 4 x 4 into `small`'s 16 tokens a frame.
+        // times the tower's tokens) merged 4 x 4 into `small`'s 16 tokens a frame. `small256`:
+        // `small` with a decoder twice as wide (256, 8 heads of 32), for the caption's binding
+        // of landmarks to their order.
         small if SMALL_PRESETS.contains(&small) => VlmConfig {
             vision: VitConfig {
                 hidden_size: 96,
@@ -470,6 +479,12 @@ pub fn preset(name: &str, vocab_size: usize) -> Result<ModelConfig> {
     if name == "small128p8" {
         vlm.vision.image_size = 128;
         vlm.merge = 4;
+    }
+    if name == "small256" {
+        vlm.llm.hidden_size = 256;
+        vlm.llm.intermediate_size = 768;
+        vlm.llm.num_attention_heads = 8;
+        vlm.llm.num_key_value_heads = 4;
     }
     if name == "small128w" {
         vlm.vision.hidden_size = 192;
@@ -589,5 +604,22 @@ mod tests {
         for name in SMALL_PRESETS {
             preset(name, 100).unwrap().validate().unwrap();
         }
+    }
+
+    /// `small256`: `small`'s tower and frames, a decoder twice as wide with `small`'s head size.
+    #[test]
+    fn the_wide_decoder_preset_keeps_the_tower_and_the_head_size() {
+        let small = preset("small", 100).unwrap();
+        let c = preset("small256", 100).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.pgvla.vision, small.pgvla.vision);
+        assert_eq!(c.pgvla.tokens_per_frame(), small.pgvla.tokens_per_frame());
+        let (l, s) = (&c.pgvla.llm, &small.pgvla.llm);
+        assert_eq!(l.hidden_size, 2 * s.hidden_size);
+        assert_eq!(
+            l.hidden_size / l.num_attention_heads,
+            s.hidden_size / s.num_attention_heads
+        );
+        assert_eq!(l.num_hidden_layers, s.num_hidden_layers);
     }
 }

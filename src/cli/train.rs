@@ -16,8 +16,8 @@ use std::sync::Arc;
 pub struct TrainArgs {
     /// tiny (tests, seconds), small (this machine's default, 64-pixel frames), small128 (the
     /// same model on 128-pixel frames), small128w (small128 with a 192-wide tower), small64t
-    /// (small with 64 image tokens a frame: no 2x2 merge) or small128p8 (128-pixel frames,
-    /// 8-pixel patches merged 4x4).
+    /// (small with 64 image tokens a frame: no 2x2 merge), small128p8 (128-pixel frames,
+    /// 8-pixel patches merged 4x4) or small256 (small with a 256-wide decoder).
     #[arg(long, default_value = "small")]
     preset: String,
     /// no-progress, numeric-progress, instruction-reasoning, sapp-prefix, sapp-prefix-mono,
@@ -83,8 +83,9 @@ pub struct TrainArgs {
 #[derive(Args)]
 pub struct PretrainArgs {
     /// tiny (tests, seconds), small, small128 (128-pixel frames, 16-pixel patches),
-    /// small128w (small128 with a 192-wide tower), small64t (64 image tokens a frame) or
-    /// small128p8 (128-pixel frames, 8-pixel patches merged 4x4).
+    /// small128w (small128 with a 192-wide tower), small64t (64 image tokens a frame),
+    /// small128p8 (128-pixel frames, 8-pixel patches merged 4x4) or small256 (small with a
+    /// 256-wide decoder).
     #[arg(long, default_value = "small")]
     preset: String,
     /// Run directory (created; with --resume, continued).

@@ -213,7 +213,49 @@ pub struct Caption {
     pub words: Vec<(String, Attribute)>,
     /// Per listed landmark, in order: the share of the frame's pixels it covers.
     pub shares: Vec<f32>,
+    /// Per listed landmark, in order: how much of it the frame shows.
+    pub views: Vec<View>,
 }
+
+/// How much of a listed landmark a frame shows, from its dense rendering: all of it, a part
+/// cut off by the frame's edge, or a part, the rest hidden behind a nearer surface (a wall, a
+/// doorway's frame, another landmark). A small landmark that is whole is far; a small one cut
+/// or hidden may be a sliver whose pixels do not show its shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum View {
+    Whole,
+    /// Some pixel on the frame's border (the frame's edge wins over a nearer surface).
+    Cut,
+    /// Some pixel beside a pixel of another surface, not the floor, at least [`HIDDEN_GAP`]
+    /// nearer.
+    Hidden,
+}
+
+/// How much nearer than a landmark's pixel a neighbouring pixel must be to hide part of it.
+const HIDDEN_GAP: f32 = 0.1;
+
+impl View {
+    /// The key of the category accuracy of landmarks seen so ([`BaseEval::caption`]), over
+    /// all landmarks and over those covering under 1/64 of the frame.
+    fn keys(self) -> [&'static str; 2] {
+        match self {
+            View::Whole => [VIEW_KEYS[0], TINY_VIEW_KEYS[0]],
+            View::Cut => [VIEW_KEYS[1], TINY_VIEW_KEYS[1]],
+            View::Hidden => [VIEW_KEYS[2], TINY_VIEW_KEYS[2]],
+        }
+    }
+}
+
+/// The keys of the category accuracy of landmarks seen whole, cut by the frame's edge, partly
+/// hidden ([`View`]).
+const VIEW_KEYS: [&str; 3] = ["category_whole", "category_cut", "category_hidden"];
+
+/// [`VIEW_KEYS`] over the landmarks covering under 1/64 of the frame.
+const TINY_VIEW_KEYS: [&str; 3] = [
+    "category_tiny_whole",
+    "category_tiny_cut",
+    "category_tiny_hidden",
+];
 
 impl Caption {
     pub fn text(&self) -> String {
@@ -391,21 +433,46 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) 
         .unwrap_or("none");
     push(room, Attribute::Room, &mut c);
     let width = dense.frame.width as usize;
+    let height = dense.objects.len() / width.max(1);
     let min_pixels = (dense.objects.len() / VISIBLE_SHARE).max(1);
-    // Per landmark: its pixels' columns summed, and their depths.
-    let mut shown: Vec<(usize, Vec<f32>)> = vec![(0, Vec::new()); house.objects.len()];
+    // Per landmark: its pixels' columns summed, their depths, and how much of it they show.
+    let mut shown: Vec<(usize, Vec<f32>, View)> =
+        vec![(0, Vec::new(), View::Whole); house.objects.len()];
     for (i, &o) in dense.objects.iter().enumerate() {
-        if let Some((cols, depths)) = (o as usize).checked_sub(1).and_then(|k| shown.get_mut(k)) {
-            *cols += i % width;
-            depths.push(dense.depth[i]);
+        let Some((cols, depths, view)) = (o as usize).checked_sub(1).and_then(|k| shown.get_mut(k))
+        else {
+            continue;
+        };
+        let (r, c) = (i / width, i % width);
+        *cols += c;
+        depths.push(dense.depth[i]);
+        if r == 0 || c == 0 || r + 1 == height || c + 1 == width {
+            *view = View::Cut;
+        } else if *view == View::Whole {
+            let hides = |j: usize| {
+                dense.objects[j] != o
+                    && dense.labels[j] != Label::Floor
+                    && dense.depth[j] < dense.depth[i] - HIDDEN_GAP
+            };
+            if [i - 1, i + 1, i - width, i + width].into_iter().any(hides) {
+                *view = View::Hidden;
+            }
         }
     }
-    let mut seen: Vec<(f32, f32, &pthink_sim::house::Object, &str, &str, usize)> = house
+    let mut seen: Vec<(
+        f32,
+        f32,
+        &pthink_sim::house::Object,
+        &str,
+        &str,
+        usize,
+        View,
+    )> = house
         .objects
         .iter()
         .zip(&mut shown)
-        .filter(|(_, (_, depths))| depths.len() >= min_pixels)
-        .map(|(o, (cols, depths))| {
+        .filter(|(_, (_, depths, _))| depths.len() >= min_pixels)
+        .map(|(o, (cols, depths, view))| {
             depths.sort_by(f32::total_cmp);
             let d = depths[depths.len() / 2];
             let u = (*cols as f32 / depths.len() as f32 + 0.5) / width as f32;
@@ -416,7 +483,7 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) 
             } else {
                 "ahead"
             };
-            (d, u, o, side, distance_band(d), depths.len())
+            (d, u, o, side, distance_band(d), depths.len(), *view)
         })
         .collect();
     // Nearest first; equal depths keep the house's order (stable sorts: deterministic).
@@ -425,8 +492,9 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) 
     if order == LandmarkOrder::LeftToRight {
         seen.sort_by(|a, b| a.1.total_cmp(&b.1));
     }
-    for (_, _, o, side, band, pixels) in seen {
+    for (_, _, o, side, band, pixels, view) in seen {
         c.shares.push(pixels as f32 / dense.objects.len() as f32);
+        c.views.push(view);
         push(o.category.name(), Attribute::Category, &mut c);
         push(o.colour.name(), Attribute::Colour, &mut c);
         push(side, Attribute::Side, &mut c);
@@ -674,6 +742,9 @@ struct LandmarkTarget {
     unlisted: Vec<u32>,
     /// The [`SIZE_BANDS`] key of the share of the frame the landmark covers.
     size: Option<&'static str>,
+    /// The [`VIEW_KEYS`] key of how much of it the frame shows, and the [`TINY_VIEW_KEYS`] one
+    /// where it covers under 1/64 of the frame.
+    view: [Option<&'static str>; 2],
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -845,9 +916,16 @@ fn build(
                 }
                 // The caption's targets start after the kinds pushed so far.
                 for (l, &(at, _)) in landmarks.iter().enumerate() {
+                    let size = caption.shares.get(l).map(|&share| size_key(share));
                     let target = LandmarkTarget {
                         unlisted: landmarks[l..].iter().map(|&(_, id)| id).collect(),
-                        size: caption.shares.get(l).map(|&share| size_key(share)),
+                        size,
+                        view: match caption.views.get(l).map(|v| v.keys()) {
+                            Some([all, tiny]) => {
+                                [Some(all), (size == Some(SIZE_BANDS[0])).then_some(tiny)]
+                            }
+                            None => [None, None],
+                        },
                     };
                     b.landmarks.insert(b.kinds.len() + at, target);
                 }
@@ -912,7 +990,9 @@ pub struct BaseEval {
     /// leaves out whether the caption goes on to one more landmark (predicting the doorways or
     /// the end instead is the commonest error on far landmarks). And the first category token's
     /// accuracy by the share of the frame the landmark covers (`category_tiny`, `_small`,
-    /// `_large`: under 1/64, to 1/16, more).
+    /// `_large`: under 1/64, to 1/16, more), and by how much of it the frame shows
+    /// (`category_whole`, `_cut`, `_hidden`, [`View`]; `category_tiny_whole`, ... for those
+    /// under 1/64).
     pub caption: std::collections::BTreeMap<String, f64>,
     /// How many words each key of `caption` scored (landmarks, for the per-landmark keys).
     #[serde(default)]
@@ -1003,7 +1083,7 @@ impl BaseEval {
         };
         let n = |k: &str| self.caption_words.get(k).copied().unwrap_or(0);
         format!(
-            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%; landmarks under 1/64, 1/64 to 1/16, over 1/16 of the frame {} / {} / {}% of {} / {} / {}) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%; landmarks under 1/64, 1/64 to 1/16, over 1/16 of the frame {} / {} / {}% of {} / {} / {}; seen whole, cut by the frame's edge, partly hidden {} / {} / {}% of {} / {} / {}, those under 1/64 {} / {} / {}% of {} / {} / {}) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
             self.step,
@@ -1026,6 +1106,18 @@ impl BaseEval {
             n(SIZE_BANDS[0]),
             n(SIZE_BANDS[1]),
             n(SIZE_BANDS[2]),
+            c(VIEW_KEYS[0]),
+            c(VIEW_KEYS[1]),
+            c(VIEW_KEYS[2]),
+            n(VIEW_KEYS[0]),
+            n(VIEW_KEYS[1]),
+            n(VIEW_KEYS[2]),
+            c(TINY_VIEW_KEYS[0]),
+            c(TINY_VIEW_KEYS[1]),
+            c(TINY_VIEW_KEYS[2]),
+            n(TINY_VIEW_KEYS[0]),
+            n(TINY_VIEW_KEYS[1]),
+            n(TINY_VIEW_KEYS[2]),
             c("colour"),
             c("side"),
             c("distance"),
@@ -1232,6 +1324,7 @@ impl Pretrainer {
                             let any = landmark.unlisted.contains(&best[i]);
                             tally(&mut hits, [Some(CATEGORY_ANY), band.and_then(any_key)], any);
                             tally(&mut hits, [landmark.size, None], *ok);
+                            tally(&mut hits, landmark.view, *ok);
                         }
                         cap_nll += nll;
                         cap_n += 1.0;
@@ -1275,6 +1368,8 @@ impl Pretrainer {
             .chain([CATEGORY_AMONG])
             .chain(AMONG_BANDS)
             .chain(SIZE_BANDS)
+            .chain(VIEW_KEYS)
+            .chain(TINY_VIEW_KEYS)
         {
             if let Some((h, n)) = hits.get(k) {
                 caption.insert(k.to_string(), h / n.max(1.0));

@@ -11,7 +11,7 @@ mod sim_common;
 use pthink_runtime::{preset, Mode, Piece, Tokenizer};
 use pthink_sim::{House, Pose, World};
 use pthink_trainer::base::{
-    caption, semantic_word, semantic_words, Attribute, BaseConfig, LandmarkOrder, Pretrainer,
+    caption, semantic_word, semantic_words, Attribute, BaseConfig, LandmarkOrder, Pretrainer, View,
 };
 use pthink_trainer::batch::{self, Seq};
 use pthink_trainer::module::TrainModule;
@@ -119,6 +119,48 @@ fn captions_list_the_landmarks_the_frame_shows_nearest_or_leftmost_first() {
         "{:?}",
         c.shares
     );
+}
+
+#[test]
+fn captions_say_whether_a_landmark_is_seen_whole_cut_or_partly_hidden() {
+    use pthink_sim::house::{Category, Colour};
+    let mut house = sim_common::open_room(6.0, 6.0).house.clone();
+    let mut put = |category, colour, (x0, y0, x1, y1)| {
+        house
+            .objects
+            .push(sim_common::landmark(category, colour, (x0, y0, x1, y1)))
+    };
+    // Facing +x from (0.5, 3): a plant 3 m ahead with nothing in front of it; a sofa on the
+    // left reaching out of the field of view; a chair 3 m ahead on the right, an oven standing
+    // in front of part of it.
+    put(Category::Plant, Colour::Red, (3.3, 2.8, 3.7, 3.2));
+    put(Category::Sofa, Colour::Blue, (1.8, 4.2, 2.4, 5.2));
+    put(Category::Chair, Colour::Green, (3.3, 1.5, 3.8, 2.0));
+    put(Category::Oven, Colour::Yellow, (2.2, 1.75, 2.5, 2.1));
+    let world = World::new(house);
+    let pose = Pose::new(0.5, 3.0, 0.0);
+    let dense = pthink_sim::Renderer::new(&world, pthink_sim::Camera::square(64))
+        .render_dense(&world, &pose);
+    let c = caption(&world, &pose, &dense, LandmarkOrder::Nearest);
+    assert_eq!(
+        c.text(),
+        "office sofa blue left mid oven yellow right mid plant red ahead mid chair green right far"
+    );
+    assert_eq!(
+        c.views,
+        vec![View::Cut, View::Whole, View::Whole, View::Hidden],
+        "{:?}",
+        c.shares
+    );
+    // Without the oven the chair is whole, and the frame shows more of it.
+    let mut open = world.house.clone();
+    open.objects.pop();
+    let open = World::new(open);
+    let dense =
+        pthink_sim::Renderer::new(&open, pthink_sim::Camera::square(64)).render_dense(&open, &pose);
+    let d = caption(&open, &pose, &dense, LandmarkOrder::Nearest);
+    assert_eq!(d.views, vec![View::Cut, View::Whole, View::Whole]);
+    assert!(d.shares[2] > c.shares[3], "{:?} {:?}", d.shares, c.shares);
 }
 
 #[test]
