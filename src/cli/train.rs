@@ -457,7 +457,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let seen = p.evaluate_on(true, n)?;
         for e in [&unseen, &seen] {
             println!("{}", e.summary());
-            for task in ["near", "mid", "far", "dynamics"] {
+            for task in ["near", "mid", "far", "whole", "cut", "hidden", "dynamics"] {
                 println!("  {}", e.confusion_summary(task, 8));
             }
         }

@@ -1015,8 +1015,9 @@ pub struct BaseEval {
     /// What the model takes things for (teacher-forced, the most frequent cells first, right
     /// predictions kept too so that each class's accuracy can be read off): every listed
     /// landmark's first category token against the best token over the whole vocabulary, per
-    /// distance band (`task` `near`, `mid`, `far`), and each frame pair's action against the
-    /// best of the action tokens (`task` `dynamics`).
+    /// distance band (`task` `near`, `mid`, `far`) and by how much of it the frame shows
+    /// (`whole`, `cut`, `hidden`: [`View`]), and each frame pair's action against the best of
+    /// the action tokens (`task` `dynamics`).
     #[serde(default)]
     pub confusions: Vec<Confusion>,
 }
@@ -1031,8 +1032,8 @@ pub struct Confusion {
 }
 
 impl BaseEval {
-    /// The `n` most frequent wrong predictions of `task` (`near`, `mid`, `far` or `dynamics`,
-    /// as in [`BaseEval::confusions`]) as `truth -> predicted count`, and the accuracy per true
+    /// The `n` most frequent wrong predictions of `task` (`near`, `mid`, `far`, `whole`,
+    /// `cut`, `hidden` or `dynamics`, as in [`BaseEval::confusions`]) as `truth -> predicted count`, and the accuracy per true
     /// class (`class right/all`), fewest right first.
     pub fn confusion_summary(&self, task: &str, n: usize) -> String {
         let cells: Vec<&Confusion> = self.confusions.iter().filter(|c| c.task == task).collect();
@@ -1314,6 +1315,11 @@ impl Pretrainer {
                                 let truth = scored.targets[i].token;
                                 let b = b.trim_start_matches("category_");
                                 *confusions.entry((b, truth, best[i])).or_default() += 1;
+                            }
+                            if let Some(v) = landmark.view[0] {
+                                let truth = scored.targets[i].token;
+                                let v = v.trim_start_matches("category_");
+                                *confusions.entry((v, truth, best[i])).or_default() += 1;
                             }
                             let right = best_category[i] == scored.targets[i].token;
                             tally(

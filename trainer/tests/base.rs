@@ -488,6 +488,36 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
         "{:?}",
         e.caption
     );
+    // The size bands and the views each split the same landmarks (the tiny views those of the
+    // tiny band), and the confusions count each landmark once per band and once per view.
+    let n = |ks: &[&str]| -> usize {
+        ks.iter()
+            .map(|k| e.caption_words.get(*k).copied().unwrap_or(0))
+            .sum()
+    };
+    let all = n(&["category_tiny", "category_small", "category_large"]);
+    assert!(all > 0, "{:?}", e.caption_words);
+    assert_eq!(
+        n(&["category_whole", "category_cut", "category_hidden"]),
+        all
+    );
+    assert_eq!(
+        n(&[
+            "category_tiny_whole",
+            "category_tiny_cut",
+            "category_tiny_hidden"
+        ]),
+        n(&["category_tiny"])
+    );
+    let cells = |tasks: &[&str]| -> usize {
+        e.confusions
+            .iter()
+            .filter(|c| tasks.contains(&c.task.as_str()))
+            .map(|c| c.count)
+            .sum()
+    };
+    assert_eq!(cells(&["whole", "cut", "hidden"]), all);
+    assert_eq!(cells(&["near", "mid", "far"]), all);
     assert!((0.0..=1.0).contains(&e.dynamics_accuracy));
     assert!((0.0..=1.0).contains(&e.semantic_accuracy));
     assert!(dir.path().join("full/model/pgvla.f32.safetensors").exists());
