@@ -459,46 +459,54 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) 
             }
         }
     }
-    let mut seen: Vec<(
-        f32,
-        f32,
-        &pthink_sim::house::Object,
-        &str,
-        &str,
-        usize,
-        View,
-    )> = house
+    /// A landmark the frame shows: the median depth of its pixels, their mean column (a share
+    /// of the width), the landmark, its side, its pixels and its view.
+    struct Seen<'a> {
+        depth: f32,
+        column: f32,
+        object: &'a pthink_sim::house::Object,
+        side: &'static str,
+        pixels: usize,
+        view: View,
+    }
+    let mut seen: Vec<Seen> = house
         .objects
         .iter()
         .zip(&mut shown)
         .filter(|(_, (_, depths, _))| depths.len() >= min_pixels)
-        .map(|(o, (cols, depths, view))| {
+        .map(|(object, (cols, depths, view))| {
             depths.sort_by(f32::total_cmp);
-            let d = depths[depths.len() / 2];
-            let u = (*cols as f32 / depths.len() as f32 + 0.5) / width as f32;
-            let side = if u < SIDE_EDGE {
+            let column = (*cols as f32 / depths.len() as f32 + 0.5) / width as f32;
+            let side = if column < SIDE_EDGE {
                 "left"
-            } else if u > 1.0 - SIDE_EDGE {
+            } else if column > 1.0 - SIDE_EDGE {
                 "right"
             } else {
                 "ahead"
             };
-            (d, u, o, side, distance_band(d), depths.len(), *view)
+            Seen {
+                depth: depths[depths.len() / 2],
+                column,
+                object,
+                side,
+                pixels: depths.len(),
+                view: *view,
+            }
         })
         .collect();
     // Nearest first; equal depths keep the house's order (stable sorts: deterministic).
-    seen.sort_by(|a, b| a.0.total_cmp(&b.0));
+    seen.sort_by(|a, b| a.depth.total_cmp(&b.depth));
     seen.truncate(MAX_LANDMARKS);
     if order == LandmarkOrder::LeftToRight {
-        seen.sort_by(|a, b| a.1.total_cmp(&b.1));
+        seen.sort_by(|a, b| a.column.total_cmp(&b.column));
     }
-    for (_, _, o, side, band, pixels, view) in seen {
-        c.shares.push(pixels as f32 / dense.objects.len() as f32);
-        c.views.push(view);
-        push(o.category.name(), Attribute::Category, &mut c);
-        push(o.colour.name(), Attribute::Colour, &mut c);
-        push(side, Attribute::Side, &mut c);
-        push(band, Attribute::Distance, &mut c);
+    for l in seen {
+        c.shares.push(l.pixels as f32 / dense.objects.len() as f32);
+        c.views.push(l.view);
+        push(l.object.category.name(), Attribute::Category, &mut c);
+        push(l.object.colour.name(), Attribute::Colour, &mut c);
+        push(l.side, Attribute::Side, &mut c);
+        push(distance_band(l.depth), Attribute::Distance, &mut c);
     }
     let mut doors: Vec<(f32, &str, &str)> = house
         .doors
