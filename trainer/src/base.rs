@@ -433,7 +433,7 @@ pub fn caption(world: &World, pose: &Pose, dense: &Dense, order: LandmarkOrder) 
         .unwrap_or("none");
     push(room, Attribute::Room, &mut c);
     let width = dense.frame.width as usize;
-    let height = dense.objects.len() / width.max(1);
+    let height = dense.frame.height as usize;
     let min_pixels = (dense.objects.len() / VISIBLE_SHARE).max(1);
     // Per landmark: its pixels' columns summed, their depths, and how much of it they show.
     let mut shown: Vec<(usize, Vec<f32>, View)> =
@@ -1041,8 +1041,8 @@ pub struct Confusion {
 
 impl BaseEval {
     /// The `n` most frequent wrong predictions of `task` (`near`, `mid`, `far`, `whole`,
-    /// `cut`, `hidden` or `dynamics`, as in [`BaseEval::confusions`]) as `truth -> predicted count`, and the accuracy per true
-    /// class (`class right/all`), fewest right first.
+    /// `cut`, `hidden` or `dynamics`, as in [`BaseEval::confusions`]) as `truth -> predicted
+    /// count`, and the accuracy per true class (`class right/all`), fewest right first.
     pub fn confusion_summary(&self, task: &str, n: usize) -> String {
         let cells: Vec<&Confusion> = self.confusions.iter().filter(|c| c.task == task).collect();
         let errors: usize = cells
@@ -1319,15 +1319,11 @@ impl Pretrainer {
                 match task {
                     Task::Caption(band) => {
                         if let Some(landmark) = built.landmarks.get(&i) {
-                            if let Some(b) = band {
-                                let truth = scored.targets[i].token;
-                                let b = b.trim_start_matches("category_");
-                                *confusions.entry((b, truth, best[i])).or_default() += 1;
-                            }
-                            if let Some(v) = landmark.view[0] {
-                                let truth = scored.targets[i].token;
-                                let v = v.trim_start_matches("category_");
-                                *confusions.entry((v, truth, best[i])).or_default() += 1;
+                            // One cell by its distance band, one by its view.
+                            let truth = scored.targets[i].token;
+                            for key in [*band, landmark.view[0]].into_iter().flatten() {
+                                let task = key.trim_start_matches("category_");
+                                *confusions.entry((task, truth, best[i])).or_default() += 1;
                             }
                             let right = best_category[i] == scored.targets[i].token;
                             tally(

@@ -139,9 +139,7 @@ fn captions_say_whether_a_landmark_is_seen_whole_cut_or_partly_hidden() {
     put(Category::Oven, Colour::Yellow, (2.2, 1.75, 2.5, 2.1));
     let world = World::new(house);
     let pose = Pose::new(0.5, 3.0, 0.0);
-    let dense = pthink_sim::Renderer::new(&world, pthink_sim::Camera::square(64))
-        .render_dense(&world, &pose);
-    let c = caption(&world, &pose, &dense, LandmarkOrder::Nearest);
+    let c = caption_at(&world, &pose);
     assert_eq!(
         c.text(),
         "office sofa blue left mid oven yellow right mid plant red ahead mid chair green right far"
@@ -155,10 +153,7 @@ fn captions_say_whether_a_landmark_is_seen_whole_cut_or_partly_hidden() {
     // Without the oven the chair is whole, and the frame shows more of it.
     let mut open = world.house.clone();
     open.objects.pop();
-    let open = World::new(open);
-    let dense =
-        pthink_sim::Renderer::new(&open, pthink_sim::Camera::square(64)).render_dense(&open, &pose);
-    let d = caption(&open, &pose, &dense, LandmarkOrder::Nearest);
+    let d = caption_at(&World::new(open), &pose);
     assert_eq!(d.views, vec![View::Cut, View::Whole, View::Whole]);
     assert!(d.shares[2] > c.shares[3], "{:?} {:?}", d.shares, c.shares);
 }
