@@ -11,6 +11,15 @@
 //!   (training and inference). Candle calls `tanhf` once per element, and in the vision tower
 //!   that was 38% of a frame's encoding (`perf`, the trainer's expert rollout).
 //!
+//! - [`layer_normalize`]: `(x - mean(x)) / sqrt(var(x) + eps)` over the last dimension, in
+//!   one pass where candle's `layer_norm_slow` takes six ops (training);
+//! - [`add_rows`] and [`mul_rows`]: `x + b` and `x * w` with `b`, `w` (a bias, a norm's
+//!   weight, a position table) repeated over `x`'s leading rows. Candle differentiates a
+//!   broadcast by summing its gradient over the broadcast dimensions, and its sum over leading
+//!   dimensions computes an index per element: a fifth of a base-pretraining step (`perf`).
+//!   Here that gradient is a sum of rows, in fixed blocks, so the result does not depend on the
+//!   threads (training and inference; the forward values are the same adds and multiplies).
+//!
 //! All are f32 on the CPU; anything else (another dtype, a GPU tensor, a layout they do not
 //! take) goes through the composed ops, which give the same values. Tests check values and
 //! gradients against those composed ops.
@@ -153,6 +162,237 @@ pub fn rms_normalize(x: &Tensor, eps: f32) -> Result<Tensor> {
     x.broadcast_div(&r)
 }
 
+/// `x / sqrt(mean(x^2) + eps)` after removing each row's mean: LayerNorm without its weight
+/// and bias, over the last dimension, differentiable (the fused kernel on the CPU at f32).
+pub fn layer_normalize(x: &Tensor, eps: f32) -> Result<Tensor> {
+    if cpu_f32(x) {
+        return x.contiguous()?.apply_op1(LayerNormalize { eps });
+    }
+    let n = x.dim(D::Minus1)? as f64;
+    let x = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / n)?)?;
+    let var = (x.sqr()?.sum_keepdim(D::Minus1)? / n)?;
+    x.broadcast_div(&(var + eps as f64)?.sqrt()?)
+}
+
+/// The length of the rows `b` repeats over in `x`, where `b`'s shape, less leading 1s, is the
+/// shape of `x`'s last dimensions; `None` where it is not (the caller broadcasts instead).
+fn repeat_len(x: &Tensor, b: &Tensor) -> Option<usize> {
+    let mut bd = b.dims();
+    while bd.len() > 1 && bd[0] == 1 {
+        bd = &bd[1..];
+    }
+    let xd = x.dims();
+    (bd.len() <= xd.len() && xd[xd.len() - bd.len()..] == *bd && b.elem_count() > 0)
+        .then(|| b.elem_count())
+}
+
+/// `x + b`, `b` repeated over `x`'s leading rows (see [`repeat_len`]; anything else, or off the
+/// CPU at f32, is candle's `broadcast_add`). Differentiable in both; `b`'s gradient is the sum
+/// of the rows of `x`'s.
+pub fn add_rows(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    match repeat_len(x, b) {
+        Some(n) if cpu_f32(x) && cpu_f32(b) => x
+            .contiguous()?
+            .apply_op2(&b.contiguous()?, Rows { n, mul: false }),
+        _ => x.broadcast_add(b),
+    }
+}
+
+/// `x * w`, `w` repeated over `x`'s leading rows, as [`add_rows`]; `w`'s gradient is the sum
+/// of the rows of `x * grad`.
+pub fn mul_rows(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    match repeat_len(x, w) {
+        Some(n) if cpu_f32(x) && cpu_f32(w) => x
+            .contiguous()?
+            .apply_op2(&w.contiguous()?, Rows { n, mul: true }),
+        _ => x.broadcast_mul(w),
+    }
+}
+
+/// Rows summed a block at a time: each block of [`SUM_BLOCK`] rows summed in order on its own
+/// thread, then the blocks' sums in order, so the bits do not depend on the threads.
+const SUM_BLOCK: usize = 64;
+
+fn sum_rows(rows: &[f32], n: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let blocks = rows.len().div_ceil(n * SUM_BLOCK);
+    let partial: Vec<Vec<f32>> = (0..blocks)
+        .into_par_iter()
+        .map(|k| {
+            let mut acc = vec![0f32; n];
+            let end = ((k + 1) * SUM_BLOCK).min(rows.len() / n);
+            for r in k * SUM_BLOCK..end {
+                f(r, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    let mut total = vec![0f32; n];
+    for p in partial {
+        for (t, v) in total.iter_mut().zip(p) {
+            *t += v;
+        }
+    }
+    total
+}
+
+/// `x + b` or `x * b` with `b` (`n` values) repeated over the rows of `x`.
+struct Rows {
+    n: usize,
+    mul: bool,
+}
+
+impl CustomOp2 for Rows {
+    fn name(&self) -> &'static str {
+        if self.mul {
+            "pthink-mul-rows"
+        } else {
+            "pthink-add-rows"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let b = contiguous(s2, l2, self.name())?;
+        if b.len() != self.n {
+            candle_core::bail!("{}: {} values for rows of {}", self.name(), b.len(), self.n);
+        }
+        let mul = self.mul;
+        map_rows_of(s1, l1, self.n, self.name(), |row| {
+            if mul {
+                row.iter_mut().zip(b).for_each(|(v, w)| *v *= w);
+            } else {
+                row.iter_mut().zip(b).for_each(|(v, w)| *v += w);
+            }
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        b: &Tensor,
+        _: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        if !self.mul {
+            let gb = grad.apply_op1_no_bwd(&SumRows { n: self.n })?;
+            return Ok((Some(grad), Some(gb.reshape(b.shape())?)));
+        }
+        let gx = grad.apply_op2_no_bwd(
+            &b.contiguous()?,
+            &Rows {
+                n: self.n,
+                mul: true,
+            },
+        )?;
+        let gw = x
+            .contiguous()?
+            .apply_op2_no_bwd(&grad, &SumRowProducts { n: self.n })?;
+        Ok((Some(gx), Some(gw.reshape(b.shape())?)))
+    }
+}
+
+/// The sum of the `n`-value rows of a tensor, `[n]`.
+struct SumRows {
+    n: usize,
+}
+
+impl CustomOp1 for SumRows {
+    fn name(&self) -> &'static str {
+        "pthink-sum-rows"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous(s, l, self.name())?;
+        let n = self.n;
+        let total = sum_rows(g, n, |r, acc| {
+            acc.iter_mut()
+                .zip(&g[r * n..(r + 1) * n])
+                .for_each(|(a, v)| *a += v)
+        });
+        Ok((CpuStorage::F32(total), Shape::from(n)))
+    }
+}
+
+/// The sum of the `n`-value rows of `a * b`, `[n]`.
+struct SumRowProducts {
+    n: usize,
+}
+
+impl CustomOp2 for SumRowProducts {
+    fn name(&self) -> &'static str {
+        "pthink-sum-row-products"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let a = contiguous(s1, l1, self.name())?;
+        let b = contiguous(s2, l2, self.name())?;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!(
+                "{}: shapes {:?} and {:?}",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let n = self.n;
+        let total = sum_rows(a, n, |r, acc| {
+            let (a, b) = (&a[r * n..(r + 1) * n], &b[r * n..(r + 1) * n]);
+            for ((s, x), y) in acc.iter_mut().zip(a).zip(b) {
+                *s += x * y;
+            }
+        });
+        Ok((CpuStorage::F32(total), Shape::from(n)))
+    }
+}
+
+struct LayerNormalize {
+    eps: f32,
+}
+
+/// A row's mean and `1 / sqrt(var + eps)`.
+fn mean_inv_std(x: &[f32], eps: f32) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp1 for LayerNormalize {
+    fn name(&self) -> &'static str {
+        "pthink-layer-normalize"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        map_rows(s, l, self.name(), |row| {
+            let (mean, r) = mean_inv_std(row, self.eps);
+            row.iter_mut().for_each(|v| *v = (*v - mean) * r);
+        })
+    }
+
+    fn bwd(&self, x: &Tensor, _: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let op = RowGrad {
+            name: "pthink-layer-normalize-grad",
+            kernel: layer_grad_row,
+            eps: self.eps,
+        };
+        Ok(Some(
+            x.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?,
+        ))
+    }
+}
+
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle_core::bail!("{what}: f32 expected");
@@ -170,8 +410,21 @@ fn map_rows(
     what: &str,
     f: impl Fn(&mut [f32]) + Sync + Send,
 ) -> Result<(CpuStorage, Shape)> {
-    let n = l.dims()[l.dims().len() - 1];
+    map_rows_of(s, l, l.dims()[l.dims().len() - 1], what, f)
+}
+
+/// A copy of a contiguous f32 input with `f` applied to each row of `n` values.
+fn map_rows_of(
+    s: &CpuStorage,
+    l: &Layout,
+    n: usize,
+    what: &str,
+    f: impl Fn(&mut [f32]) + Sync + Send,
+) -> Result<(CpuStorage, Shape)> {
     let mut dst = contiguous(s, l, what)?.to_vec();
+    if n == 0 || dst.len() % n != 0 {
+        candle_core::bail!("{what}: {} values are not rows of {n}", dst.len());
+    }
     dst.par_chunks_mut(n).for_each(f);
     Ok((CpuStorage::F32(dst), l.shape().clone()))
 }
@@ -333,6 +586,23 @@ fn rms_grad_row(d: &mut [f32], x: &[f32], g: &[f32], eps: f32) {
     }
 }
 
+/// `dx = r * (g - mean(g) - y * mean(g * y))` with `y = (x - mean(x)) * r`,
+/// `r = 1 / sqrt(var(x) + eps)`.
+fn layer_grad_row(d: &mut [f32], x: &[f32], g: &[f32], eps: f32) {
+    let (mean, r) = mean_inv_std(x, eps);
+    let n = x.len() as f32;
+    let mg = g.iter().sum::<f32>() / n;
+    let mgy = x
+        .iter()
+        .zip(g)
+        .map(|(x, g)| (x - mean) * r * g)
+        .sum::<f32>()
+        / n;
+    for ((d, x), g) in d.iter_mut().zip(x).zip(g) {
+        *d = r * (g - mg - (x - mean) * r * mgy);
+    }
+}
+
 impl CustomOp2 for RowGrad {
     fn name(&self) -> &'static str {
         self.name
@@ -473,6 +743,105 @@ mod tests {
         assert!(e.to_string().contains("does not divide"), "{e}");
         let e = masked_softmax(s.clone(), Some(&mask(3, 3, 4)), Mode::Train).unwrap_err();
         assert!(e.to_string().contains("does not fit"), "{e}");
+    }
+
+    /// Values and both gradients of `add_rows` and `mul_rows` against candle's broadcasts, for
+    /// a bias, a table of several dimensions, one with a leading 1, and enough rows for several
+    /// of the sum's blocks; then a shape they do not take, which broadcasts as candle does.
+    #[test]
+    fn row_ops_match_candles_broadcasts_with_gradients() {
+        let dev = Device::Cpu;
+        for (xs, bs) in [
+            (vec![3, 4, 5], vec![5]),
+            (vec![3, 4, 5], vec![4, 5]),
+            (vec![3, 4, 5], vec![1, 4, 5]),
+            (vec![7, 50, 6], vec![6]),
+            (vec![130, 3], vec![1, 3]),
+        ] {
+            let x = Var::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap();
+            let b = Var::randn(0f32, 1.0, bs.as_slice(), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, xs.as_slice(), &dev).unwrap();
+            for mul in [false, true] {
+                let (ours, theirs) = if mul {
+                    (
+                        mul_rows(x.as_tensor(), b.as_tensor()).unwrap(),
+                        x.as_tensor().broadcast_mul(b.as_tensor()).unwrap(),
+                    )
+                } else {
+                    (
+                        add_rows(x.as_tensor(), b.as_tensor()).unwrap(),
+                        x.as_tensor().broadcast_add(b.as_tensor()).unwrap(),
+                    )
+                };
+                // The same adds and multiplies: the same bits.
+                assert_eq!(
+                    crate::model::max_abs_diff(&ours, &theirs),
+                    0.0,
+                    "{xs:?} {bs:?}"
+                );
+                let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                let g2 = (theirs * &w)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
+                let (gb1, gb2) = (g1.get(&b).unwrap(), g2.get(&b).unwrap());
+                assert_eq!(gb1.dims(), b.dims());
+                close(gb1, gb2, 1e-4);
+            }
+        }
+        // b's shape is not x's trailing shape: candle's broadcast, errors included.
+        let x = Tensor::randn(0f32, 1.0, (3, 4), &dev).unwrap();
+        let col = Tensor::randn(0f32, 1.0, (3, 1), &dev).unwrap();
+        let ours = add_rows(&x, &col).unwrap();
+        close(&ours, &x.broadcast_add(&col).unwrap(), 0.0);
+        assert!(mul_rows(&x, &Tensor::zeros(3, DType::F32, &dev).unwrap()).is_err());
+    }
+
+    /// The gradient of the sum does not depend on how many threads add the blocks up.
+    #[test]
+    fn row_sums_give_the_same_bits_on_any_threads() {
+        let dev = Device::Cpu;
+        let g = Tensor::randn(0f32, 1.0, (1000, 7), &dev).unwrap();
+        let sum = |threads: usize| -> Vec<f32> {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    g.apply_op1_no_bwd(&SumRows { n: 7 })
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap()
+                })
+        };
+        assert_eq!(sum(1), sum(3));
+        let direct = g.sum(0).unwrap();
+        close(&Tensor::new(sum(2), &dev).unwrap(), &direct, 1e-3);
+    }
+
+    #[test]
+    fn layer_normalize_matches_candles_layer_norm_with_gradients() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (4, 3, 16), &dev).unwrap();
+        let x = Var::from_tensor(&((&w * 3.0).unwrap() + 0.5).unwrap()).unwrap();
+        let (ones, zeros) = (
+            Tensor::ones(16, DType::F32, &dev).unwrap(),
+            Tensor::zeros(16, DType::F32, &dev).unwrap(),
+        );
+        let ours = layer_normalize(x.as_tensor(), 1e-6).unwrap();
+        let theirs = candle_nn::ops::layer_norm_slow(x.as_tensor(), &ones, &zeros, 1e-6).unwrap();
+        close(&ours, &theirs, 1e-5);
+        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
     }
 
     #[test]

@@ -180,7 +180,7 @@ impl Linear {
             }
         };
         match &self.bias {
-            Some(b) => y.broadcast_add(b),
+            Some(b) => super::fused::add_rows(&y, b),
             None => Ok(y),
         }
     }
@@ -202,7 +202,9 @@ impl RmsNorm {
 
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         match mode {
-            Mode::Train => super::fused::rms_normalize(x, self.eps)?.broadcast_mul(&self.weight),
+            Mode::Train => {
+                super::fused::mul_rows(&super::fused::rms_normalize(x, self.eps)?, &self.weight)
+            }
             Mode::Infer => candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps),
         }
     }
@@ -226,7 +228,10 @@ impl LayerNorm {
 
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         match mode {
-            Mode::Train => candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps),
+            Mode::Train => {
+                let y = super::fused::layer_normalize(x, self.eps)?;
+                super::fused::add_rows(&super::fused::mul_rows(&y, &self.weight)?, &self.bias)
+            }
             Mode::Infer => {
                 candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
             }

@@ -84,7 +84,7 @@ impl Vit {
             .reshape((n, c, g, p, g, p))?
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((n, g * g, c * p * p))?;
-        let mut x = self.patch.forward(&patches)?.broadcast_add(&self.pos)?;
+        let mut x = super::fused::add_rows(&self.patch.forward(&patches)?, &self.pos)?;
         let heads = self.cfg.num_attention_heads;
         let hd = self.cfg.hidden_size / heads;
         let scale = 1.0 / (hd as f64).sqrt();
