@@ -336,16 +336,7 @@ impl CustomOp2 for SumRowProducts {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let a = contiguous(s1, l1, self.name())?;
-        let b = contiguous(s2, l2, self.name())?;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!(
-                "{}: shapes {:?} and {:?}",
-                self.name(),
-                l1.dims(),
-                l2.dims()
-            );
-        }
+        let (a, b) = same_shape((s1, l1), (s2, l2), self.name())?;
         let n = self.n;
         let total = sum_rows(a, n, |r, acc| {
             let (a, b) = (&a[r * n..(r + 1) * n], &b[r * n..(r + 1) * n]);
@@ -401,6 +392,18 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]
         Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("{what}: contiguous input expected"),
     }
+}
+
+/// Two contiguous f32 inputs of one shape.
+fn same_shape<'a>(
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    what: &str,
+) -> Result<(&'a [f32], &'a [f32])> {
+    if l1.shape() != l2.shape() {
+        candle_core::bail!("{what}: shapes {:?} and {:?}", l1.dims(), l2.dims());
+    }
+    Ok((contiguous(s1, l1, what)?, contiguous(s2, l2, what)?))
 }
 
 /// A copy of a contiguous f32 input with `f` applied to each last-dimension row.
@@ -615,11 +618,7 @@ impl CustomOp2 for RowGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let a = contiguous(s1, l1, self.name)?;
-        let g = contiguous(s2, l2, self.name)?;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("{}: shapes {:?} and {:?}", self.name, l1.dims(), l2.dims());
-        }
+        let (a, g) = same_shape((s1, l1), (s2, l2), self.name)?;
         let n = l1.dims()[l1.dims().len() - 1];
         let mut dst = vec![0f32; a.len()];
         dst.par_chunks_mut(n)
@@ -637,6 +636,15 @@ mod tests {
     fn close(a: &Tensor, b: &Tensor, tol: f32) {
         let d = crate::model::max_abs_diff(a, b);
         assert!(d <= tol, "max difference {d} > {tol}");
+    }
+
+    /// `ours` against `theirs` (two computations of one function of `x`), values within `tol`,
+    /// and the gradient to `x` of each one's sum weighted by `w` within 1e-5.
+    fn same_function(x: &Var, w: &Tensor, ours: Tensor, theirs: Tensor, tol: f32) {
+        close(&ours, &theirs, tol);
+        let grad = |y: Tensor| (y * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let (g1, g2) = (grad(ours), grad(theirs));
+        close(g1.get(x).unwrap(), g2.get(x).unwrap(), 1e-5);
     }
 
     /// A causal mask with a few extra -inf entries, `[mb, rq, n]`.
@@ -833,15 +841,7 @@ mod tests {
         );
         let ours = layer_normalize(x.as_tensor(), 1e-6).unwrap();
         let theirs = candle_nn::ops::layer_norm_slow(x.as_tensor(), &ones, &zeros, 1e-6).unwrap();
-        close(&ours, &theirs, 1e-5);
-        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &w)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
+        same_function(&x, &w, ours, theirs, 1e-5);
     }
 
     #[test]
@@ -852,14 +852,6 @@ mod tests {
         let ours = rms_normalize(x.as_tensor(), 1e-6).unwrap();
         let ones = Tensor::ones(16, DType::F32, &dev).unwrap();
         let theirs = candle_nn::ops::rms_norm_slow(x.as_tensor(), &ones, 1e-6).unwrap();
-        close(&ours, &theirs, 1e-5);
-        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &w)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
+        same_function(&x, &w, ours, theirs, 1e-5);
     }
 }
