@@ -190,22 +190,22 @@ fn repeat_len(x: &Tensor, b: &Tensor) -> Option<usize> {
 /// CPU at f32, is candle's `broadcast_add`). Differentiable in both; `b`'s gradient is the sum
 /// of the rows of `x`'s.
 pub fn add_rows(x: &Tensor, b: &Tensor) -> Result<Tensor> {
-    match repeat_len(x, b) {
-        Some(n) if cpu_f32(x) && cpu_f32(b) => x
-            .contiguous()?
-            .apply_op2(&b.contiguous()?, Rows { n, mul: false }),
-        _ => x.broadcast_add(b),
-    }
+    rows(x, b, false)
 }
 
 /// `x * w`, `w` repeated over `x`'s leading rows, as [`add_rows`]; `w`'s gradient is the sum
 /// of the rows of `x * grad`.
 pub fn mul_rows(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    match repeat_len(x, w) {
-        Some(n) if cpu_f32(x) && cpu_f32(w) => x
-            .contiguous()?
-            .apply_op2(&w.contiguous()?, Rows { n, mul: true }),
-        _ => x.broadcast_mul(w),
+    rows(x, w, true)
+}
+
+fn rows(x: &Tensor, b: &Tensor, mul: bool) -> Result<Tensor> {
+    match repeat_len(x, b) {
+        Some(n) if cpu_f32(x) && cpu_f32(b) => {
+            x.contiguous()?.apply_op2(&b.contiguous()?, Rows { n, mul })
+        }
+        _ if mul => x.broadcast_mul(b),
+        _ => x.broadcast_add(b),
     }
 }
 
@@ -283,13 +283,8 @@ impl CustomOp2 for Rows {
             let gb = grad.apply_op1_no_bwd(&SumRows { n: self.n })?;
             return Ok((Some(grad), Some(gb.reshape(b.shape())?)));
         }
-        let gx = grad.apply_op2_no_bwd(
-            &b.contiguous()?,
-            &Rows {
-                n: self.n,
-                mul: true,
-            },
-        )?;
+        // `grad * b`: this op again, without its backward.
+        let gx = grad.apply_op2_no_bwd(&b.contiguous()?, self)?;
         let gw = x
             .contiguous()?
             .apply_op2_no_bwd(&grad, &SumRowProducts { n: self.n })?;
