@@ -69,6 +69,10 @@ pub struct BaseConfig {
     /// it, at 8 (small's default since models/base5) one covering an eighth.
     #[serde(default = "default_semantic_landmark_weight")]
     pub semantic_landmark_weight: u32,
+    /// The regions the dense semantic task names ([`SemanticRegions`]; runs made before it was
+    /// a setting name one per image token).
+    #[serde(default)]
+    pub semantic_regions: SemanticRegions,
     /// The order in which a caption lists the landmarks it keeps ([`LandmarkOrder`]; runs
     /// made before it was a setting list them nearest first).
     #[serde(default)]
@@ -86,6 +90,23 @@ pub struct BaseConfig {
 
 fn default_semantic_landmark_weight() -> u32 {
     3
+}
+
+/// The regions the dense semantic task names, each by [`semantic_words`]. Either way the
+/// targets sit on the image tokens' rows of the `<bos> look` sequence; only the regions they
+/// are read from differ.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SemanticRegions {
+    /// One word per image token, for the region of the patches merged into it (16 x 16
+    /// pixels at `small`): at landmark weight 8 a landmark needs 29 of its 256 pixels.
+    #[default]
+    Token,
+    /// One word per patch of the tower (8 x 8 pixels at `small`), each a target of the image
+    /// token that the patch is merged into, so a token names every label its patches show,
+    /// each with a share of its weight: at landmark weight 8 a landmark needs 8 of a patch's 64
+    /// pixels, the caption's own visibility floor.
+    Patch,
 }
 
 /// The order of a caption's landmarks. Either way a caption keeps the [`MAX_LANDMARKS`]
@@ -125,6 +146,7 @@ impl BaseConfig {
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
                 semantic_landmark_weight: 8,
+                semantic_regions: SemanticRegions::Token,
                 landmark_order: LandmarkOrder::Nearest,
                 init: None,
                 eval_every: 250,
@@ -143,6 +165,7 @@ impl BaseConfig {
                 depth_weight: 1.0,
                 semantic_weight: 1.0,
                 semantic_landmark_weight: 3,
+                semantic_regions: SemanticRegions::Token,
                 landmark_order: LandmarkOrder::Nearest,
                 init: None,
                 eval_every: 3,
@@ -584,8 +607,8 @@ pub enum Sample {
         caption: Caption,
         /// Each image token's depth band ([`depth_bands`]).
         depth: Vec<&'static str>,
-        /// What each image token's region shows ([`semantic_words`]).
-        semantic: Vec<&'static str>,
+        /// Per image token, the words of the dense semantic task ([`semantic_targets`]).
+        semantic: Vec<Vec<&'static str>>,
     },
     Dynamics {
         before: Vec<u8>,
@@ -603,7 +626,14 @@ fn caption_sample(h: &Houses, rng: &mut ChaCha8Rng, task: CaptionTask) -> Sample
     Sample::Caption {
         frame: d.frame.data,
         caption,
-        semantic: semantic_words(w, &d.labels, size, task.grid, task.landmark_weight),
+        semantic: semantic_targets(
+            w,
+            &d.labels,
+            size,
+            task.grid,
+            task.merge,
+            task.landmark_weight,
+        ),
         depth: depth_bands(&d.depth, size, task.grid),
     }
 }
@@ -662,6 +692,31 @@ pub fn semantic_words(
         .collect()
 }
 
+/// Per image token (row-major, `grid` a side), the words of the dense semantic task: what each
+/// of its `merge x merge` subregions shows ([`semantic_words`] on a grid `merge` times as
+/// fine), row-major within the token. `merge` 1 names each token's whole region
+/// ([`SemanticRegions::Token`]); the projector's merge names each patch
+/// ([`SemanticRegions::Patch`]).
+pub fn semantic_targets(
+    world: &World,
+    labels: &[Label],
+    size: usize,
+    grid: usize,
+    merge: usize,
+    landmark_weight: u32,
+) -> Vec<Vec<&'static str>> {
+    let fine = grid * merge;
+    let words = semantic_words(world, labels, size, fine, landmark_weight);
+    (0..grid * grid)
+        .map(|t| {
+            let (y, x) = (t / grid * merge, t % grid * merge);
+            (0..merge * merge)
+                .map(|k| words[(y + k / merge) * fine + x + k % merge])
+                .collect()
+        })
+        .collect()
+}
+
 fn dynamics_sample(h: &Houses, rng: &mut ChaCha8Rng) -> Sample {
     loop {
         let (i, pose) = h.pose(rng);
@@ -687,11 +742,13 @@ fn sample_rng(seed: u64, tag: u64, i: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(x ^ (x >> 32))
 }
 
-/// How a caption sample is made: `grid`, image tokens a side; `landmark_weight`, the
+/// How a caption sample is made: `grid`, image tokens a side; `merge`, subregions a side of
+/// each token that the semantic task names ([`semantic_targets`]); `landmark_weight`, the
 /// semantic task's ([`semantic_words`]); `order`, the caption's ([`LandmarkOrder`]).
 #[derive(Clone, Copy)]
 struct CaptionTask {
     grid: usize,
+    merge: usize,
     landmark_weight: u32,
     order: LandmarkOrder,
 }
@@ -700,6 +757,10 @@ impl CaptionTask {
     fn of(cfg: &BaseConfig, model: &ModelConfig) -> CaptionTask {
         CaptionTask {
             grid: grid(model),
+            merge: match cfg.semantic_regions {
+                SemanticRegions::Token => 1,
+                SemanticRegions::Patch => model.pgvla.merge,
+            },
             landmark_weight: cfg.semantic_landmark_weight,
             order: cfg.landmark_order,
         }
@@ -881,11 +942,15 @@ fn build(
                     s.tokens(&[sp.bos]);
                     s.tokens(&look);
                     let at = s.image(&marker, fi, per_frame);
-                    for (j, word) in semantic.iter().enumerate() {
-                        let id = tok.encode(word)?[0];
-                        s.targets(at + j, &[id], weights.semantic / per_frame as f32, 0);
-                        b.kinds
-                            .push((Task::Semantic(categories.contains(&id)), None));
+                    for (j, words) in semantic.iter().enumerate() {
+                        // A token's words share its weight (one word: the whole of it).
+                        let w = weights.semantic / (per_frame * words.len()) as f32;
+                        for word in words {
+                            let id = tok.encode(word)?[0];
+                            s.targets(at + j, &[id], w, 0);
+                            b.kinds
+                                .push((Task::Semantic(categories.contains(&id)), None));
+                        }
                     }
                     b.seqs.push(s);
                 }
@@ -1012,8 +1077,11 @@ pub struct BaseEval {
     /// Share of image tokens whose depth band is predicted right (when the task is on).
     #[serde(default)]
     pub depth_accuracy: f64,
-    /// Share of image tokens whose semantic word is predicted right, over all tokens and over
-    /// the tokens that show a landmark (when the task is on).
+    /// Share of the semantic task's targets predicted right (the argmax of the token's row),
+    /// over all targets and over those that name a landmark (when the task is on). At
+    /// [`SemanticRegions::Patch`] a target is a patch and the four of a token share one row, so
+    /// a token whose patches show two labels gets at most one of them right: a lower number
+    /// that does not compare with a `token` run's.
     #[serde(default)]
     pub semantic_accuracy: f64,
     #[serde(default)]
@@ -1220,7 +1288,16 @@ impl Pretrainer {
             cfg.seed.wrapping_mul(2).wrapping_add(7),
             max_pos,
         )?;
-        let size = model.pgvla.vision.image_size;
+        let v = &model.pgvla.vision;
+        let patches = v.image_size / v.patch_size;
+        if cfg.semantic_regions == SemanticRegions::Patch && patches % model.pgvla.merge != 0 {
+            return Err(TrainError::Config(format!(
+                "semantic_regions `patch` needs whole tokens: preset `{}` merges its {patches} x {patches} patches {m} x {m}",
+                cfg.preset,
+                m = model.pgvla.merge
+            )));
+        }
+        let size = v.image_size;
         let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
         let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
         if let Some(init) = &cfg.init {
@@ -1637,6 +1714,7 @@ mod tests {
             .unwrap()
             .remove("semantic_landmark_weight");
         json.as_object_mut().unwrap().remove("landmark_order");
+        json.as_object_mut().unwrap().remove("semantic_regions");
         let old: BaseConfig = serde_json::from_value(json).unwrap();
         assert_eq!(old.semantic_landmark_weight, 3);
         assert_ne!(
@@ -1650,6 +1728,32 @@ mod tests {
                 ..cfg
             }
         );
+    }
+
+    /// A landmark of 10 pixels inside one 8-pixel patch: too small to name its 16-pixel token
+    /// (10 x 8 against 246 floor pixels), but its patch names it (80 against 54), as one of the
+    /// four words of the token that patch is merged into, in the patch's place.
+    #[test]
+    fn patch_regions_name_a_landmark_too_small_for_its_token() {
+        use pthink_sim::house::{Category, House};
+        let world = World::new(House::generate(3).unwrap());
+        let mut labels = vec![Label::Floor; 64 * 64];
+        // Patch (row 2, column 5): pixels 16..24 down, 40..48 across; token (1, 2).
+        for (y, x) in (18..20).flat_map(|y| (41..46).map(move |x| (y, x))) {
+            labels[y * 64 + x] = Label::Object(Category::ALL[0]);
+        }
+        let name = semantic_word(&world, Label::Object(Category::ALL[0]));
+        let token = semantic_targets(&world, &labels, 64, 4, 1, 8);
+        assert!(token.iter().all(|w| w == &["floor"]), "{token:?}");
+        let patch = semantic_targets(&world, &labels, 64, 4, 2, 8);
+        assert_eq!(patch.len(), 16);
+        for (t, words) in patch.iter().enumerate() {
+            // Within token 6 (row 1, column 2), the patch at row 0, column 1: its second word.
+            let want: Vec<&str> = (0..4)
+                .map(|k| if t == 6 && k == 1 { name } else { "floor" })
+                .collect();
+            assert_eq!(words, &want, "token {t}");
+        }
     }
 
     /// Each landmark's first category target carries the categories of it and of every
