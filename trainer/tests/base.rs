@@ -643,8 +643,9 @@ fn time_oracle_alignment() {
 /// captioned landmarks with no pixel of their category in the rendered frame and with fewer
 /// than 4 (both none since captions list landmarks by their pixels; before, hidden ones
 /// behind a nearer landmark were listed: the caption checked walls only), and the share that
-/// some token of the dense semantic task names, at landmark weights 3, 8 and 16, on 4,000
-/// frames from unseen houses. Prints the shares; run by hand.
+/// some token of the dense semantic task names, at landmark weights 3, 8 and 16, and some
+/// 8-pixel patch at weight 8 (`semantic_regions` = `patch`), on 4,000 frames from unseen
+/// houses. Prints the shares; run by hand.
 #[test]
 #[ignore]
 fn captioned_landmark_pixels() {
@@ -659,8 +660,9 @@ fn captioned_landmark_pixels() {
         .collect();
     let mut next = uniform(11);
     const WEIGHTS: [u32; 3] = [3, 8, 16];
-    // band -> (landmarks, none, under 4, pixel counts, named by a token at each weight)
-    type Band = (usize, usize, usize, Vec<usize>, [usize; 3]);
+    // band -> (landmarks, none, under 4, pixel counts, named by a token at each weight, then
+    // by a patch at weight 8)
+    type Band = (usize, usize, usize, Vec<usize>, [usize; 4]);
     let mut by_band: std::collections::BTreeMap<String, Band> = Default::default();
     let mut frames = 0;
     while frames < 4000 {
@@ -669,7 +671,11 @@ fn captioned_landmark_pixels() {
         frames += 1;
         let dense = renderers[i].render_dense(w, &pose);
         let c = caption(w, &pose, &dense, LandmarkOrder::Nearest);
-        let named = WEIGHTS.map(|k| semantic_words(w, &dense.labels, 64, 4, k));
+        let named: Vec<Vec<&str>> = WEIGHTS
+            .iter()
+            .map(|&k| semantic_words(w, &dense.labels, 64, 4, k))
+            .chain([semantic_words(w, &dense.labels, 64, 8, 8)])
+            .collect();
         // Group the caption's words into landmarks: category words, then colour, side, band.
         let mut cat = String::new();
         let mut landmark: Option<Category> = None;
@@ -711,13 +717,14 @@ fn captioned_landmark_pixels() {
         px.sort_unstable();
         let pct = |k: usize| 100.0 * k as f64 / n as f64;
         println!(
-            "{band}: {n} captioned landmarks, {:.1}% show no pixel of their category, {:.1}% under 4; median {} px; named by a semantic token at weight 3 / 8 / 16: {:.1} / {:.1} / {:.1}%",
+            "{band}: {n} captioned landmarks, {:.1}% show no pixel of their category, {:.1}% under 4; median {} px; named by a semantic token at weight 3 / 8 / 16: {:.1} / {:.1} / {:.1}%; by a patch at weight 8: {:.1}%",
             pct(none),
             pct(few),
             px[px.len() / 2],
             pct(named[0]),
             pct(named[1]),
-            pct(named[2])
+            pct(named[2]),
+            pct(named[3])
         );
     }
 }
