@@ -11,17 +11,10 @@
 #   bash scripts/agents.sh SEED small128   # 128-pixel frames: models/base4, then its PRM
 #                                          # (models/sapp128-w32, else SAPP into runs/sapp_small128_w32);
 #                                          # runs/np128_sSEED, runs/full128_sSEED
-#   bash scripts/agents.sh SEED base5      # 64-pixel frames from the one-run base models/base5,
-#                                          # then its PRM (models/sapp-b5-w32, else SAPP into
-#                                          # runs/sapp_base5_w32); runs/np_b5sSEED, runs/full_b5sSEED
-#   bash scripts/agents.sh SEED base8      # 64-pixel frames from models/base8 (base7's recipe at
-#                                          # 8,000 steps), then its PRM (models/sapp-b8-w32, else
-#                                          # SAPP into runs/sapp_base8_w32); runs/np_b8sSEED,
-#                                          # runs/full_b8sSEED
-#   bash scripts/agents.sh SEED base9      # 64-pixel frames from models/base9 (base8 continued
-#                                          # 5,000 steps), then its PRM (models/sapp-b9-w32, else
-#                                          # SAPP into runs/sapp_base9_w32); runs/np_b9sSEED,
-#                                          # runs/full_b9sSEED
+#   bash scripts/agents.sh SEED baseN      # 64-pixel frames from a committed base models/baseN
+#                                          # (base5, base8, base9, base11, ...), then its PRM
+#                                          # (models/sapp-bN-w32, else SAPP into
+#                                          # runs/sapp_baseN_w32); runs/np_bNsSEED, runs/full_bNsSEED
 #
 # Each run is created, or continued with --resume when its directory holds one, or skipped
 # when it has finished, so the script can be stopped at any time and started again. The
@@ -33,7 +26,7 @@
 # restores a kept run that runs/ lacks and continues it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-seed="${1:?usage: scripts/agents.sh SEED [small|small128|base5|base8|base9]}"
+seed="${1:?usage: scripts/agents.sh SEED [small|small128|baseN]}"
 which="${2:-small}"
 source scripts/lib.sh
 build
@@ -45,16 +38,12 @@ case "$which" in
   small128)
     preset=small128 base=models/base4 prm=models/sapp128-w32 np="runs/np128_s$seed"
     full="runs/full128_s$seed" fulls=(runs/full128_s*/checkpoint) ;;
-  base5)
-    preset=small base=models/base5 prm=models/sapp-b5-w32 np="runs/np_b5s$seed"
-    full="runs/full_b5s$seed" fulls=(runs/full_b5s*/checkpoint) ;;
-  base8)
-    preset=small base=models/base8 prm=models/sapp-b8-w32 np="runs/np_b8s$seed"
-    full="runs/full_b8s$seed" fulls=(runs/full_b8s*/checkpoint) ;;
-  base9)
-    preset=small base=models/base9 prm=models/sapp-b9-w32 np="runs/np_b9s$seed"
-    full="runs/full_b9s$seed" fulls=(runs/full_b9s*/checkpoint) ;;
-  *) echo "$which: expected small, small128, base5, base8 or base9" >&2; exit 1 ;;
+  base[0-9]*)
+    n="${which#base}"
+    [[ "$n" =~ ^[0-9]+$ && -d "models/$which" ]] || { echo "$which: no committed base models/$which" >&2; exit 1; }
+    preset=small base="models/$which" prm="models/sapp-b$n-w32" np="runs/np_b${n}s$seed"
+    full="runs/full_b${n}s$seed" fulls=(runs/full_b"${n}"s*/checkpoint) ;;
+  *) echo "$which: expected small, small128 or baseN (a committed models/baseN)" >&2; exit 1 ;;
 esac
 
 recipe_for "$preset" "$seed"
