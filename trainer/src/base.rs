@@ -1704,6 +1704,49 @@ mod tests {
         assert!(checked > 10);
     }
 
+    /// At `patch` each image token's row of the `<bos> look` sequence holds its patches' four
+    /// words, each a quarter of the token's weight, so a frame's semantic weight is the same as
+    /// at `token`, where each row holds one word.
+    #[test]
+    fn patch_regions_give_each_token_its_patches_words_at_a_quarter_weight() {
+        let tok = sim_tokenizer().unwrap();
+        let model = preset("tiny", tok.vocab_size()).unwrap();
+        let houses = Houses::new(Split::Train, 4, model.pgvla.vision.image_size, 0).unwrap();
+        let mut cfg = BaseConfig::new("tiny", 0).unwrap();
+        let per_frame = model.pgvla.tokens_per_frame();
+        let mut weights = Vec::new();
+        for (regions, words) in [(SemanticRegions::Token, 1), (SemanticRegions::Patch, 4)] {
+            cfg.semantic_regions = regions;
+            let all = samples(&houses, (0, 1), 3, 0, CaptionTask::of(&cfg, &model));
+            let b = build(&all, &[], &tok, &model, Weights::of(&cfg)).unwrap();
+            let mut total = 0.0;
+            for (s, seq) in all.iter().zip(b.seqs.chunks(2)) {
+                let Sample::Caption { semantic, .. } = s else {
+                    panic!("a caption sample expected")
+                };
+                let targets = &seq[0].targets;
+                assert_eq!(targets.len(), per_frame * words, "{regions:?}");
+                let first = targets[0].row;
+                for (k, t) in targets.iter().enumerate() {
+                    assert_eq!(t.row, first + k / words, "{regions:?}: target {k}");
+                    let want = semantic[k / words][k % words];
+                    assert_eq!(
+                        t.token,
+                        tok.encode(want).unwrap()[0],
+                        "{regions:?}: target {k}"
+                    );
+                    total += t.weight as f64;
+                }
+            }
+            weights.push(total);
+        }
+        assert!(
+            (weights[0] - 3.0 * cfg.semantic_weight).abs() < 1e-5,
+            "{weights:?}"
+        );
+        assert!((weights[0] - weights[1]).abs() < 1e-5, "{weights:?}");
+    }
+
     /// A base run made before the landmark weight and the landmark order were settings reads
     /// as the weight and the order it used.
     #[test]
