@@ -4,7 +4,7 @@
 #
 #   bash scripts/keep.sh runs/RUN            # -> models/ckpt/RUN (git add it)
 #   bash scripts/keep.sh --restore RUN       # models/ckpt/RUN -> runs/RUN, then:
-#   pthink train --resume --out runs/RUN
+#   pthink train --resume --out runs/RUN    # pretrain --resume for a base run
 #
 # Everything of the run but its expert data (checkpoint/experts.bin, gigabytes) is kept: the
 # weights, the optimiser state, the stage-2 labels, the DAgger pool's records and the log. A
@@ -21,7 +21,10 @@ if [[ "${1:-}" == "--restore" ]]; then
   mkdir -p runs
   cp -r "$src" "runs/$name"
   rm -f "runs/$name/.lock"
-  echo "restored runs/$name; continue it with: pthink train --resume --out runs/$name"
+  # A base run (stage 0) records its caption mix; an agent run does not.
+  cmd=train
+  grep -q '"captions"' "runs/$name/run.json" && cmd=pretrain
+  echo "restored runs/$name; continue it with: pthink $cmd --resume --out runs/$name"
   exit 0
 fi
 

@@ -1255,14 +1255,17 @@ impl Pretrainer {
         let lock = crate::run::lock_run(dir)?;
         crate::run::refuse_existing_run(dir)?;
         write_json(&dir.join("run.json"), &cfg)?;
-        Pretrainer::open(dir, cfg, lock)
+        Pretrainer::open(dir, cfg, lock, true)
     }
 
     pub fn resume(dir: &Path) -> Result<Pretrainer> {
         let cfg: BaseConfig = read_json(&dir.join("run.json"))?;
         let lock = crate::run::lock_run(dir)?;
-        let mut p = Pretrainer::open(dir, cfg, lock)?;
         let ck = dir.join("checkpoint");
+        // A run with weights of its own does not need the base it started from (`--init`),
+        // which may be gone by now (a kept run restored on a new machine).
+        let own = ck.join("state.json").exists() || ModelDir::open(dir.join("model")).is_ok();
+        let mut p = Pretrainer::open(dir, cfg, lock, !own)?;
         if ck.join("state.json").exists() {
             p.state = read_json(&ck.join("state.json"))?;
             if let Some(n) = p.state.log_bytes {
@@ -1279,7 +1282,7 @@ impl Pretrainer {
         Ok(p)
     }
 
-    fn open(dir: &Path, cfg: BaseConfig, lock: std::fs::File) -> Result<Pretrainer> {
+    fn open(dir: &Path, cfg: BaseConfig, lock: std::fs::File, init: bool) -> Result<Pretrainer> {
         let tok = sim_tokenizer()?;
         let model = preset(&cfg.preset, tok.vocab_size())?;
         let max_pos = model.max_sequence(Module::PgVla) + model.max_instruction_tokens;
@@ -1300,8 +1303,7 @@ impl Pretrainer {
         let size = v.image_size;
         let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
         let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
-        if let Some(init) = &cfg.init {
-            // Before any checkpoint: `resume` overwrites these with the run's own.
+        if let Some(init) = cfg.init.as_ref().filter(|_| init) {
             let f = base_model_dir(init)?.weights_path(Module::PgVla, Precision::F32);
             base.load(&f)?;
         }

@@ -403,6 +403,38 @@ fn assert_same_weights(a: &Pretrainer, b: &Pretrainer, when: &str) {
     }
 }
 
+/// A kept run restored on a new machine (`scripts/keep.sh --restore`) resumes from its own
+/// checkpoint even when the base it started from (`--init`) is not there.
+#[test]
+fn a_base_run_resumes_without_the_base_it_started_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Pretrainer::create(
+        &dir.path().join("first"),
+        BaseConfig::new("tiny", 0).unwrap(),
+    )
+    .unwrap();
+    first.run(&mut Quiet).unwrap();
+    drop(first);
+    let mut cfg = BaseConfig::new("tiny", 1).unwrap();
+    cfg.init = Some(dir.path().join("first"));
+    let mut whole = Pretrainer::create(&dir.path().join("whole"), cfg.clone()).unwrap();
+    whole.run(&mut Quiet).unwrap();
+    let mut killed = Pretrainer::create(&dir.path().join("killed"), cfg.clone()).unwrap();
+    killed.stop_after = Some(3);
+    killed.run(&mut Quiet).unwrap();
+    drop(killed);
+    std::fs::rename(dir.path().join("first"), dir.path().join("moved")).unwrap();
+    let mut resumed = Pretrainer::resume(&dir.path().join("killed")).unwrap();
+    resumed.run(&mut Quiet).unwrap();
+    assert_same_weights(&whole, &resumed, "after a resume without the init");
+    // A new run still needs its init, and says which.
+    let err = Pretrainer::create(&dir.path().join("new"), cfg)
+        .err()
+        .expect("a missing init must be refused")
+        .to_string();
+    assert!(err.contains("first"), "{err}");
+}
+
 #[test]
 fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     let dir = tempfile::tempdir().unwrap();
