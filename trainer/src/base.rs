@@ -1251,6 +1251,10 @@ pub fn base_model_dir(dir: &Path) -> Result<ModelDir> {
 impl Pretrainer {
     pub fn create(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
         cfg.validate()?;
+        if let Some(init) = &cfg.init {
+            // Before anything is written: a missing init leaves no run directory behind.
+            base_model_dir(init)?;
+        }
         crate::run::refuse_existing_run(dir)?;
         let lock = crate::run::lock_run(dir)?;
         crate::run::refuse_existing_run(dir)?;

@@ -433,6 +433,10 @@ fn a_base_run_resumes_without_the_base_it_started_from() {
         .expect("a missing init must be refused")
         .to_string();
     assert!(err.contains("first"), "{err}");
+    assert!(
+        !dir.path().join("new").exists(),
+        "a refused run left its directory"
+    );
 }
 
 #[test]
