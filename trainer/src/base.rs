@@ -1248,45 +1248,66 @@ pub fn base_model_dir(dir: &Path) -> Result<ModelDir> {
     ))
 }
 
+/// The weights file of the base a run starts from (`--init`), if it names one.
+fn init_weights(cfg: &BaseConfig) -> Result<Option<PathBuf>> {
+    cfg.init
+        .as_deref()
+        .map(|init| Ok(base_model_dir(init)?.weights_path(Module::PgVla, Precision::F32)))
+        .transpose()
+}
+
 impl Pretrainer {
     pub fn create(dir: &Path, cfg: BaseConfig) -> Result<Pretrainer> {
         cfg.validate()?;
-        if let Some(init) = &cfg.init {
-            // Before anything is written: a missing init leaves no run directory behind.
-            base_model_dir(init)?;
-        }
+        // Before anything is written: a missing init leaves no run directory behind.
+        let weights = init_weights(&cfg)?;
         crate::run::refuse_existing_run(dir)?;
         let lock = crate::run::lock_run(dir)?;
         crate::run::refuse_existing_run(dir)?;
         write_json(&dir.join("run.json"), &cfg)?;
-        Pretrainer::open(dir, cfg, lock, true)
+        Pretrainer::open(dir, cfg, lock, weights.as_deref())
     }
 
     pub fn resume(dir: &Path) -> Result<Pretrainer> {
         let cfg: BaseConfig = read_json(&dir.join("run.json"))?;
         let lock = crate::run::lock_run(dir)?;
         let ck = dir.join("checkpoint");
-        // A run with weights of its own does not need the base it started from (`--init`),
-        // which may be gone by now (a kept run restored on a new machine).
-        let own = ck.join("state.json").exists() || ModelDir::open(dir.join("model")).is_ok();
-        let mut p = Pretrainer::open(dir, cfg, lock, !own)?;
-        if ck.join("state.json").exists() {
+        let checkpointed = ck.join("state.json").exists();
+        // A finished run kept without its checkpoint (the committed bases).
+        let finished = if checkpointed {
+            None
+        } else {
+            ModelDir::open(dir.join("model")).ok()
+        };
+        // The weights the run goes on from: its checkpoint's, else its model's, else those it
+        // started from. A run with weights of its own does not read its `--init`, which may be
+        // gone by now (a kept run restored on a new machine).
+        let weights = if checkpointed {
+            Some(ck.join(safetensors_name("base")))
+        } else if let Some(model) = &finished {
+            Some(model.weights_path(Module::PgVla, Precision::F32))
+        } else {
+            init_weights(&cfg)?
+        };
+        let mut p = Pretrainer::open(dir, cfg, lock, weights.as_deref())?;
+        if checkpointed {
             p.state = read_json(&ck.join("state.json"))?;
             if let Some(n) = p.state.log_bytes {
                 run::cut_log(dir, n)?;
             }
-            p.base.load(&ck.join(safetensors_name("base")))?;
-        } else if let Ok(model) = ModelDir::open(dir.join("model")) {
-            // A finished run kept without its checkpoint (the committed bases): its model, not
-            // the weights it started from.
-            p.base
-                .load(&model.weights_path(Module::PgVla, Precision::F32))?;
+        } else if finished.is_some() {
             p.state.step = p.cfg.schedule.steps;
         }
         Ok(p)
     }
 
-    fn open(dir: &Path, cfg: BaseConfig, lock: std::fs::File, init: bool) -> Result<Pretrainer> {
+    /// The pretrainer of `dir`, its base loaded from `weights` (random weights where `None`).
+    fn open(
+        dir: &Path,
+        cfg: BaseConfig,
+        lock: std::fs::File,
+        weights: Option<&Path>,
+    ) -> Result<Pretrainer> {
         let tok = sim_tokenizer()?;
         let model = preset(&cfg.preset, tok.vocab_size())?;
         let max_pos = model.max_sequence(Module::PgVla) + model.max_instruction_tokens;
@@ -1307,9 +1328,8 @@ impl Pretrainer {
         let size = v.image_size;
         let train = Houses::new(Split::Train, cfg.train_houses, size, 0)?;
         let unseen = Houses::new(Split::ValUnseen, cfg.train_houses, size, 0)?;
-        if let Some(init) = cfg.init.as_ref().filter(|_| init) {
-            let f = base_model_dir(init)?.weights_path(Module::PgVla, Precision::F32);
-            base.load(&f)?;
+        if let Some(f) = weights {
+            base.load(f)?;
         }
         Ok(Pretrainer {
             dir: dir.to_path_buf(),
