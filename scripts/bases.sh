@@ -13,7 +13,7 @@
 # 75,000 steps in all: about 11 to 13 hours alone on a 2-core VM (0.5-0.7 s a step). Each run
 # is created, continued with --resume, or skipped once finished, so the script can be stopped
 # at any time and started again; a run that a session cut off can be kept with
-# scripts/keep.sh and is restored here when DIR is runs.
+# scripts/keep.sh and is restored here when DIR is runs (scripts/lib.sh, `run_with`).
 #
 #   bash scripts/bases.sh [DIR]     # DIR/base8 ... DIR/base14 (default runs/chain)
 #
@@ -25,23 +25,13 @@ out="${1:-runs/chain}"
 source scripts/lib.sh
 build
 
-# pre NAME INIT ARGS...: create DIR/NAME (from DIR/INIT's model, or from random weights when
-# INIT is -), continue it, or leave it when it has finished.
+# pre NAME INIT ARGS...: `run_with pretrain` for DIR/NAME, from DIR/INIT's model (or from
+# random weights when INIT is -).
 pre() {
-  local dir="$out/$1" init="$2"
+  local name="$1" init="$2"
   shift 2
-  if [[ ! -e "$dir" && "$out" == runs && -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
-    bash scripts/keep.sh --restore "$(basename "$dir")"
-  fi
-  if [[ -d "$dir/model" ]]; then
-    echo "$dir: finished"
-  elif [[ -f "$dir/run.json" ]]; then
-    nice -n 5 "$pthink" pretrain --resume --out "$dir"
-  elif [[ "$init" == - ]]; then
-    nice -n 5 "$pthink" pretrain --preset small --seed 0 --out "$dir" "$@"
-  else
-    nice -n 5 "$pthink" pretrain --preset small --seed 0 --init "$out/$init" --out "$dir" "$@"
-  fi
+  [[ "$init" == - ]] || set -- --init "$out/$init" "$@"
+  run_with pretrain "$out/$name" --preset small --seed 0 "$@"
 }
 
 later=(--set schedule.lr=5e-4 --set eval_every=1000)

@@ -28,21 +28,26 @@ policy=(--prefix-progress --time-prior 8.0 --set prm_window=32 --set progress_sl
 # run DIR ARGS...: create the run, continue it, or leave it when it is done. A run that
 # runs/ lacks but models/ckpt keeps (scripts/keep.sh) is restored first. `run DIR --refuse`
 # continues or restores a run but never creates one (it fails instead).
-run() {
-  local dir="$1"
-  shift
-  if [[ ! -e "$dir" && -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
+run() { run_with train "$@"; }
+
+# run_with SUBCOMMAND DIR ARGS...: `run` for `pthink SUBCOMMAND` (train, or pretrain for a
+# base run).
+run_with() {
+  local sub="$1" dir="$2"
+  shift 2
+  if [[ ! -e "$dir" && "$dir" == "runs/$(basename "$dir")" &&
+    -f "models/ckpt/$(basename "$dir")/run.json" ]]; then
     bash scripts/keep.sh --restore "$(basename "$dir")"
   fi
   if [[ -d "$dir/model" ]]; then
     echo "$dir: finished"
   elif [[ -f "$dir/run.json" ]]; then
-    nice -n 5 "$pthink" train --resume --out "$dir"
+    nice -n 5 "$pthink" "$sub" --resume --out "$dir"
   elif [[ "${1:-}" == "--refuse" ]]; then
     echo "$dir: no such run here or in models/ckpt" >&2
     return 1
   else
-    nice -n 5 "$pthink" train --out "$dir" "$@"
+    nice -n 5 "$pthink" "$sub" --out "$dir" "$@"
   fi
 }
 
