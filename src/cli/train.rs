@@ -136,6 +136,10 @@ pub struct ReportArgs {
     /// `small`); more make the per-band and per-class figures less noisy.
     #[arg(long)]
     base_samples: Option<usize>,
+    /// Which draw of samples the base is measured on: 0 is the run's own (what its log and
+    /// earlier reports used), another number another set of frames from the same houses.
+    #[arg(long, default_value_t = 0)]
+    base_draw: u64,
     /// The split the closed-loop episodes, the alignment and the probe come from: val_unseen
     /// (what results report) or val_seen (what choices are made on).
     #[arg(long, default_value = "val_unseen")]
@@ -453,8 +457,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
         if n == 0 {
             anyhow::bail!("--base-samples 0: the base needs at least one sample a task");
         }
-        let unseen = p.evaluate_on(false, n)?;
-        let seen = p.evaluate_on(true, n)?;
+        let unseen = p.evaluate_on(false, n, a.base_draw)?;
+        let seen = p.evaluate_on(true, n, a.base_draw)?;
         for e in [&unseen, &seen] {
             println!("{}", e.summary());
             for task in ["near", "mid", "far", "whole", "cut", "hidden", "dynamics"] {

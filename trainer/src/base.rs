@@ -1381,14 +1381,15 @@ impl Pretrainer {
     /// Measures the base on val_unseen houses (or train houses with `seen`), on the run's
     /// `eval_samples` samples a task.
     pub fn evaluate(&self, seen: bool) -> Result<BaseEval> {
-        self.evaluate_on(seen, self.cfg.eval_samples)
+        self.evaluate_on(seen, self.cfg.eval_samples, 0)
     }
 
-    /// [`Pretrainer::evaluate`] on `n` samples a task (the first `eval_samples` of them are the
-    /// run's own).
-    pub fn evaluate_on(&self, seen: bool, n: usize) -> Result<BaseEval> {
+    /// [`Pretrainer::evaluate`] on `n` samples a task, of draw `draw`: draw 0 is the run's own
+    /// (its first `eval_samples` samples are those the run logged), any other draw is another
+    /// set of frames from the same houses, to tell a result from one draw's luck.
+    pub fn evaluate_on(&self, seen: bool, n: usize, draw: u64) -> Result<BaseEval> {
         let houses = if seen { &self.train } else { &self.unseen };
-        let tag = 0xE7A1_0000 + seen as u64;
+        let tag = (0xE7A1_0000 + seen as u64) ^ (draw << 32);
         let task = CaptionTask::of(&self.cfg, &self.model);
         let all = samples(houses, (self.cfg.seed, tag), n, n, task);
         let mut rng = sample_rng(self.cfg.seed, tag + 7, 0);
