@@ -1087,6 +1087,9 @@ pub struct BaseEval {
     #[serde(default)]
     pub semantic_landmark_accuracy: f64,
     pub samples: usize,
+    /// Which draw of samples ([`Pretrainer::evaluate_on`]; 0: the run's own).
+    #[serde(default)]
+    pub draw: u64,
     pub split: String,
     /// What the model takes things for (teacher-forced, the most frequent cells first, right
     /// predictions kept too so that each class's accuracy can be read off): every listed
@@ -1160,9 +1163,14 @@ impl BaseEval {
         };
         let n = |k: &str| self.caption_words.get(k).copied().unwrap_or(0);
         format!(
-            "base on {} ({} samples a task, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%; landmarks under 1/64, 1/64 to 1/16, over 1/16 of the frame {} / {} / {}% of {} / {} / {}; seen whole, cut by the frame's edge, partly hidden {} / {} / {}% of {} / {} / {}, those under 1/64 {} / {} / {}% of {} / {} / {}) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
+            "base on {} ({} samples a task{}, step {}): caption room {}% category {}% (near / mid / far landmarks {} / {} / {}%; naming any landmark not yet listed {}%: {} / {} / {}%; among categories only {}%: {} / {} / {}%; landmarks under 1/64, 1/64 to 1/16, over 1/16 of the frame {} / {} / {}% of {} / {} / {}; seen whole, cut by the frame's edge, partly hidden {} / {} / {}% of {} / {} / {}, those under 1/64 {} / {} / {}% of {} / {} / {}) colour {}% side {}% distance {}% door {}%; inverse dynamics {:.1}%; prefix copy {:.1}%; depth bands {:.1}%; semantic tokens {:.1}% (landmark tokens {:.1}%)",
             self.split,
             self.samples,
+            if self.draw == 0 {
+                String::new()
+            } else {
+                format!(" of draw {}", self.draw)
+            },
             self.step,
             c("room"),
             c("category"),
@@ -1524,6 +1532,7 @@ impl Pretrainer {
             semantic_accuracy: sem[0].0 / f64::max(sem[0].1, 1.0),
             semantic_landmark_accuracy: sem[1].0 / f64::max(sem[1].1, 1.0),
             samples: n,
+            draw,
             split: if seen {
                 "train houses"
             } else {

@@ -487,6 +487,13 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     assert_eq!(own, zero);
     assert_eq!(other, again);
     assert_ne!(own, other, "draw 1 measured the same samples as draw 0");
+    let other: pthink_trainer::base::BaseEval = serde_json::from_str(&other).unwrap();
+    assert_eq!(other.draw, 1);
+    assert!(
+        other.summary().contains("samples a task of draw 1"),
+        "{}",
+        other.summary()
+    );
     let e: pthink_trainer::base::BaseEval =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())
             .unwrap();
