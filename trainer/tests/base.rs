@@ -478,9 +478,13 @@ fn base_run_resumes_to_the_same_weights_and_reports_accuracy() {
     let kept = Pretrainer::resume(&dir.path().join("full")).unwrap();
     assert_same_weights(&kept, &resumed, "once the checkpoint is gone");
     assert_eq!(kept.evaluate(false).unwrap().step, 6);
-    // Draw 0 is the run's own samples; another draw is other frames, the same each time.
+    // Draw 0 is the run's own samples (what it wrote to eval.json at its end); another draw is
+    // other frames, the same each time.
     let n = kept.cfg.eval_samples;
-    let own = serde_json::to_string(&kept.evaluate(false).unwrap()).unwrap();
+    let logged: pthink_trainer::base::BaseEval =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("full/eval.json")).unwrap())
+            .unwrap();
+    let own = serde_json::to_string(&logged).unwrap();
     let zero = serde_json::to_string(&kept.evaluate_on(false, n, 0).unwrap()).unwrap();
     let other = serde_json::to_string(&kept.evaluate_on(false, n, 1).unwrap()).unwrap();
     let again = serde_json::to_string(&kept.evaluate_on(false, n, 1).unwrap()).unwrap();
